@@ -1,0 +1,193 @@
+"""Typed, validated configuration.
+
+Resolution order: built-in defaults, then the TOML file, then environment variables
+(``GCS_<SECTION>_<KEY>``, e.g. ``GCS_DETECTION_LOOKAHEAD_S=30``), then CLI overrides
+(``--set detection.lookahead_s=30``).  Every key carries its unit in its name; an
+unknown key or a bad value raises :class:`~gcs.errors.ConfigError` naming the key.
+
+This module is pure: the caller reads the file and hands in its text.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from gcs.errors import ConfigError
+
+def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+       optional: bool = False, doc: str = "") -> Any:
+    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open,
+                                            "optional": optional, "doc": doc})
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """Where the ground station is: the origin of the local ENU frame.
+
+    ``lat_deg``/``lon_deg`` unset means "auto": the first valid position report
+    becomes the origin (logged), which is what a replay of a foreign tlog needs.
+    The keys ``lat`` and ``lon`` are accepted as aliases.
+    """
+
+    lat_deg: float | None = _f(None, lo=-90.0, hi=90.0, optional=True, doc="station latitude, WGS84")
+    lon_deg: float | None = _f(None, lo=-180.0, hi=180.0, optional=True, doc="station longitude, WGS84")
+    alt_m: float = _f(0.0, lo=-500.0, hi=10000.0, doc="station altitude above MSL")
+
+
+@dataclass(frozen=True)
+class DetectionConfig:
+    """Protection zone, look-ahead and scheduling (Section 1 of the seed)."""
+
+    horizontal_separation_m: float = _f(100.0, lo=0.0, lo_open=True, doc="D_hor of the protection zone")
+    vertical_separation_m: float = _f(30.0, lo=0.0, lo_open=True, doc="D_ver of the protection zone")
+    lookahead_s: float = _f(60.0, lo=0.0, lo_open=True, hi=3600.0, doc="T_A, the warning time")
+    max_horizontal_speed_mps: float = _f(30.0, lo=0.0, lo_open=True, doc="v_mh of Eq. 1")
+    max_vertical_speed_mps: float = _f(10.0, lo=0.0, lo_open=True, doc="vertical speed bound of the altitude layering")
+    cycle_s: float = _f(1.0, lo=0.0, lo_open=True, hi=60.0, doc="detection period")
+    confirm_cycles: int = _f(3, lo=1, hi=1000, doc="consecutive cycles before a conflict is confirmed")
+    track_timeout_s: float = _f(10.0, lo=0.0, lo_open=True, doc="drop a track not updated for this long")
+    update_time_change_s: float = _f(2.0, lo=0.0, doc="re-report a conflict when t_in moves this much")
+    update_distance_change_m: float = _f(10.0, lo=0.0, doc="re-report a conflict when d_cpa moves this much")
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """Plausibility limits on incoming reports; beyond them a report is bad input."""
+
+    max_speed_mps: float = _f(600.0, lo=0.0, lo_open=True, doc="horizontal speed beyond which a report is absurd")
+    max_vertical_speed_mps: float = _f(200.0, lo=0.0, lo_open=True, doc="vertical speed beyond which a report is absurd")
+    min_alt_m: float = _f(-1000.0, doc="altitude below which a report is absurd")
+    max_alt_m: float = _f(30000.0, doc="altitude above which a report is absurd")
+
+
+@dataclass(frozen=True)
+class Config:
+    station: StationConfig = field(default_factory=StationConfig)
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    input: InputConfig = field(default_factory=InputConfig)
+
+
+_ALIASES: dict[str, dict[str, str]] = {"station": {"lat": "lat_deg", "lon": "lon_deg"}}
+
+def _coerce(key: str, fld: dataclasses.Field[Any], value: Any, source: str) -> Any:
+    meta = fld.metadata
+    if value is None:
+        if meta.get("optional"):
+            return None
+        raise ConfigError(key, "must be set", source)
+    want_int = fld.default is not None and type(fld.default) is int
+    if isinstance(value, str):  # from the environment or --set
+        text = value.strip()
+        if meta.get("optional") and text.lower() in ("", "auto", "none"):
+            return None
+        try:
+            value = int(text) if want_int else float(text)
+        except ValueError:
+            raise ConfigError(key, f"expected {'an integer' if want_int else 'a number'}, got {value!r}", source) from None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(key, f"expected {'an integer' if want_int else 'a number'}, got {value!r}", source)
+    if want_int:
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise ConfigError(key, f"expected an integer, got {value!r}", source)
+            value = int(value)
+    else:
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(key, f"must be finite, got {value!r}", source)
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value <= lo if meta.get("lo_open") else value < lo):
+        raise ConfigError(key, f"must be {'>' if meta.get('lo_open') else '>='} {lo}, got {value!r}", source)
+    if hi is not None and value > hi:
+        raise ConfigError(key, f"must be <= {hi}, got {value!r}", source)
+    return value
+
+
+def _apply(cfg: Config, section: str, key: str, value: Any, source: str) -> Config:
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    if section not in sections:
+        raise ConfigError(f"{section}", f"unknown section (known: {', '.join(sections)})", source)
+    sec_obj = getattr(cfg, section)
+    key = _ALIASES.get(section, {}).get(key, key)
+    fields = {f.name: f for f in dataclasses.fields(sec_obj)}
+    if key not in fields:
+        raise ConfigError(f"{section}.{key}", f"unknown key (known: {', '.join(fields)})", source)
+    new_val = _coerce(f"{section}.{key}", fields[key], value, source)
+    return dataclasses.replace(cfg, **{section: dataclasses.replace(sec_obj, **{key: new_val})})
+
+
+def _check(cfg: Config, source: str) -> Config:
+    st = cfg.station
+    if (st.lat_deg is None) != (st.lon_deg is None):
+        raise ConfigError("station.lat_deg" if st.lat_deg is None else "station.lon_deg",
+                          "set both station.lat_deg and station.lon_deg, or neither (auto)", source)
+    return cfg
+
+
+def config_from_mapping(data: Mapping[str, Any], base: Config | None = None, source: str = "config") -> Config:
+    """Apply a parsed TOML document (``{section: {key: value}}``) over ``base``."""
+    cfg = base or Config()
+    for section, table in data.items():
+        if not isinstance(table, Mapping):
+            raise ConfigError(section, "expected a table of keys", source)
+        for key, value in table.items():
+            cfg = _apply(cfg, section, key, value, source)
+    return _check(cfg, source)
+
+
+def parse_toml(text: str, source: str = "config file") -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("(file)", f"not valid TOML: {exc}", source) from None
+
+
+def load_config(
+    toml_text: str | None = None,
+    env: Mapping[str, str] | None = None,
+    overrides: Sequence[str] = (),
+    source: str = "config file",
+    base: Config | None = None,
+) -> Config:
+    """Resolve defaults (or ``base``) < file text < environment < ``section.key=value`` overrides."""
+    cfg = base or Config()
+    if toml_text is not None:
+        cfg = config_from_mapping(parse_toml(toml_text, source), cfg, source)
+    sections = [f.name for f in dataclasses.fields(Config)]
+    for name, value in sorted((env or {}).items()):
+        if not name.startswith("GCS_"):
+            continue
+        rest = name[4:].lower()
+        for section in sections:
+            if rest.startswith(section + "_"):
+                cfg = _apply(cfg, section, rest[len(section) + 1:], value, f"environment variable {name}")
+                break
+        else:
+            raise ConfigError(name, f"unknown environment variable (sections: {', '.join(sections)})", "environment")
+    for item in overrides:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(item, "expected --set section.key=value", "command line")
+        dotted, value = item.split("=", 1)
+        section, key = dotted.strip().split(".", 1)
+        cfg = _apply(cfg, section, key, value, "command line")
+    return _check(cfg, "configuration")
+
+
+def describe(cfg: Config) -> str:
+    """The resolved configuration as TOML text (for ``--print-config``)."""
+    lines: list[str] = []
+    for sec in dataclasses.fields(cfg):
+        obj = getattr(cfg, sec.name)
+        lines.append(f"[{sec.name}]")
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            shown = '"auto"' if v is None else repr(v)
+            doc = f.metadata.get("doc", "")
+            lines.append(f"{f.name} = {shown}" + (f"  # {doc}" if doc else ""))
+        lines.append("")
+    return "\n".join(lines)

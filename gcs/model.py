@@ -1,0 +1,75 @@
+"""Typed updates: what every adapter (live link, tlog replay) yields.
+
+The adapters translate wire messages (GLOBAL_POSITION_INT, ADSB_VEHICLE, HEARTBEAT)
+into these, in SI units, at the edge.  Live links and tlog replay yield exactly the
+same objects, so everything downstream is blind to where data came from.
+
+Track ids: ``sys:<sysid>`` for a vehicle's own GLOBAL_POSITION_INT, and
+``icao:<6 uppercase hex digits>`` for ADS-B traffic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class Source(str, Enum):
+    """Which kind of report a position came from."""
+
+    GLOBAL_POSITION = "global_position_int"
+    ADSB = "adsb_vehicle"
+
+
+class AltitudeKind(str, Enum):
+    """What an altitude is measured against."""
+
+    MSL = "msl"  # GNSS / geometric altitude above mean sea level
+    PRESSURE = "pressure"  # barometric (QNH) altitude, as ADS-B pressure altitude
+
+
+def vehicle_track_id(sysid: int) -> str:
+    return f"sys:{sysid}"
+
+
+def adsb_track_id(icao_address: int) -> str:
+    return f"icao:{icao_address & 0xFFFFFF:06X}"
+
+
+@dataclass(frozen=True, slots=True)
+class PositionReport:
+    """One position (and, when known, velocity) report of one target.
+
+    Velocities are in the target's own local level frame: north, east, up (up is
+    positive climbing, unlike MAVLink's NED ``vz``).  ``None`` means unknown.
+    """
+
+    track_id: str
+    time_s: float  # time of the report, UNIX s (log clock in replay)
+    lat_deg: float
+    lon_deg: float
+    alt_m: float | None  # altitude above MSL (see alt_kind); None: unknown
+    vel_north_mps: float | None
+    vel_east_mps: float | None
+    vel_up_mps: float | None
+    source: Source
+    alt_kind: AltitudeKind = AltitudeKind.MSL
+    callsign: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class HeartbeatReport:
+    """Identity of a MAVLink system, from its HEARTBEAT."""
+
+    track_id: str
+    time_s: float
+    sysid: int
+    compid: int
+    vehicle_type: int  # MAV_TYPE
+    autopilot: int  # MAV_AUTOPILOT
+    base_mode: int
+    custom_mode: int
+    system_status: int
+
+
+Report = PositionReport | HeartbeatReport
