@@ -19,6 +19,7 @@ from typing import Any
 
 from gcs.errors import ConfigError
 
+
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
        optional: bool = False, doc: str = "") -> Any:
     return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open,

@@ -1,0 +1,181 @@
+"""The ``gcs`` command line: replay, run, demo (and resolve).
+
+Logs go to stderr; events go to stdout (one JSON object per line with ``--json``,
+otherwise lines and a live table for a person).  Configuration is resolved from the
+``--config`` TOML file, then ``GCS_<SECTION>_<KEY>`` environment variables, then
+``--set section.key=value`` flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from gcs.config import Config, describe, load_config
+from gcs.counters import Counters
+from gcs.errors import ConfigError, GcsError
+
+_log = logging.getLogger("gcs")
+
+DEMO_LOG = ("logs", "seed4.tlog")
+DEMO_CONFIG = ("scenarios", "seed4.gcs.toml")
+
+
+def _fixture(parts: tuple[str, ...]) -> Path:
+    return Path(str(resources.files("sitl_fixtures").joinpath(*parts)))
+
+
+def _speed(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        value = float(text.lower().removeprefix("x").removesuffix("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--speed: expected a number or 'max', got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"--speed: must be > 0, got {text!r}")
+    return value
+
+
+def _common(p: argparse.ArgumentParser, config: bool = True) -> None:
+    if config:
+        p.add_argument("--config", metavar="FILE", help="TOML configuration file")
+        p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                       help="override one configuration key (repeatable); applied after file and environment")
+        p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
+    p.add_argument("--json", action="store_true", help="one JSON object per line on stdout")
+    p.add_argument("--quiet-tracks", action="store_true", help="human output: hide track appear/lose lines")
+    p.add_argument("--log-level", default=os.environ.get("GCS_LOG_LEVEL", "INFO"),
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="stderr log level (default INFO)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gcs", description="Ground-station conflict detection and resolution "
+                                     "for UAV fleets, on live MAVLink links or tlog replays.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("replay", help="replay a .tlog on its own clock",
+                       description="Replay a .tlog (8-byte big-endian µs timestamp before each MAVLink packet); "
+                       "the log clock drives detection, so the events are the same at any speed.")
+    p.add_argument("log", metavar="LOG", help="the .tlog file")
+    p.add_argument("--speed", type=_speed, default=None, metavar="N|max",
+                   help="replay at N times real time, or 'max' (default) as fast as possible")
+    p.add_argument("--record", metavar="OUT.tlog", help="re-record every packet read to OUT.tlog")
+    _common(p)
+
+    p = sub.add_parser("run", help="watch live MAVLink links",
+                       description="Connect to one or more MAVLink links and run detection every cycle on the "
+                       "wall clock.  Stop with Ctrl-C or SIGTERM.")
+    p.add_argument("--connect", metavar="URL", action="append", required=True,
+                   help="pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                   "serial:/dev/ttyX:BAUD (repeatable; each link is read on its own thread)")
+    p.add_argument("--record", metavar="OUT.tlog", help="record every packet received and sent to OUT.tlog")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
+    _common(p)
+
+    p = sub.add_parser("demo", help="replay the bundled tlog of the seed's 4-UAV scenario and show its alerts",
+                       description="Replay sitl_fixtures/logs/seed4.tlog (Table 1 of the seed paper) with its "
+                       "bundled configuration (D_hor 1000 m, look-ahead 300 s) and show the alerts.")
+    p.add_argument("--speed", type=_speed, default=None, metavar="N|max",
+                   help="replay speed (default max); try --speed 60 on a terminal for the live table")
+    _common(p, config=False)
+
+    try:
+        from adapters.resolve_cli import add_resolve_parser
+    except ImportError:  # resolver not installed in this build
+        pass
+    else:
+        add_resolve_parser(sub)
+    return parser
+
+
+def resolve_config(args: argparse.Namespace, base_text: str | None = None) -> Config:
+    text = base_text
+    source = "config file"
+    if getattr(args, "config", None):
+        path = Path(args.config)
+        source = f"config file {path}"
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError("--config", f"cannot read {path}: {exc.strerror or exc}", "command line") from None
+    return load_config(text, os.environ, getattr(args, "set", []), source=source)
+
+
+def _sink(args: argparse.Namespace) -> Any:
+    from adapters.output import HumanSink, JsonLinesSink
+
+    if args.json:
+        return JsonLinesSink(sys.stdout)
+    return HumanSink(sys.stdout, quiet_tracks=args.quiet_tracks)
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum: int, frame: Any) -> None:
+        _log.info("signal %d: stopping", signum)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+    return stop
+
+
+def _run(args: argparse.Namespace) -> int:
+    from adapters import runner
+
+    if args.command == "resolve":
+        from adapters.resolve_cli import run_resolve
+
+        return run_resolve(args)
+    if args.command == "demo":
+        config = load_config(_fixture(DEMO_CONFIG).read_text(), {}, [], source="bundled demo config")
+        log_path: str | Path = _fixture(DEMO_LOG)
+    else:
+        config = resolve_config(args)
+        if args.print_config:
+            sys.stdout.write(describe(config))
+            return 0
+    counters = Counters()
+    stop = _stop_on_signals()
+    sink = _sink(args)
+    if args.command in ("replay", "demo"):
+        if args.command == "replay":
+            log_path = args.log
+        runner.replay(log_path, config, counters, sink, speed=args.speed,
+                      record=getattr(args, "record", None), stop=stop)
+    else:
+        runner.run_live(args.connect, config, counters, sink, record=args.record,
+                        duration_s=args.duration_s, stop=stop)
+    if counters.total():
+        _log.info("input counters: %s", ", ".join(f"{k}={v}" for k, v in counters.as_dict().items()))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return _run(args)
+    except ConfigError as exc:
+        _log.error("%s", exc)
+        return 2
+    except GcsError as exc:
+        _log.error("%s", exc)
+        return 1
+    except BrokenPipeError:  # stdout closed by a consumer (e.g. `| head`)
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""Where events go: JSON lines on stdout, or a table a person reads."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from typing import Any, Protocol, TextIO
+
+from gcs.geodesy import LocalFrame
+from gcs.monitor import CycleResult, Monitor
+
+
+class EventSink(Protocol):
+    def cycle(self, result: CycleResult, monitor: Monitor) -> None: ...
+
+    def close(self, summary: dict[str, Any], monitor: Monitor) -> None: ...
+
+
+class JsonLinesSink:
+    """One JSON object per line, flushed per cycle so a consumer sees alerts at once."""
+
+    def __init__(self, out: TextIO | None = None) -> None:
+        self.out = out or sys.stdout
+
+    def cycle(self, result: CycleResult, monitor: Monitor) -> None:
+        if not result.events:
+            return
+        for ev in result.events:
+            self.out.write(json.dumps(ev.to_dict(), separators=(", ", ": ")) + "\n")
+        self.out.flush()
+
+    def close(self, summary: dict[str, Any], monitor: Monitor) -> None:
+        self.out.write(json.dumps({"event": "summary", **summary}) + "\n")
+        self.out.flush()
+
+
+def _fmt_time(t_s: float) -> str:
+    return time.strftime("%H:%M:%S", time.gmtime(t_s)) + f".{int((t_s % 1) * 10)}Z"
+
+
+def _describe(ev: dict[str, Any]) -> str:
+    kind = ev["event"]
+    when = _fmt_time(ev["time"])
+    if kind == "conflict":
+        state = "CONFIRMED" if ev["confirmed"] else "conflict "
+        return (f"{when}  {state} {ev['a']:>12} / {ev['b']:<12} in {ev['t_in_s']:6.1f} s "
+                f"(until {ev['t_out_s']:6.1f} s), CPA {ev['d_cpa_m']:8.1f} m at {ev['t_cpa_s']:6.1f} s")
+    if kind == "conflict_cleared":
+        return f"{when}  cleared   {ev['a']:>12} / {ev['b']:<12} ({ev['reason']})"
+    if kind in ("track_new", "track_lost"):
+        return f"{when}  {kind.replace('_', ' '):<9} {ev['track']}"
+    return f"{when}  {kind} " + json.dumps({k: v for k, v in ev.items() if k not in ('event', 'time')})
+
+
+class HumanSink:
+    """Event lines as they happen; on a terminal, also a live table redrawn once a second.
+
+    ``quiet_tracks`` hides track appear/lose lines (a busy airspace has hundreds).
+    """
+
+    def __init__(self, out: TextIO | None = None, live_table: bool | None = None,
+                 quiet_tracks: bool = False, redraw_s: float = 1.0) -> None:
+        self.out = out or sys.stdout
+        self.live = self.out.isatty() if live_table is None else live_table
+        self.quiet_tracks = quiet_tracks
+        self.redraw_s = redraw_s
+        self._last_draw = -math.inf
+        self._recent: list[str] = []
+
+    def cycle(self, result: CycleResult, monitor: Monitor) -> None:
+        lines = [_describe(ev.to_dict()) for ev in result.events
+                 if not (self.quiet_tracks and ev.to_dict()["event"].startswith("track_"))]
+        if not self.live:
+            for line in lines:
+                self.out.write(line + "\n")
+            if lines:
+                self.out.flush()
+            return
+        self._recent = (self._recent + lines)[-12:]
+        now = time.monotonic()
+        if now - self._last_draw >= self.redraw_s:
+            self._last_draw = now
+            self.out.write("\x1b[H\x1b[2J" + self.table(result, monitor) + "\n\nRecent events:\n"
+                           + "\n".join(self._recent) + "\n")
+            self.out.flush()
+
+    def table(self, result: CycleResult, monitor: Monitor, max_rows: int = 25) -> str:
+        snap = result.snapshot
+        frame: LocalFrame | None = monitor.store.frame
+        rows = [f"gcs  {_fmt_time(result.time_s)}  tracks {len(snap.ids)}  conflicts {len(result.active)} "
+                f"(confirmed {sum(c.confirmed for c in result.active)})", "",
+                f"{'track':<14}{'callsign':<10}{'east km':>9}{'north km':>10}{'alt m':>8}"
+                f"{'gs m/s':>8}{'crs deg':>8}{'vs m/s':>7}{'age s':>6}"]
+        in_conflict = {x for c in result.active for x in (c.a, c.b)}
+        order = sorted(range(len(snap.ids)), key=lambda k: (snap.ids[k] not in in_conflict, snap.ids[k]))
+        for k in order[:max_rows]:
+            tid = snap.ids[k]
+            ve, vn = snap.vel_mps[k]
+            crs = math.degrees(math.atan2(ve, vn)) % 360.0  # course, clockwise from north
+            info = monitor.store.info(tid)
+            mark = "*" if tid in in_conflict else " "
+            rows.append(f"{mark}{tid:<13}{(info.callsign or ''):<10}{snap.pos_m[k, 0] / 1e3:9.2f}"
+                        f"{snap.pos_m[k, 1] / 1e3:10.2f}{snap.alt_m[k]:8.0f}{math.hypot(ve, vn):8.1f}"
+                        f"{crs:8.0f}{snap.vs_mps[k]:7.1f}{snap.age_s[k]:6.1f}")
+        if len(order) > max_rows:
+            rows.append(f"  ... {len(order) - max_rows} more")
+        rows += ["", f"{'conflict':<30}{'state':<11}{'t_in s':>8}{'t_out s':>8}{'t_cpa s':>8}{'d_cpa m':>9}"]
+        for c in result.active:
+            p = c.last
+            rows.append(f"{c.a + ' / ' + c.b:<30}{'CONFIRMED' if c.confirmed else 'new':<11}"
+                        f"{p.t_in_s:8.1f}{p.t_out_s:8.1f}{p.t_cpa_s:8.1f}{p.d_cpa_m:9.1f}")
+        if frame is not None:
+            rows.append(f"\norigin {frame.lat_deg:.6f}, {frame.lon_deg:.6f}, {frame.alt_m:.1f} m")
+        return "\n".join(rows)
+
+    def close(self, summary: dict[str, Any], monitor: Monitor) -> None:
+        self.out.write("\n" + ("-" * 60) + "\nsummary: " + ", ".join(
+            f"{k} {v}" for k, v in summary.items() if not isinstance(v, dict)) + "\n")
+        counters = summary.get("counters", {})
+        if counters:
+            self.out.write("input counters: " + ", ".join(f"{k} {v}" for k, v in counters.items()) + "\n")
+        self.out.flush()

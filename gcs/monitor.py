@@ -1,0 +1,91 @@
+"""One detection cycle: tracks, then detection, then the conflict lifecycle.
+
+:class:`Monitor` is the pure heart of the daemon.  Adapters feed it typed reports
+(:meth:`Monitor.ingest`) and a scheduler calls :meth:`Monitor.cycle` every ``cycle_s``
+on the injected clock.  A confirmed conflict is handed to the resolution seam
+(:class:`ConfirmedConflictHandler`), which the resolver plugs into.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+from gcs.config import Config
+from gcs.counters import Counters
+from gcs.detection import Conflicts, DetectionParams, detect
+from gcs.events import Event, TrackEvent
+from gcs.lifecycle import ActiveConflict, ConflictLifecycle, PairKey, Prediction
+from gcs.model import HeartbeatReport, PositionReport, Report
+from gcs.tracks import TrackSnapshot, TrackStore
+
+
+class ConfirmedConflictHandler(Protocol):
+    """The resolution seam: called in the cycle where conflicts become confirmed.
+
+    ``newly_confirmed`` are the pairs confirmed in this cycle; ``active`` is every pair
+    currently in predicted conflict (so a handler can build conflict clusters).
+    Returns the events it wants published (a plan, later).
+    """
+
+    def on_confirmed(self, time_s: float, newly_confirmed: Sequence[ActiveConflict],
+                     active: Sequence[ActiveConflict], snapshot: TrackSnapshot) -> Sequence[Event]: ...
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    time_s: float
+    events: tuple[Event, ...]
+    snapshot: TrackSnapshot
+    conflicts: Conflicts
+    active: tuple[ActiveConflict, ...]
+
+
+class Monitor:
+    def __init__(self, config: Config, counters: Counters,
+                 handler: ConfirmedConflictHandler | None = None) -> None:
+        det = config.detection
+        self.config = config
+        self.counters = counters
+        self.params = DetectionParams.from_config(det)
+        self.store = TrackStore(config.station, det.track_timeout_s, counters)
+        self.lifecycle = ConflictLifecycle(det.confirm_cycles, det.update_time_change_s,
+                                           det.update_distance_change_m)
+        self.handler = handler
+        self._known: set[str] = set()
+        self.cycles = 0
+        self.reports = 0
+
+    def ingest(self, report: Report) -> None:
+        if isinstance(report, PositionReport):
+            if self.store.ingest(report):
+                self.reports += 1
+        elif isinstance(report, HeartbeatReport):
+            self.store.ingest_heartbeat(report)
+
+    def cycle(self, now_s: float) -> CycleResult:
+        snap = self.store.snapshot(now_s)
+        events: list[Event] = []
+        for tid in snap.dropped:
+            self._known.discard(tid)
+            events.append(TrackEvent("track_lost", now_s, tid))
+        for tid in snap.ids:
+            if tid not in self._known:
+                self._known.add(tid)
+                events.append(TrackEvent("track_new", now_s, tid))
+        found = detect(snap.pos_m, snap.vel_mps, snap.alt_m, snap.vs_mps, self.params)
+        detected: dict[PairKey, Prediction] = {}
+        ids = snap.ids
+        for k in range(len(found)):
+            a, b = ids[int(found.i[k])], ids[int(found.j[k])]
+            key = (a, b) if a < b else (b, a)
+            detected[key] = Prediction(float(found.t_in_s[k]), float(found.t_out_s[k]),
+                                       float(found.t_cpa_s[k]), float(found.d_cpa_m[k]))
+        upd = self.lifecycle.update(now_s, detected, snap.dropped)
+        events.extend(upd.events)
+        active = tuple(self.lifecycle.active[k] for k in sorted(self.lifecycle.active))
+        if upd.newly_confirmed and self.handler is not None:
+            events.extend(self.handler.on_confirmed(now_s, upd.newly_confirmed, active, snap))
+        self.cycles += 1
+        return CycleResult(now_s, tuple(events), snap, found, active)
