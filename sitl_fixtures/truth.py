@@ -145,7 +145,10 @@ def pair_conflicts(a: str, b: str, la: Sequence[Leg], lb: Sequence[Leg], t0_s: f
     return [TrueConflict(a, b, s[0], s[1], s[2], s[3], s[0] <= t0_s, s[1] >= t1_s) for s in spans]
 
 
-def _bbox(legs: Sequence[Leg], t0: float, t1: float) -> tuple[float, float, float, float, float, float]:
+Box = tuple[float, float, float, float, float, float]  # east, north, altitude: min, max
+
+
+def _bbox(legs: Sequence[Leg], t0: float, t1: float) -> Box:
     m = Motion(legs)
     times = [t0, t1, *(leg.t0_s for leg in legs if t0 < leg.t0_s < t1)]
     states = [m.state_at(t) for t in times]
@@ -153,23 +156,27 @@ def _bbox(legs: Sequence[Leg], t0: float, t1: float) -> tuple[float, float, floa
     return min(es), max(es), min(ns), max(ns), min(zs), max(zs)
 
 
+def _pair_if_near(ta: tuple[str, Sequence[Leg]], tb: tuple[str, Sequence[Leg]], ba: Box, bb: Box, t0_s: float,
+                  t1_s: float, d_hor_m: float, d_ver_m: float) -> list[TrueConflict]:
+    if (bb[0] - ba[1] >= d_hor_m or ba[0] - bb[1] >= d_hor_m or bb[2] - ba[3] >= d_hor_m
+            or ba[2] - bb[3] >= d_hor_m or bb[4] - ba[5] >= d_ver_m or ba[4] - bb[5] >= d_ver_m):
+        return []  # the boxes swept over the interval are already separated
+    (ida, la), (idb, lb) = sorted((ta, tb), key=lambda track: track[0])
+    return pair_conflicts(ida, idb, la, lb, t0_s, t1_s, d_hor_m, d_ver_m)
+
+
 def conflicts(tracks: Sequence[tuple[str, Sequence[Leg]]], t0_s: float, t1_s: float, d_hor_m: float,
-              d_ver_m: float) -> list[TrueConflict]:
-    """Every conflict among ``tracks`` over ``[t0_s, t1_s]``, sorted by (a, b, t_in); a < b."""
+              d_ver_m: float, others: Sequence[tuple[str, Sequence[Leg]]] = ()) -> list[TrueConflict]:
+    """Every conflict among ``tracks`` over ``[t0_s, t1_s]``, and between them and ``others``
+    (not among ``others``); sorted by (a, b, t_in), with a < b."""
     boxes = [_bbox(legs, t0_s, t1_s) for _, legs in tracks]
+    other_boxes = [_bbox(legs, t0_s, t1_s) for _, legs in others]
     found: list[TrueConflict] = []
-    for i, (ida, la) in enumerate(tracks):
-        ba = boxes[i]
+    for i, ta in enumerate(tracks):
         for j in range(i + 1, len(tracks)):
-            bb = boxes[j]
-            if (bb[0] - ba[1] >= d_hor_m or ba[0] - bb[1] >= d_hor_m or bb[2] - ba[3] >= d_hor_m
-                    or ba[2] - bb[3] >= d_hor_m or bb[4] - ba[5] >= d_ver_m or ba[4] - bb[5] >= d_ver_m):
-                continue  # the boxes swept over the interval are already separated
-            idb, lb = tracks[j]
-            if idb < ida:
-                found += pair_conflicts(idb, ida, lb, la, t0_s, t1_s, d_hor_m, d_ver_m)
-            else:
-                found += pair_conflicts(ida, idb, la, lb, t0_s, t1_s, d_hor_m, d_ver_m)
+            found += _pair_if_near(ta, tracks[j], boxes[i], boxes[j], t0_s, t1_s, d_hor_m, d_ver_m)
+        for tb, bb in zip(others, other_boxes, strict=True):
+            found += _pair_if_near(ta, tb, boxes[i], bb, t0_s, t1_s, d_hor_m, d_ver_m)
     return sorted(found, key=lambda c: (c.a, c.b, c.t_in_s))
 
 
