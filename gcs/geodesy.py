@@ -26,6 +26,7 @@ threads; give each thread its own frame.
 
 from __future__ import annotations
 
+import math
 from typing import overload
 
 import numpy as np
@@ -37,7 +38,8 @@ FloatArray = NDArray[np.float64]
 
 _ALT_TOLERANCE_M = 1e-4  # geodetic_at_altitude stops when every height is this close
 _ALT_MAX_ITERATIONS = 10
-_WGS84_A_M = 6378137.0  # semi-major axis: only for the first guess of geodetic_at_altitude
+_WGS84_A_M = 6378137.0  # semi-major axis
+_WGS84_E2 = 6.69437999014e-3  # first eccentricity squared
 
 
 def _arrays(*values: ArrayLike) -> list[FloatArray]:
@@ -157,6 +159,24 @@ class LocalFrame:
         lat, lon, ve, vn, vu = _arrays(lat_deg, lon_deg, v_east_mps, v_north_mps, v_up_mps)
         east, north, up = _local_from_ecef(lat, lon, *_ecef_from_local(self._lat_deg, self._lon_deg, ve, vn, vu))
         return north, east, up
+
+
+def north_east_offset_m(lat0_deg: float, lon0_deg: float, lat1_deg: float, lon1_deg: float,
+                        h_m: float = 0.0) -> tuple[float, float]:
+    """North, east (m) from point 0 to point 1 on the local level at their mid-latitude.
+
+    For nearby points (a few km: finite differences of one target's successive
+    positions); scalar and cheap, no pyproj.  Uses the WGS84 meridional and
+    prime-vertical radii of curvature at height ``h_m``.
+    """
+    lat_mid = math.radians(0.5 * (lat0_deg + lat1_deg))
+    sin_lat = math.sin(lat_mid)
+    w2 = 1.0 - _WGS84_E2 * sin_lat * sin_lat
+    prime_vertical_m = _WGS84_A_M / math.sqrt(w2)
+    meridional_m = prime_vertical_m * (1.0 - _WGS84_E2) / w2
+    d_lon_deg = (lon1_deg - lon0_deg + 180.0) % 360.0 - 180.0  # across the antimeridian too
+    return (math.radians(lat1_deg - lat0_deg) * (meridional_m + h_m),
+            math.radians(d_lon_deg) * (prime_vertical_m + h_m) * math.cos(lat_mid))
 
 
 @overload

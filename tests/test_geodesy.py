@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pyproj import Geod
 
-from gcs.geodesy import LocalFrame, compass_to_seed_deg, seed_to_compass_deg
+from gcs.geodesy import LocalFrame, compass_to_seed_deg, north_east_offset_m, seed_to_compass_deg
 
 GEOD = Geod(ellps="WGS84")
 
@@ -233,3 +233,19 @@ def test_heading_conversions_are_inverse_and_in_range(course: float) -> None:
     # Same direction: the seed's unit vector (cos, sin) on (east, north) is the compass (sin, cos).
     assert math.cos(math.radians(seed)) == pytest.approx(math.sin(math.radians(course)), abs=1e-9)
     assert math.sin(math.radians(seed)) == pytest.approx(math.cos(math.radians(course)), abs=1e-9)
+
+
+@pytest.mark.parametrize(("lat0", "lon0"), [(45.0, 7.0), (0.0, 0.0), (78.2, 15.6), (-33.9, 151.2), (10.0, 179.9995)])
+@pytest.mark.parametrize("azimuth_deg", [0.0, 37.0, 90.0, 200.0, 300.0])
+def test_north_east_offset_of_nearby_points_matches_the_geodesic(lat0: float, lon0: float, azimuth_deg: float) -> None:
+    lon1, lat1, _ = GEOD.fwd(lon0, lat0, azimuth_deg, 200.0)
+    north, east = north_east_offset_m(lat0, lon0, lat1, lon1)
+    assert math.hypot(north, east) == pytest.approx(200.0, abs=1e-3)
+    # The direction is the geodesic's at mid-way: the mean of its azimuths at both ends.
+    az12, az21, _ = GEOD.inv(lon0, lat0, lon1, lat1)
+    mid = math.atan2(math.sin(math.radians(az12)) - math.sin(math.radians(az21)),
+                     math.cos(math.radians(az12)) - math.cos(math.radians(az21)))
+    assert math.atan2(east, north) == pytest.approx(mid, abs=1e-7)
+    north_up, _ = north_east_offset_m(lat0, lon0, lat1, lon1, h_m=10_000.0)
+    if abs(north) > 1.0:
+        assert north_up / north == pytest.approx(1.0 + 10_000.0 / 6.37e6, rel=1e-3)
