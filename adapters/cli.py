@@ -15,7 +15,6 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +29,9 @@ DEMO_CONFIG = ("scenarios", "seed4.gcs.toml")
 
 
 def _fixture(parts: tuple[str, ...]) -> Path:
-    return Path(str(resources.files("sitl_fixtures").joinpath(*parts)))
+    import sitl_fixtures
+
+    return Path(sitl_fixtures.__file__).parent.joinpath(*parts)
 
 
 def _speed(text: str) -> float | None:

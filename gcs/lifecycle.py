@@ -77,7 +77,9 @@ class ConflictLifecycle:
         entry_s = time_s + p.t_in_s
         inside_both = p.t_in_s == 0.0 and c.reported_entry_s <= time_s
         moved = not inside_both and abs(entry_s - c.reported_entry_s) > self._dt
-        return moved or abs(p.d_cpa_m - c.reported_d_cpa_m) > self._dd
+        # Past the CPA (t_cpa = 0, diverging) d_cpa is just the current distance, which grows every
+        # cycle: that is not news.  A CPA still ahead that moves is.
+        return moved or (p.t_cpa_s > 0.0 and abs(p.d_cpa_m - c.reported_d_cpa_m) > self._dd)
 
     def update(self, time_s: float, detected: Mapping[PairKey, Prediction],
                lost_tracks: Iterable[str] = ()) -> LifecycleUpdate:

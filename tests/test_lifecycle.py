@@ -60,6 +60,13 @@ def test_inside_the_zone_does_not_repeat_every_cycle() -> None:
         assert lc.update(float(t), {KEY: pred(0.0)}).events == ()
 
 
+def test_diverging_inside_the_zone_does_not_repeat() -> None:
+    lc = ConflictLifecycle(1, 2.0, 10.0)
+    lc.update(0.0, {KEY: Prediction(0.0, 30.0, 0.0, 100.0)})
+    for t in range(1, 20):  # past CPA: d_cpa is the current, growing distance
+        assert lc.update(float(t), {KEY: Prediction(0.0, 30.0 - t, 0.0, 100.0 + 15.0 * t)}).events == ()
+
+
 def test_lost_track_clears_with_reason() -> None:
     lc = ConflictLifecycle(1, 2.0, 10.0)
     lc.update(0.0, {KEY: pred(5.0), ("sys:3", "sys:4"): pred(9.0)})
