@@ -1,0 +1,230 @@
+"""MAVLink messages → typed reports, translated at the edge (as MAVSDK's ``translate_from_rpc``).
+
+Everything downstream of :class:`Translator` sees SI units and the types of
+:mod:`gcs.model` only.  Conventions of the wire, converted here:
+
+- GLOBAL_POSITION_INT: lat/lon in degE7, ``alt`` in mm above MSL, ``vx``/``vy``/``vz`` in
+  cm/s in the NED frame (north, east, **down**: ``vz`` is positive descending, so
+  ``vel_up_mps = -vz / 100``).  ``hdg`` (cdeg, clockwise from north, UINT16_MAX = unknown)
+  is not needed: the velocity vector carries the kinematics.
+- ADSB_VEHICLE: lat/lon degE7, ``altitude`` mm (against ``altitude_type``), ``heading`` =
+  course over ground in cdeg **clockwise from north**, ``hor_velocity`` cm/s,
+  ``ver_velocity`` cm/s positive **up**.  A field is used only when its ``ADSB_FLAGS`` bit
+  says it is valid.  The report time is the receipt time (``tslc``, whole seconds since the
+  receiver last heard the aircraft, is not subtracted).
+- HEARTBEAT: identity of vehicles; other ground stations (MAV_TYPE_GCS) and components
+  without an autopilot (MAV_AUTOPILOT_INVALID) are not vehicles.
+
+Bad input is never raised: it goes to :meth:`Counters.problem` with a message naming
+the problem and its source, and :meth:`Translator.translate` returns ``None``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+from adapters.mav import mavlink
+from gcs.config import InputConfig
+from gcs.counters import Counters
+from gcs.errors import InputError
+from gcs.model import (
+    AltitudeKind,
+    HeartbeatReport,
+    PositionReport,
+    Source,
+    adsb_track_id,
+    vehicle_track_id,
+)
+
+_INT32_MAX = 2**31 - 1
+_DEG_E7 = 1e-7
+_CM = 0.01
+_MM = 0.001
+
+_F_COORDS = mavlink.ADSB_FLAGS_VALID_COORDS
+_F_ALT = mavlink.ADSB_FLAGS_VALID_ALTITUDE
+_F_HEADING = mavlink.ADSB_FLAGS_VALID_HEADING
+_F_VELOCITY = mavlink.ADSB_FLAGS_VALID_VELOCITY
+_F_CALLSIGN = mavlink.ADSB_FLAGS_VALID_CALLSIGN
+_F_VERT = mavlink.ADSB_FLAGS_VERTICAL_VELOCITY_VALID
+_ALT_KINDS = {
+    mavlink.ADSB_ALTITUDE_TYPE_PRESSURE_QNH: AltitudeKind.PRESSURE,
+    mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC: AltitudeKind.MSL,
+}
+_NOT_VEHICLE_TYPES = frozenset({mavlink.MAV_TYPE_GCS})
+_NOT_VEHICLE_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_INVALID})
+
+
+def _unknown_msgid(msg: Any) -> tuple[int, int]:
+    """(msgid, sysid) of a MAVLink_unknown, read from its raw packet (v1 or v2)."""
+    buf = msg.get_msgbuf()
+    if len(buf) >= 10 and buf[0] == mavlink.PROTOCOL_MARKER_V2:
+        return buf[7] | buf[8] << 8 | buf[9] << 16, buf[5]
+    if len(buf) >= 6 and buf[0] == mavlink.PROTOCOL_MARKER_V1:
+        return buf[5], buf[3]
+    return -1, -1
+
+
+class Translator:
+    """Translates pymavlink messages into :class:`PositionReport` / :class:`HeartbeatReport`."""
+
+    WANTED_IDS: frozenset[int] = frozenset({
+        mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE,
+    })
+
+    def __init__(self, input_cfg: InputConfig, counters: Counters) -> None:
+        self._cfg = input_cfg
+        self._counters = counters
+        self._handlers: dict[int, Callable[[Any, float], PositionReport | HeartbeatReport | None]] = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+            mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE: self._adsb,
+        }
+
+    def translate(self, msg: Any, time_s: float) -> PositionReport | HeartbeatReport | None:
+        """The report carried by ``msg``, received at ``time_s`` (UNIX s), or ``None``.
+
+        ``None`` for a message type that is not translated (counted silently as
+        ``ignored:<TYPE>``) and for bad input (counted and logged).
+        """
+        handler = self._handlers.get(msg.get_msgId())  # not msg.id: 0 on UNKNOWN/BAD_DATA
+        if handler is not None:
+            try:
+                return handler(msg, time_s)
+            except InputError as bad:
+                self._counters.problem(bad.kind, bad.problem)
+                return None
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self._counters.problem("bad_data", f"undecodable MAVLink data ({getattr(msg, 'reason', '?')}); ignored")
+        elif mtype.startswith("UNKNOWN_"):
+            msgid, sysid = _unknown_msgid(msg)
+            self._counters.problem("unknown_message",
+                                   f"message id {msgid} from sys {sysid}: not in the MAVLink dialect; ignored")
+        else:
+            self._counters.count("ignored:" + mtype)
+        return None
+
+    # -- GLOBAL_POSITION_INT ----------------------------------------------------------------
+
+    def _global_position(self, msg: Any, time_s: float) -> PositionReport:
+        sysid = msg.get_srcSystem()
+        src = f"GLOBAL_POSITION_INT from sys {sysid}"
+        lat_deg, lon_deg = _lat_lon(src, msg.lat, msg.lon)
+        alt_m = self._altitude(src, msg.alt * _MM)
+        vn, ve, vu = msg.vx * _CM, msg.vy * _CM, -msg.vz * _CM  # NED, vz positive down
+        self._speeds(src, math.hypot(vn, ve), vu)
+        return PositionReport(vehicle_track_id(sysid), time_s, lat_deg, lon_deg, alt_m, vn, ve, vu,
+                              Source.GLOBAL_POSITION, AltitudeKind.MSL)
+
+    # -- ADSB_VEHICLE -----------------------------------------------------------------------
+
+    def _adsb(self, msg: Any, time_s: float) -> PositionReport:
+        icao = msg.ICAO_address
+        if not 0 < icao <= 0xFFFFFF:
+            raise InputError("bad_icao", f"ADSB_VEHICLE via sys {msg.get_srcSystem()}: ICAO address {icao:#x} "
+                                   "out of range (1..0xFFFFFF)")
+        src = f"ADSB_VEHICLE {icao:06X} via sys {msg.get_srcSystem()}"
+        flags = msg.flags
+        if not flags & _F_COORDS:
+            raise InputError("adsb_no_coords", f"{src}: coordinates not flagged valid; report unusable")
+        lat_deg, lon_deg = _lat_lon(src, msg.lat, msg.lon)
+        not_valid = 0  # fields that carry a value but are not flagged valid (normal; counted silently)
+
+        alt_m: float | None = None
+        alt_kind = AltitudeKind.MSL
+        if flags & _F_ALT:
+            kind = _ALT_KINDS.get(msg.altitude_type)
+            if kind is None:
+                raise InputError("adsb_bad_altitude_type", f"{src}: unknown altitude_type {msg.altitude_type}")
+            alt_m, alt_kind = self._altitude(src, msg.altitude * _MM), kind
+        elif msg.altitude:
+            not_valid += 1
+
+        vn: float | None = None
+        ve: float | None = None
+        speed_mps = 0.0
+        if flags & _F_HEADING and flags & _F_VELOCITY:
+            course_deg = msg.heading * 0.01  # clockwise from north
+            if not 0.0 <= course_deg < 360.0:
+                raise InputError("adsb_bad_heading", f"{src}: heading {course_deg:g} deg out of range [0, 360)")
+            speed_mps = msg.hor_velocity * _CM
+            course = math.radians(course_deg)
+            vn, ve = speed_mps * math.cos(course), speed_mps * math.sin(course)
+        else:
+            not_valid += bool(msg.heading) + bool(msg.hor_velocity)
+
+        vu: float | None = None
+        if flags & _F_VERT:
+            vu = msg.ver_velocity * _CM  # positive up
+        elif msg.ver_velocity:
+            not_valid += 1
+        self._speeds(src, speed_mps, vu or 0.0)
+
+        callsign: str | None = None
+        raw = msg.callsign
+        text = (raw.decode("ascii", "replace") if isinstance(raw, bytes | bytearray) else str(raw)).strip("\x00 ")
+        if flags & _F_CALLSIGN:
+            callsign = text or None
+        elif text:
+            not_valid += 1
+        if not_valid:
+            self._counters.count("adsb_field_not_valid", not_valid)
+        return PositionReport(adsb_track_id(icao), time_s, lat_deg, lon_deg, alt_m, vn, ve, vu,
+                              Source.ADSB, alt_kind, callsign)
+
+    # -- HEARTBEAT --------------------------------------------------------------------------
+
+    def _heartbeat(self, msg: Any, time_s: float) -> HeartbeatReport | None:
+        if msg.type in _NOT_VEHICLE_TYPES or msg.autopilot in _NOT_VEHICLE_AUTOPILOTS:
+            self._counters.count("heartbeat_not_vehicle")
+            return None
+        sysid = msg.get_srcSystem()
+        return HeartbeatReport(vehicle_track_id(sysid), time_s, sysid, msg.get_srcComponent(), msg.type,
+                               msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status)
+
+    # -- plausibility -----------------------------------------------------------------------
+
+    def _altitude(self, src: str, alt_m: float) -> float:
+        cfg = self._cfg
+        _finite(src, "altitude", alt_m, "m")
+        if not cfg.min_alt_m <= alt_m <= cfg.max_alt_m:
+            raise InputError("absurd_altitude", f"{src}: altitude {alt_m:g} m out of range "
+                                          f"[{cfg.min_alt_m:g}, {cfg.max_alt_m:g}]")
+        return alt_m
+
+    def _speeds(self, src: str, horizontal_mps: float, vertical_mps: float) -> None:
+        cfg = self._cfg
+        _finite(src, "horizontal speed", horizontal_mps, "m/s")
+        _finite(src, "vertical speed", vertical_mps, "m/s")
+        if horizontal_mps > cfg.max_speed_mps:
+            raise InputError("absurd_speed", f"{src}: horizontal speed {horizontal_mps:g} m/s above "
+                                       f"{cfg.max_speed_mps:g} m/s")
+        if abs(vertical_mps) > cfg.max_vertical_speed_mps:
+            raise InputError("absurd_speed", f"{src}: vertical speed {vertical_mps:g} m/s beyond "
+                                       f"±{cfg.max_vertical_speed_mps:g} m/s")
+
+
+def _finite(src: str, what: str, value: float, unit: str) -> None:
+    if not math.isfinite(value):
+        raise InputError("non_finite", f"{src}: {what} {value} {unit} is not finite")
+
+
+def _lat_lon(src: str, lat_e7: int, lon_e7: int) -> tuple[float, float]:
+    """Latitude and longitude in degrees from degE7, or InputError for sentinels / out of range."""
+    if lat_e7 == _INT32_MAX or lon_e7 == _INT32_MAX:
+        raise InputError("lat_lon_unknown", f"{src}: latitude/longitude unknown (INT32_MAX sentinel)")
+    if lat_e7 == 0 and lon_e7 == 0:
+        raise InputError("lat_lon_unknown", f"{src}: latitude/longitude 0/0 (no fix)")
+    lat_deg, lon_deg = lat_e7 * _DEG_E7, lon_e7 * _DEG_E7
+    _finite(src, "latitude", lat_deg, "deg")
+    _finite(src, "longitude", lon_deg, "deg")
+    if not -90.0 <= lat_deg <= 90.0:
+        raise InputError("lat_lon_out_of_range", f"{src}: latitude {lat_deg:g} deg out of range [-90, 90]")
+    if not -180.0 <= lon_deg <= 180.0:
+        raise InputError("lat_lon_out_of_range", f"{src}: longitude {lon_deg:g} deg out of range [-180, 180]")
+    return lat_deg, lon_deg
