@@ -133,26 +133,39 @@ class Scenario:
                 + [(t.track_id, t.motion.legs()) for t in self.traffic])
 
 
-class _Table:
-    """Reads typed keys from one TOML table and rejects the keys nobody asked for."""
+_MOTION_KEYS = ("start_m", "velocity_mps", "goal_m", "speed_mps", "heading_seed_deg", "alt_m", "climb_mps")
+_KEYS = {
+    "(file)": ("scenario", "station", "vehicle", "traffic"),
+    "scenario": ("name", "description", "duration_s", "start_unix_s"),
+    "station": ("lat_deg", "lon_deg", "alt_m"),
+    "vehicle": ("sysid", "mode", *_MOTION_KEYS),
+    "traffic": ("icao", "callsign", "altitude_type", "emitter_type", "squawk", "tslc_s", "invalid_flags",
+                *_MOTION_KEYS),
+}
 
-    def __init__(self, data: Any, where: str, source: str) -> None:
+
+class _Table:
+    """Reads typed keys from one TOML table of kind ``kind``; unknown keys are rejected up front
+    (a misspelt key is reported as itself, not as the key it was meant to be)."""
+
+    def __init__(self, data: Any, kind: str, where: str, source: str) -> None:
         self.where, self.source = where, source
         if not isinstance(data, Mapping):
             self.fail("", "expected a table")
         self._data: Mapping[str, Any] = data
-        self._asked: list[str] = []
+        known = _KEYS[kind]
+        for key in data:
+            if key not in known:
+                self.fail(key, f"unknown key (known: {', '.join(known)})")
 
     def fail(self, key: str, problem: str) -> None:
         name = f"{self.where}.{key}" if key else self.where
         raise ScenarioError(f"loading scenario {self.source}", f"{name}: {problem}")
 
     def has(self, key: str) -> bool:
-        self._asked.append(key)
         return key in self._data
 
     def _get(self, key: str, default: Any) -> Any:
-        self._asked.append(key)
         if key in self._data:
             return self._data[key]
         if default is _REQUIRED:
@@ -205,19 +218,13 @@ class _Table:
             self.fail(key, f"expected a list of names from {', '.join(allowed)}, got {value!r}")
         return frozenset(value)
 
-    def done(self) -> None:
-        unknown = [k for k in self._data if k not in self._asked]
-        if unknown:
-            self.fail(unknown[0], f"unknown key (known: {', '.join(dict.fromkeys(self._asked))})")
-
-
 def _motion(t: _Table) -> MotionSpec:
     start = t.pair("start_m")
     alt = t.num("alt_m", lo=-500.0, hi=30000.0)
     climb = t.num("climb_mps", 0.0, lo=-100.0, hi=100.0)
     velocity = t.pair("velocity_mps", None)
     goal = t.pair("goal_m", None)
-    heading = t.num("heading_seed_deg", None) if t.has("heading_seed_deg") else None
+    heading = t.num("heading_seed_deg") if t.has("heading_seed_deg") else None
     speed = t.num("speed_mps", positive=True) if t.has("speed_mps") else None
     assert start is not None
     if velocity is not None:
@@ -248,9 +255,7 @@ def _motion(t: _Table) -> MotionSpec:
 def _vehicle(t: _Table) -> VehicleSpec:
     sysid = t.integer("sysid", lo=1, hi=255)
     mode = t.text("mode", "GUIDED", choices=tuple(MODES))
-    spec = VehicleSpec(sysid, _motion(t), mode)
-    t.done()
-    return spec
+    return VehicleSpec(sysid, _motion(t), mode)
 
 
 def _traffic(t: _Table) -> TrafficSpec:
@@ -260,7 +265,7 @@ def _traffic(t: _Table) -> TrafficSpec:
     callsign = t.text("callsign", "")
     if not _CALLSIGN.fullmatch(callsign):
         t.fail("callsign", f"expected up to 8 characters A-Z, 0-9 or space, got {callsign!r}")
-    spec = TrafficSpec(
+    return TrafficSpec(
         icao=int(icao_text, 16),
         callsign=callsign,
         altitude_type=t.text("altitude_type", "geometric", choices=ALTITUDE_TYPES),
@@ -270,8 +275,6 @@ def _traffic(t: _Table) -> TrafficSpec:
         invalid_flags=t.names("invalid_flags", FLAG_NAMES),
         motion=_motion(t),
     )
-    t.done()
-    return spec
 
 
 def _unique(items: Sequence[Any], key: str, where: str, source: str) -> None:
@@ -288,26 +291,23 @@ def parse_scenario(text: str, source: str = "scenario") -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"loading scenario {source}", f"not valid TOML: {exc}") from None
-    top = _Table(data, "(file)", source)
-    head = _Table(top._get("scenario", _REQUIRED), "scenario", source)
+    top = _Table(data, "(file)", "(file)", source)
+    head = _Table(top._get("scenario", _REQUIRED), "scenario", "scenario", source)
     name = head.text("name")
     duration = head.num("duration_s", positive=True)
     start_unix = head.num("start_unix_s", DEFAULT_START_UNIX_S, lo=0.0)
     description = head.text("description", "")
-    head.done()
-    st = _Table(top._get("station", _REQUIRED), "station", source)
+    st = _Table(top._get("station", _REQUIRED), "station", "station", source)
     station = Station(st.num("lat_deg", lo=-90.0, hi=90.0), st.num("lon_deg", lo=-180.0, hi=180.0),
                       st.num("alt_m", 0.0, lo=-500.0, hi=10000.0))
-    st.done()
     arrays = {}
     for key in ("vehicle", "traffic"):
         rows = top._get(key, [])
         if not isinstance(rows, list):
             top.fail(key, f"expected an array of tables ([[{key}]])")
         arrays[key] = rows
-    top.done()
-    vehicles = tuple(_vehicle(_Table(r, f"vehicle[{i}]", source)) for i, r in enumerate(arrays["vehicle"]))
-    traffic = tuple(_traffic(_Table(r, f"traffic[{i}]", source)) for i, r in enumerate(arrays["traffic"]))
+    vehicles = tuple(_vehicle(_Table(r, "vehicle", f"vehicle[{i}]", source)) for i, r in enumerate(arrays["vehicle"]))
+    traffic = tuple(_traffic(_Table(r, "traffic", f"traffic[{i}]", source)) for i, r in enumerate(arrays["traffic"]))
     if not vehicles:
         top.fail("vehicle", "at least one [[vehicle]] is needed (traffic is relayed by the first vehicle)")
     _unique([v.sysid for v in vehicles], "sysid", "vehicle", source)
