@@ -1,0 +1,150 @@
+"""Replay of the canned tlogs and of fresh random encounters, judged against ground truth.
+
+The canned logs' events are also kept as golden outputs (``sitl_fixtures/logs/*.events.jsonl``);
+regenerate them with ``GCS_UPDATE_GOLDEN=1 python -m pytest tests/test_replay.py`` after an
+intended change, and review the diff.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from adapters.mav import mavutil
+from adapters.output import JsonLinesSink
+from adapters.runner import replay
+from gcs.config import Config, load_config
+from gcs.counters import Counters
+from sitl_fixtures.score import score
+
+FIX = Path(__file__).resolve().parent.parent / "sitl_fixtures"
+LOGS = FIX / "logs"
+SCEN = FIX / "scenarios"
+
+
+def run_replay(log: Path, config: Config, **kw: Any) -> tuple[list[dict[str, Any]], Counters]:
+    out = io.StringIO()
+    counters = Counters()
+    replay(log, config, counters, JsonLinesSink(out), **kw)
+    return [json.loads(line) for line in out.getvalue().splitlines()], counters
+
+
+def canned_config(name: str) -> Config:
+    return load_config((SCEN / f"{name}.gcs.toml").read_text())
+
+
+def strip_summary(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [e for e in events if e["event"] != "summary"]
+
+
+@pytest.mark.parametrize("name", ["seed4", "busy"])
+def test_canned_log_matches_truth_and_golden(name: str) -> None:
+    events, _ = run_replay(LOGS / f"{name}.tlog", canned_config(name))
+    truth = json.loads((LOGS / f"{name}.truth.json").read_text())
+    s = score(events, truth)
+    assert s.ok, s.summary()
+    assert s.reported == s.true_conflicts > 0
+    assert any(e["event"] == "conflict" and e["confirmed"] for e in events)
+    golden = LOGS / f"{name}.events.jsonl"
+    body = strip_summary(events)
+    if os.environ.get("GCS_UPDATE_GOLDEN"):
+        golden.write_text("".join(json.dumps(e) + "\n" for e in body))
+    expected = [json.loads(line) for line in golden.read_text().splitlines()]
+    assert body == expected
+
+
+def test_seed_scenario_alerts_every_pair_of_table1() -> None:
+    events, _ = run_replay(LOGS / "seed4.tlog", canned_config("seed4"))
+    confirmed = {(e["a"], e["b"]) for e in events if e["event"] == "conflict" and e["confirmed"]}
+    # Table 1: all four converge on the centre of the 18 km square; every pair comes within 1 km.
+    assert confirmed == {(f"sys:{i}", f"sys:{j}") for i in range(1, 5) for j in range(i + 1, 5)}
+    cleared = {(e["a"], e["b"]) for e in events if e["event"] == "conflict_cleared"}
+    assert cleared == confirmed
+
+
+@pytest.mark.parametrize("seed", [101, 202, 303])
+def test_random_encounters_every_conflict_no_false_alarm(tmp_path: Path, seed: int) -> None:
+    log, truth_path, cfg = tmp_path / "enc.tlog", tmp_path / "enc.json", tmp_path / "enc.toml"
+    subprocess.run([sys.executable, "-m", "sitl_fixtures.encounters", "--seed", str(seed), "--out", str(log),
+                    "--truth", str(truth_path), "--config-out", str(cfg)], check=True, capture_output=True)
+    truth = json.loads(truth_path.read_text())
+    events, _ = run_replay(log, load_config(cfg.read_text()))
+    s = score(events, truth, tolerance_s=0.3)
+    assert s.ok, s.summary() + "\n" + json.dumps(s.missed + s.late_or_wrong + s.false_alarms[:5], indent=1)
+    assert s.true_conflicts > 0
+
+
+def test_events_do_not_depend_on_replay_speed() -> None:
+    cfg = canned_config("seed4")
+    fast, _ = run_replay(LOGS / "seed4.tlog", cfg)
+    paced, _ = run_replay(LOGS / "seed4.tlog", cfg, speed=3000.0)
+    assert strip_summary(fast) == strip_summary(paced)
+
+
+def test_rerecorded_log_replays_identically_and_pymavlink_reads_it(tmp_path: Path) -> None:
+    cfg = canned_config("seed4")
+    out = tmp_path / "again.tlog"
+    first, _ = run_replay(LOGS / "seed4.tlog", cfg, record=out)
+    second, _ = run_replay(out, cfg)
+    assert strip_summary(first) == strip_summary(second)
+    assert out.read_bytes() == (LOGS / "seed4.tlog").read_bytes()
+    mlog = mavutil.mavlogfile(str(out))
+    n = 0
+    while (m := mlog.recv_msg()) is not None:
+        n += m.get_type() == "GLOBAL_POSITION_INT"
+    assert n == first[-1]["reports"] > 0  # every position report of the canned log was accepted
+
+
+def gcs(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "adapters.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_demo_command_shows_alerts() -> None:
+    res = gcs("demo")
+    assert res.returncode == 0, res.stderr
+    assert "CONFIRMED" in res.stdout and "sys:2 / sys:3" in res.stdout
+    res = gcs("demo", "--json")
+    events = [json.loads(line) for line in res.stdout.splitlines()]
+    assert {"conflict", "conflict_cleared", "track_new", "summary"} <= {e["event"] for e in events}
+
+
+def test_replay_cli_json_matches_in_process() -> None:
+    res = gcs("replay", str(LOGS / "seed4.tlog"), "--config", str(SCEN / "seed4.gcs.toml"), "--json")
+    assert res.returncode == 0, res.stderr
+    cli = [json.loads(line) for line in res.stdout.splitlines()]
+    inproc, _ = run_replay(LOGS / "seed4.tlog", canned_config("seed4"))
+    assert strip_summary(cli) == strip_summary(inproc)
+
+
+@pytest.mark.parametrize(("args", "code", "needle"), [
+    (["replay", "/nonexistent/dir/x.tlog"], 1, "/nonexistent/dir/x.tlog"),
+    (["replay", str(SCEN / "seed4.gcs.toml")], 1, "not a tlog"),
+    (["replay", str(LOGS / "seed4.tlog"), "--set", "detection.lookahed_s=3"], 2, "detection.lookahed_s"),
+    (["replay", str(LOGS / "seed4.tlog"), "--config", "/nonexistent.toml"], 2, "/nonexistent.toml"),
+    (["replay", str(LOGS / "seed4.tlog"), "--speed", "fast"], 2, "--speed"),
+])
+def test_cli_errors_are_clear(args: list[str], code: int, needle: str) -> None:
+    res = gcs(*args)
+    assert res.returncode == code, (res.stdout, res.stderr)
+    assert needle in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_print_config_resolves_file_env_and_flags() -> None:
+    env = {**os.environ, "GCS_DETECTION_CONFIRM_CYCLES": "5"}
+    res = subprocess.run([sys.executable, "-m", "adapters.cli", "replay", "x.tlog", "--config",
+                          str(SCEN / "seed4.gcs.toml"), "--set", "detection.cycle_s=0.5", "--print-config"],
+                         capture_output=True, text=True, env=env, timeout=60)
+    assert res.returncode == 0, res.stderr
+    cfg = load_config(res.stdout)
+    assert cfg.detection.horizontal_separation_m == 1000.0  # file
+    assert cfg.detection.confirm_cycles == 5  # environment
+    assert cfg.detection.cycle_s == 0.5  # flag
