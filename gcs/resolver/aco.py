@@ -1,0 +1,410 @@
+"""The ant colony (Sections 2.1-2.2 of the seed): one engine, three variants.
+
+A colony of ``M = n x m`` ants is ``m`` batches, each one candidate joint plan (one ant
+per UAV).  Pheromone ``tau[i, k, c]`` lives on (UAV, step, manoeuvre).  Every iteration:
+
+1. Step by step, every batch draws each UAV's manoeuvre with probability proportional
+   to ``tau * eta ** angle_weight`` (Eq. 11; ``eta`` = 1 for ``basic``).
+2. Step 3 of the seed: a batch whose draw loses separation during the step (exact,
+   continuous, :mod:`gcs.resolver.separation`) redraws the whole batch's joint choice,
+   never the same combination twice, at most ``redraws`` times; a batch with no
+   conflict-free draw keeps its least-violating one and is marked infeasible.
+3. Objective f = sum w_i D_i (Eq. 7-9).  Batches are ranked feasible first, then by
+   ``f + violation_weight * shortfall`` (the best-effort score; = f when feasible).
+4. Evaporate and deposit (Eq. 12/17): ``basic`` lets every batch deposit Q / f on its
+   choices (ant-cycle, Eq. 16), the improved variants only the best ``gamma`` (Eq. 18).
+   f is floored by ``delay_floor_m`` so that a zero-delay plan deposits finitely.
+
+Variants (see docs/resolver.md):
+
+* ``basic``: the above with no heuristic, every batch depositing.
+* ``improved``: the seed's algorithm.  Angle information of Fig. 4 (a candidate node
+  whose direction from the START deviates less from the start-goal line is more likely:
+  ``eta = 1 - alpha / pi``, to the power ``angle_weight``) and the ranked deposit.
+* ``improved+``: ours.  The heuristic is the candidate's progress towards the goal from
+  the CURRENT node, ``eta = (1 + (d_now - d_next) / L) / 2`` with ``L`` the longest step
+  (it rewards heading at the goal and flying fast; power ``progress_weight``), the
+  ranked deposit, and a local search on every new best plan (:func:`_polish`).
+
+Anytime: the best plan so far is always kept; the run stops at the iteration cap, when
+the budget ``deadline_s`` is spent, when a conflict-free plan has zero delay (it cannot
+be beaten), or after ``patience`` iterations without improvement of a conflict-free plan.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from gcs.resolver.kinematics import Geometry, State, advance, candidate_positions, delays, to_xy
+from gcs.resolver.model import (
+    BoolArray,
+    ComplexArray,
+    FloatArray,
+    IntArray,
+    Plan,
+    Problem,
+    ResolverParams,
+    UavPlan,
+)
+from gcs.resolver.separation import move_min_distances
+
+_TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
+_IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """Which of the seed's improvements (and ours) a colony uses."""
+
+    name: str
+    heuristic: str  # "none", "angle" (Fig. 4, from the start) or "progress" (towards the goal, from here)
+    ranked: bool  # only the best gamma batches deposit (Eq. 17-18)
+    local_search: bool = False  # polish every new best plan
+
+
+BASIC = Variant("basic", heuristic="none", ranked=False)
+IMPROVED = Variant("improved", heuristic="angle", ranked=True)
+IMPROVED_PLUS = Variant("improved+", heuristic="progress", ranked=True, local_search=True)
+
+
+@dataclass(frozen=True, eq=False)
+class _Rollout:
+    """Joint plans flown over steps ``first_step .. steps - 1``, (R, ...) arrays."""
+
+    choice: IntArray  # (R, steps, n) every step's manoeuvres (only those flown matter)
+    pos_m: ComplexArray  # (R, T + 1, n) positions at the step boundaries
+    heading_rad: FloatArray  # (R, T + 1, n)
+    active: BoolArray  # (R, T + 1, n) still flying at the boundary
+    step_min_m: FloatArray  # (R, T, P) pair minima per step
+
+    @property
+    def final(self) -> State:
+        return State(self.pos_m[:, -1], self.heading_rad[:, -1], self.active[:, -1])
+
+    def state(self, row: int, t: int) -> State:
+        return State(self.pos_m[row:row + 1, t], self.heading_rad[row:row + 1, t], self.active[row:row + 1, t])
+
+    def scores(self, geom: Geometry, params: ResolverParams) -> tuple[BoolArray, FloatArray, FloatArray]:
+        """(conflict, objective, best-effort score) per row."""
+        shortfall = np.maximum(geom.separation_m - self.step_min_m, 0.0).sum(axis=(1, 2))
+        conflict = np.asarray((self.step_min_m <= geom.separation_m).any(axis=(1, 2)), dtype=bool)
+        objective = delays(geom, self.final) @ geom.weight
+        return conflict, objective, objective + params.violation_weight * shortfall
+
+
+def _record(choice: IntArray, states: list[State], minima: list[FloatArray]) -> _Rollout:
+    return _Rollout(choice, np.stack([s.pos_m for s in states], axis=1),
+                    np.stack([s.heading_rad for s in states], axis=1),
+                    np.stack([s.active for s in states], axis=1), np.stack(minima, axis=1))
+
+
+def simulate(geom: Geometry, choice: IntArray, start: State | None = None, first_step: int = 0) -> _Rollout:
+    """Fly fixed joint plans ``choice`` (R, steps, n) from ``start`` at step ``first_step`` (default: the start)."""
+    state = State.initial(geom, choice.shape[0]) if start is None else start
+    states, minima = [state], []
+    for k in range(first_step, geom.steps):
+        move = advance(geom, state, choice[:, k])
+        minima.append(move_min_distances(geom, move, k))
+        state = move.end
+        states.append(state)
+    return _record(choice, states, minima)
+
+
+def _heuristic(geom: Geometry, params: ResolverParams, state: State, variant: Variant) -> FloatArray | None:
+    """The heuristic factor per candidate manoeuvre, (R, n, K), or None without one (floored at 1e-3)."""
+    if variant.heuristic == "none":
+        return None
+    cand = candidate_positions(geom, state)  # (R, n, K)
+    if variant.heuristic == "angle":  # Fig. 4: the angle at the start between candidate node and goal
+        alpha = np.angle((cand - geom.start_m[:, None]) / (geom.goal_m - geom.start_m)[:, None])
+        eta, weight = 1.0 - np.abs(alpha) / np.pi, params.angle_weight
+    else:  # progress: how much closer to the goal the candidate is, per longest step
+        gain = np.abs(geom.goal_m - state.pos_m)[..., None] - np.abs(geom.goal_m[:, None] - cand)
+        eta, weight = (1.0 + gain / (geom.speed_mps.max() * geom.step_s)) / 2.0, params.progress_weight
+    return np.maximum(eta, 1e-3) ** weight
+
+
+def _sample(weights: FloatArray, u: FloatArray) -> IntArray:
+    """Draw an index on the last axis of ``weights`` (unnormalised) with uniforms ``u``."""
+    cdf = np.cumsum(weights, axis=-1)
+    idx: IntArray = np.minimum((cdf <= u[..., None] * cdf[..., -1:]).sum(axis=-1), weights.shape[-1] - 1)
+    return idx
+
+
+def _first_distinct(cands: IntArray) -> BoolArray:
+    """(r, B, n) joint choices -> (r, B) True where a row's combination was not drawn before."""
+    same = (cands[:, :, None, :] == cands[:, None, :, :]).all(axis=-1)  # (r, B, B)
+    earlier = np.tril(np.ones(same.shape[1:], dtype=bool), k=-1)
+    return ~(same & earlier).any(axis=-1)
+
+
+def _redraw(geom: Geometry, params: ResolverParams, state: State, weights: FloatArray, choice: IntArray,
+            rows: IntArray, step: int, rng: np.random.Generator) -> IntArray:
+    """Step 3: new joint choices for the conflicting batches ``rows``; returns the choice to keep per row."""
+    r, n = rows.size, geom.n
+    fresh = _sample(np.repeat(weights[rows][:, None], params.redraws, axis=1), rng.random((r, params.redraws, n)))
+    cands = np.concatenate([choice[rows][:, None], fresh], axis=1)  # (r, B + 1, n), the failed draw first
+    b = cands.shape[1]
+    move = advance(geom, state.take(np.repeat(rows, b)), cands.reshape(-1, n))
+    d = move_min_distances(geom, move, step).reshape(r, b, -1)
+    distinct = _first_distinct(cands)
+    ok = (d > geom.separation_m).all(axis=-1) & distinct
+    shortfall = np.where(distinct, np.maximum(geom.separation_m - d, 0.0).sum(axis=-1), np.inf)
+    pick = np.where(ok.any(axis=1), ok.argmax(axis=1), shortfall.argmin(axis=1))
+    return cands[np.arange(r), pick]
+
+
+def _construct(geom: Geometry, params: ResolverParams, variant: Variant, tau: FloatArray, batches: int,
+               rng: np.random.Generator) -> _Rollout:
+    """One iteration's colony: ``batches`` joint plans built step by step (Steps 2-3)."""
+    state = State.initial(geom, batches)
+    choices, states, minima = [], [state], []
+    for k in range(geom.steps):
+        weights = np.broadcast_to(tau[:, k, :], (batches, geom.n, geom.k))
+        eta = _heuristic(geom, params, state, variant)
+        if eta is not None:
+            weights = weights * eta
+        choice = _sample(weights, rng.random((batches, geom.n)))
+        move = advance(geom, state, choice)
+        d = move_min_distances(geom, move, k)
+        bad = np.flatnonzero((d <= geom.separation_m).any(axis=1))
+        if bad.size and params.redraws:
+            choice[bad] = _redraw(geom, params, state, weights, choice, bad, k, rng)
+            move = advance(geom, state, choice)
+            d = move_min_distances(geom, move, k)
+        choices.append(choice)
+        minima.append(d)
+        state = move.end
+        states.append(state)
+    return _record(np.stack(choices, axis=1), states, minima)
+
+
+def _deposit(geom: Geometry, rollout: _Rollout, rows: IntArray, amount: FloatArray) -> FloatArray:
+    """Pheromone laid by joint plans ``rows`` of ``rollout``, each ``amount``, on the choices of still-flying UAVs."""
+    steps, n, k = geom.steps, geom.n, geom.k
+    choice, active = rollout.choice[rows], rollout.active[rows, :-1]  # (r, steps, n)
+    uav = np.arange(n)[None, None, :]
+    step = np.arange(steps)[None, :, None]
+    flat = (uav * steps + step) * k + choice
+    w = np.broadcast_to(amount[:, None, None], choice.shape)
+    laid = np.bincount(flat[active], weights=w[active], minlength=n * steps * k)
+    return np.asarray(laid, dtype=float).reshape(n, steps, k)
+
+
+@dataclass(frozen=True, eq=False)
+class _Best:
+    """The best joint plan so far, ranked feasible first, then by best-effort score."""
+
+    choice: IntArray  # (steps, n)
+    conflict: bool
+    objective: float
+    score: float
+
+    def beats(self, other: _Best | None) -> bool:
+        if other is None or self.conflict != other.conflict:
+            return other is None or not self.conflict
+        return self.score < other.score - _IMPROVEMENT * max(1.0, abs(other.score))
+
+
+def _best_of(geom: Geometry, params: ResolverParams, rollout: _Rollout) -> tuple[_Best, IntArray, FloatArray]:
+    """The best row, the ranking of all rows and their scores."""
+    conflict, objective, score = rollout.scores(geom, params)
+    order = np.lexsort((score, conflict))
+    i = int(order[0])
+    return _Best(rollout.choice[i], bool(conflict[i]), float(objective[i]), float(score[i])), order, score
+
+
+def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray) -> tuple[IntArray, IntArray]:
+    """Joint plans one local move away from ``choice`` (steps, n): (N, steps, n) and each one's first changed step.
+
+    Moves, for one UAV on steps where ``movable`` (steps, n): any other manoeuvre at one step; a
+    turn at step k shifted by one yaw and the opposite shift at a later step j (the
+    heading after j is unchanged: a jog); a speed one level up at step k and one down at
+    step j (or the reverse: a time shift).
+    """
+    s_count = geom.k // 3
+    turn, speed = choice // s_count, choice % s_count
+    k, i = np.nonzero(movable)
+    singles = (np.repeat(i, geom.k), np.repeat(k, geom.k), np.tile(np.arange(geom.k), k.size))
+    moves = [(singles[0], singles[1], singles[2], singles[1], singles[2])]
+    k1, k2 = np.triu_indices(geom.steps, 1)
+    for uav in range(geom.n):
+        both = movable[k1, uav] & movable[k2, uav]
+        a, b = k1[both], k2[both]
+        for delta in (-1, 1):
+            t1, t2 = turn[a, uav] + delta, turn[b, uav] - delta
+            ok = (t1 >= 0) & (t1 <= 2) & (t2 >= 0) & (t2 <= 2)
+            moves.append((np.full(ok.sum(), uav), a[ok], t1[ok] * s_count + speed[a[ok], uav],
+                          b[ok], t2[ok] * s_count + speed[b[ok], uav]))
+            v1, v2 = speed[a, uav] + delta, speed[b, uav] - delta
+            ok = (v1 >= 0) & (v1 < s_count) & (v2 >= 0) & (v2 < s_count)
+            moves.append((np.full(ok.sum(), uav), a[ok], turn[a[ok], uav] * s_count + v1[ok],
+                          b[ok], turn[b[ok], uav] * s_count + v2[ok]))
+    uav_i, ka, ca, kb, cb = (np.concatenate(parts) for parts in zip(*moves, strict=True))
+    keep = (ca != choice[ka, uav_i]) | (cb != choice[kb, uav_i])
+    uav_i, ka, ca, kb, cb = uav_i[keep], ka[keep], ca[keep], kb[keep], cb[keep]
+    neigh = np.repeat(choice[None], uav_i.size, axis=0)
+    rows = np.arange(uav_i.size)
+    neigh[rows, ka, uav_i] = ca
+    neigh[rows, kb, uav_i] = cb
+    return neigh, np.minimum(ka, kb)
+
+
+def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Callable[[], bool]) -> _Best:
+    """Local search: move to the best of :func:`_neighbours` while that improves.
+
+    While the plan is not conflict-free only the UAVs of its conflicting pairs move.  A
+    neighbour is flown only from its first changed step on (the prefix is the base plan's).
+    """
+    ia, ib = np.triu_indices(geom.n, 1)
+    for _ in range(params.local_search_rounds):
+        if (not best.conflict and best.objective <= 0.0) or out_of_time():
+            break
+        base = simulate(geom, best.choice[None])
+        movable = base.active[0, :-1].copy()
+        if best.conflict:
+            hit = (base.step_min_m[0] <= geom.separation_m).any(axis=0)  # (P,)
+            uav_pairs = hit[:ia.size]
+            in_conflict = np.zeros(geom.n, dtype=bool)
+            in_conflict[ia[uav_pairs]] = in_conflict[ib[uav_pairs]] = True
+            in_conflict |= hit[ia.size:].reshape(geom.n, -1).any(axis=1)  # UAV-intruder pairs
+            movable &= in_conflict
+        neigh, first = _neighbours(geom, best.choice, movable)
+        cand = best
+        for k in np.unique(first):
+            rows = neigh[first == k]
+            part = simulate(geom, rows, base.state(0, k).take(np.zeros(rows.shape[0], dtype=np.int64)), k)
+            minima = np.concatenate([np.repeat(base.step_min_m[:, :k], rows.shape[0], axis=0), part.step_min_m], axis=1)
+            whole = _Rollout(rows, part.pos_m, part.heading_rad, part.active, minima)
+            group_best, _, _ = _best_of(geom, params, whole)
+            if group_best.beats(cand):
+                cand = group_best
+        if cand is best:
+            break
+        best = cand
+    return best
+
+
+def _tau_update(geom: Geometry, params: ResolverParams, variant: Variant, tau: FloatArray, rollout: _Rollout,
+                order: IntArray, score: FloatArray) -> FloatArray:
+    """Evaporate and deposit (Eq. 12 + 16, or Eq. 17-18 for the ranked variants)."""
+    rows = order[:params.gamma] if variant.ranked else order
+    laid = _deposit(geom, rollout, rows, params.deposit / (score[rows] + params.delay_floor_m))
+    return np.maximum((1.0 - params.evaporation) * tau + laid, _TAU_FLOOR)
+
+
+def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: float | None = None,
+               now_s: Callable[[], float] | None = None) -> Plan:
+    """Solve ``problem`` with ``variant`` (the engine behind every :class:`~gcs.resolver.model.Resolver`)."""
+    params = problem.params
+    geom = Geometry.from_problem(problem)
+    rng = np.random.default_rng(seed)
+    batches = max(1, params.ants // geom.n)
+    tau = np.full((geom.n, geom.steps, geom.k), params.initial_pheromone)
+    t_start = now_s() if now_s is not None else 0.0
+
+    def out_of_time() -> bool:
+        return deadline_s is not None and now_s is not None and now_s() - t_start >= deadline_s
+
+    best: _Best | None = None
+    history: list[float] = []
+    stale, polished, reason = 0, False, "iterations"
+    for iteration in range(params.iterations):
+        rollout = _construct(geom, params, variant, tau, batches, rng)
+        cand, order, score = _best_of(geom, params, rollout)
+        if cand.beats(best):
+            best, stale, polished = cand, 0, False
+        else:
+            stale += 1
+        assert best is not None
+        if variant.local_search and not polished and (stale >= params.polish_after
+                                                      or iteration == params.iterations - 1):
+            polished, better = True, _polish(geom, params, best, out_of_time)
+            if better is not best:
+                best, stale = better, 0
+        history.append(best.objective)
+        tau = _tau_update(geom, params, variant, tau, rollout, order, score)
+        if not best.conflict and best.objective <= 0.0:
+            reason = "zero_delay"
+        elif not best.conflict and params.patience and stale >= params.patience:
+            reason = "converged"
+        elif out_of_time():
+            reason = "deadline"
+        else:
+            continue
+        break
+    assert best is not None
+    return build_plan(problem, geom, variant.name, seed, best.choice, tuple(history), reason)
+
+
+def build_plan(problem: Problem, geom: Geometry, algorithm: str, seed: int, choice: IntArray,
+               history: tuple[float, ...], stop_reason: str) -> Plan:
+    """Fly one joint plan ``choice`` (steps, n) and describe it as a :class:`Plan`."""
+    run = simulate(geom, choice[None])
+    flying = run.active[0, :-1]  # (steps, n)
+    path, heading = to_xy(run.pos_m[0]), np.rad2deg(run.heading_rad[0, 1:])
+    speed = np.where(flying, geom.speed_mps[choice], 0.0)
+    d = delays(geom, run.final)[0]
+    uavs = []
+    for i, u in enumerate(problem.uavs):
+        arrays = [np.array(a[:, i]) for a in (path, speed, heading)]
+        for a in arrays:
+            a.flags.writeable = False
+        arrived = None if run.active[0, -1, i] else int(flying[:, i].sum()) - 1
+        uavs.append(UavPlan(u.id, float(d[i]), arrays[0], arrays[1], arrays[2], arrived))
+    min_sep = float(np.min(run.step_min_m, initial=np.inf))
+    return Plan(algorithm=algorithm, seed=seed, feasible=bool(min_sep > geom.separation_m),
+                total_delay_m=float(d.sum()), objective=float(d @ geom.weight), min_separation_m=min_sep,
+                iterations_run=len(history), best_history=history, uavs=tuple(uavs), stop_reason=stop_reason)
+
+
+@dataclass(frozen=True)
+class ColonyResolver:
+    """A :class:`~gcs.resolver.model.Resolver` running :func:`run_colony` with a fixed variant.
+
+    ``params``, when given, replaces the problem's own parameters.
+    """
+
+    variant: Variant
+    params: ResolverParams | None = None
+
+    def solve(self, problem: Problem, *, seed: int, deadline_s: float | None = None,
+              now_s: Callable[[], float] | None = None) -> Plan:
+        if self.params is not None:
+            problem = replace(problem, params=self.params)
+        return run_colony(problem, self.variant, seed=seed, deadline_s=deadline_s, now_s=now_s)
+
+
+class BasicACO(ColonyResolver):
+    """The seed's basic ant colony (Eq. 11-12, 16)."""
+
+    def __init__(self, params: ResolverParams | None = None) -> None:
+        super().__init__(BASIC, params)
+
+
+class ImprovedACO(ColonyResolver):
+    """The seed's improved ant colony: angle information (Fig. 4) and ranked deposit (Eq. 17-18)."""
+
+    def __init__(self, params: ResolverParams | None = None) -> None:
+        super().__init__(IMPROVED, params)
+
+
+class ImprovedPlusACO(ColonyResolver):
+    """Ours: progress-to-goal heuristic, ranked deposit, local search on each new best plan."""
+
+    def __init__(self, params: ResolverParams | None = None) -> None:
+        super().__init__(IMPROVED_PLUS, params)
+
+
+ALGORITHMS: dict[str, Callable[[ResolverParams | None], ColonyResolver]] = {
+    "basic": BasicACO, "improved": ImprovedACO, "improved+": ImprovedPlusACO}
+
+
+def make_resolver(algorithm: str, params: ResolverParams | None = None) -> ColonyResolver:
+    """The resolver named ``algorithm`` (a key of :data:`ALGORITHMS`)."""
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {algorithm!r} (known: {', '.join(ALGORITHMS)})")
+    return ALGORITHMS[algorithm](params)

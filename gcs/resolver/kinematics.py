@@ -1,0 +1,144 @@
+"""The step model of Section 2.1, vectorised over rows (candidate joint plans).
+
+Each step a UAV takes one of ``K = 3 x len(speeds)`` manoeuvres: heading theta - yaw,
+theta or theta + yaw, times one of the speeds; the new heading carries over (Eq. 6:
+A_{k+1} = [x + v t cos theta', y + v t sin theta', theta', v]).  Manoeuvre index
+``c = turn * S + s`` with ``turn`` 0 = -yaw (clockwise, right), 1 = straight,
+2 = +yaw (counter-clockwise, left) and ``s`` the index into ``speeds_mps``.
+Headings are in the seed convention (counter-clockwise from +x/east).
+
+Capture: a UAV whose goal lies within the chosen speed's step length flies straight
+onto it at that speed, arrives at ``t_end = distance / speed`` into the step and leaves
+the airspace (it is inactive from then on, and no longer separated from anything).
+
+Array shapes: ``R`` rows, ``n`` UAVs, ``q`` intruders, ``K`` manoeuvres.  Internally a
+point or velocity is one complex number ``x + 1j * y`` (east + 1j * north): fewer,
+larger numpy operations than (..., 2) arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Problem
+
+
+def to_complex(points: object) -> ComplexArray:
+    """(..., 2) x/y values (arrays or sequences of pairs) as complex ``x + 1j * y``, shape (...)."""
+    a = np.asarray(points, dtype=float)
+    if a.size == 0:
+        return np.zeros(0, dtype=complex)
+    return a[..., 0] + 1j * a[..., 1]
+
+
+def to_xy(z: ComplexArray) -> FloatArray:
+    """The inverse of :func:`to_complex`: shape (..., 2)."""
+    return np.stack([z.real, z.imag], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class Geometry:
+    """A :class:`Problem` as arrays, with its manoeuvre table."""
+
+    start_m: ComplexArray  # (n,)
+    goal_m: ComplexArray  # (n,)
+    heading0_rad: FloatArray  # (n,)
+    weight: FloatArray  # (n,) priorities w_i
+    intruder_start_m: ComplexArray  # (q,)
+    intruder_velocity_mps: ComplexArray  # (q,)
+    turn_rad: FloatArray  # (K,) heading change of each manoeuvre
+    speed_mps: FloatArray  # (K,) speed of each manoeuvre
+    steps: int
+    step_s: float
+    separation_m: float
+
+    @classmethod
+    def from_problem(cls, problem: Problem) -> Geometry:
+        p = problem.params
+        speeds = np.asarray(p.speeds_mps, dtype=float)
+        yaw = np.deg2rad(p.yaw_deg)
+        turns = np.array([-yaw, 0.0, yaw])
+        return cls(
+            start_m=to_complex([u.start_m for u in problem.uavs]),
+            goal_m=to_complex([u.goal_m for u in problem.uavs]),
+            heading0_rad=np.array([u.heading_rad for u in problem.uavs], dtype=float),
+            weight=np.array([u.priority for u in problem.uavs], dtype=float),
+            intruder_start_m=to_complex([x.start_m for x in problem.intruders]),
+            intruder_velocity_mps=to_complex([x.velocity_mps for x in problem.intruders]),
+            turn_rad=np.repeat(turns, len(speeds)),
+            speed_mps=np.tile(speeds, 3),
+            steps=p.steps,
+            step_s=p.step_s,
+            separation_m=p.separation_m,
+        )
+
+    @property
+    def n(self) -> int:
+        return int(self.start_m.shape[0])
+
+    @property
+    def k(self) -> int:
+        return int(self.speed_mps.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class State:
+    """Where each row's UAVs are at the start of a step."""
+
+    pos_m: ComplexArray  # (R, n)
+    heading_rad: FloatArray  # (R, n)
+    active: BoolArray  # (R, n) not yet arrived
+
+    @classmethod
+    def initial(cls, geom: Geometry, rows: int) -> State:
+        n = geom.n
+        return cls(np.broadcast_to(geom.start_m, (rows, n)).copy(),
+                   np.broadcast_to(geom.heading0_rad, (rows, n)).copy(),
+                   np.ones((rows, n), dtype=bool))
+
+    def take(self, rows: IntArray) -> State:
+        return State(self.pos_m[rows], self.heading_rad[rows], self.active[rows])
+
+
+@dataclass(frozen=True, eq=False)
+class Move:
+    """One step of every row: straight segments ``pos + vel * t`` for ``t`` in ``[0, t_end]``.
+
+    ``t_end`` is ``step_s``, the arrival time for a capture leg, and 0 for a UAV that had
+    already left (``start.active`` False).  ``end`` is the state after the step.
+    """
+
+    start: State
+    vel_mps: ComplexArray  # (R, n)
+    speed_mps: FloatArray  # (R, n) setpoint flown (0 once arrived)
+    t_end_s: FloatArray  # (R, n)
+    end: State
+
+
+def advance(geom: Geometry, state: State, choice: IntArray) -> Move:
+    """Fly one step with manoeuvre ``choice`` (R, n) per UAV (Eq. 6 plus capture)."""
+    active = state.active
+    speed = np.where(active, geom.speed_mps[choice], 0.0)
+    to_goal = geom.goal_m - state.pos_m
+    dist = np.abs(to_goal)
+    capture = active & (dist <= speed * geom.step_s)
+    heading = np.where(capture, np.angle(to_goal), state.heading_rad + np.where(active, geom.turn_rad[choice], 0.0))
+    vel = speed * np.exp(1j * heading)
+    t_end = np.where(capture, dist / np.where(capture, speed, 1.0), np.where(active, geom.step_s, 0.0))
+    pos = np.where(capture, geom.goal_m, state.pos_m + vel * t_end)
+    return Move(state, vel, speed, t_end, State(pos, heading, active & ~capture))
+
+
+def candidate_positions(geom: Geometry, state: State) -> ComplexArray:
+    """Where each of the K manoeuvres would take each UAV, (R, n, K) (capture included)."""
+    reach = geom.speed_mps * geom.step_s  # (K,)
+    nxt = state.pos_m[..., None] + reach * np.exp(1j * (state.heading_rad[..., None] + geom.turn_rad))
+    capture = np.abs(geom.goal_m - state.pos_m)[..., None] <= reach
+    return np.where(capture, geom.goal_m[:, None], nxt)
+
+
+def delays(geom: Geometry, state: State) -> FloatArray:
+    """D_i (Eq. 8-9): distance from each UAV's final position to its goal, (R, n); 0 once arrived."""
+    return np.where(state.active, np.abs(geom.goal_m - state.pos_m), 0.0)

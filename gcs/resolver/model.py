@@ -1,0 +1,186 @@
+"""Problem, parameters and plan of the ant-colony conflict resolver (seed Sections 2-3).
+
+Frame and conventions, everywhere in :mod:`gcs.resolver`:
+
+* positions in local metres, ``x`` east, ``y`` north; velocities in m/s (``vx`` east,
+  ``vy`` north);
+* headings in the SEED CONVENTION: counter-clockwise from +x (east).  ``heading_rad``
+  in :class:`UavState`, ``heading_deg`` in :class:`UavPlan`.  (MAVLink and ADS-B measure
+  clockwise from north; converting is the adapters' job.)
+* time starts at the problem's ``t0_s`` = 0; step ``k`` spans ``[k, k + 1] * step_s``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from gcs.errors import ConfigError
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+ComplexArray = npt.NDArray[np.complex128]
+Vec2 = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class ResolverParams:
+    """Every knob of the resolver; the defaults are the seed's where it gives one.
+
+    Seed (Section 3.1): 20 steps, speeds 5/10/15 m/s, yaw 30 deg, M = 80 ants, rho = 0.3,
+    Q = 100, C_max = 200.  The step length (90 s) and separation (1 km) are the
+    issue's choice for Table 1.  The rest are ours (see docs/resolver.md).
+    """
+
+    steps: int = 20
+    step_s: float = 90.0
+    speeds_mps: tuple[float, ...] = (5.0, 10.0, 15.0)
+    yaw_deg: float = 30.0
+    separation_m: float = 1000.0
+    ants: int = 80  # M = n x m: m = ants // n joint plans per iteration
+    iterations: int = 200  # C_max
+    evaporation: float = 0.3  # rho, Eq. 12 / 17
+    deposit: float = 100.0  # Q, Eq. 16 / 18
+    # --- ours ---
+    gamma: int = 4  # ranked system: the best gamma joint plans deposit (Eq. 17-18)
+    angle_weight: float = 4.0  # improved: exponent on the angle information (Fig. 4)
+    progress_weight: float = 8.0  # improved+: exponent on the progress-to-goal heuristic
+    initial_pheromone: float = 1.0  # phi, Step 1
+    patience: int = 40  # stop after this many iterations without improvement (0 = never)
+    redraws: int = 16  # Step 3: fresh joint choices tried per batch and step before giving up
+    delay_floor_m: float = 100.0  # deposit is Q / (f + floor): a zero-delay plan deposits finitely
+    violation_weight: float = 10.0  # best-effort score = objective + weight * separation shortfall
+    local_search_rounds: int = 30  # improved+: at most this many local-search moves per polish
+    polish_after: int = 10  # improved+: polish the best plan once it has stood this many iterations
+
+    def __post_init__(self) -> None:
+        checks: dict[str, tuple[bool, str]] = {
+            "steps": (self.steps >= 1, "must be >= 1"),
+            "step_s": (self.step_s > 0, "must be > 0"),
+            "speeds_mps": (len(self.speeds_mps) >= 1 and all(v > 0 and math.isfinite(v) for v in self.speeds_mps),
+                           "must be a non-empty list of positive speeds"),
+            "yaw_deg": (0 < self.yaw_deg < 180, "must be in (0, 180)"),
+            "separation_m": (self.separation_m > 0, "must be > 0"),
+            "ants": (self.ants >= 1, "must be >= 1"),
+            "iterations": (self.iterations >= 1, "must be >= 1"),
+            "evaporation": (0 < self.evaporation < 1, "must be in (0, 1)"),
+            "deposit": (self.deposit > 0, "must be > 0"),
+            "gamma": (self.gamma >= 1, "must be >= 1"),
+            "angle_weight": (self.angle_weight >= 0, "must be >= 0"),
+            "progress_weight": (self.progress_weight >= 0, "must be >= 0"),
+            "initial_pheromone": (self.initial_pheromone > 0, "must be > 0"),
+            "patience": (self.patience >= 0, "must be >= 0"),
+            "redraws": (self.redraws >= 0, "must be >= 0"),
+            "delay_floor_m": (self.delay_floor_m > 0, "must be > 0"),
+            "violation_weight": (self.violation_weight >= 0, "must be >= 0"),
+            "local_search_rounds": (self.local_search_rounds >= 0, "must be >= 0"),
+            "polish_after": (self.polish_after >= 0, "must be >= 0"),
+        }
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"resolver.{f.name}", "must be finite", "resolver parameters")
+            ok, problem = checks[f.name]
+            if not ok:
+                raise ConfigError(f"resolver.{f.name}", f"{problem} (got {value!r})", "resolver parameters")
+
+    @property
+    def horizon_s(self) -> float:
+        return self.steps * self.step_s
+
+
+@dataclass(frozen=True)
+class UavState:
+    """A cooperative UAV to plan: where it is, where it goes.
+
+    ``heading_rad`` is in the seed convention (counter-clockwise from +x/east).
+    ``speed_mps`` is its current speed (used for the do-nothing baseline; the plan picks
+    its speeds from ``ResolverParams.speeds_mps``).  ``priority`` is w_i of Section 3.3.
+    """
+
+    id: str
+    start_m: Vec2
+    goal_m: Vec2
+    heading_rad: float
+    speed_mps: float
+    priority: float = 1.0
+
+
+@dataclass(frozen=True)
+class Intruder:
+    """Non-cooperative traffic: not planned, flies on at constant ``velocity_mps`` (vx east, vy north)."""
+
+    id: str
+    start_m: Vec2
+    velocity_mps: Vec2
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A conflict cluster to resolve, at time ``t0_s`` (the plan's time origin)."""
+
+    uavs: tuple[UavState, ...]
+    intruders: tuple[Intruder, ...] = ()
+    params: ResolverParams = ResolverParams()
+    t0_s: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class UavPlan:
+    """One UAV's planned route.
+
+    ``path_m`` has ``steps + 1`` points, the first the start; once the UAV has arrived
+    (``arrived_step`` = the step in which it reached its goal) the points stay on the goal.
+    ``speed_mps[k]`` and ``heading_deg[k]`` (seed convention) are the setpoints flown
+    during step ``k``; after arrival the speed is 0 and the heading is the arrival heading.
+    ``delay_m`` is D_i (Eq. 8): the distance left to the goal after the last step.
+    """
+
+    id: str
+    delay_m: float
+    path_m: FloatArray
+    speed_mps: FloatArray
+    heading_deg: FloatArray
+    arrived_step: int | None
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The resolver's answer.
+
+    ``feasible`` means every pair (UAV-UAV and UAV-intruder) stays strictly more than
+    ``separation_m`` apart at every moment of the horizon; ``min_separation_m`` is that
+    continuous minimum (``inf`` with nothing to separate).  ``total_delay_m`` is the plain
+    sum of D_i; ``objective`` the priority-weighted one (Eq. 7 with Section 3.3's weights).
+    ``best_history[c]`` is the objective of the best plan found after iteration ``c``
+    (of the best-effort plan while none is feasible).
+    """
+
+    algorithm: str
+    seed: int
+    feasible: bool
+    total_delay_m: float
+    objective: float
+    min_separation_m: float
+    iterations_run: int
+    best_history: tuple[float, ...]
+    uavs: tuple[UavPlan, ...]
+    stop_reason: str = "iterations"  # "iterations", "converged", "zero_delay" or "deadline"
+
+
+class Resolver(Protocol):
+    """A conflict-resolution strategy.
+
+    ``deadline_s`` is a time budget in seconds from the call, measured with ``now_s``
+    (monotonic seconds; the caller injects e.g. ``time.perf_counter``).  With a budget the
+    resolver returns the best plan found when it runs out (at least one iteration runs).
+    """
+
+    def solve(self, problem: Problem, *, seed: int, deadline_s: float | None = None,
+              now_s: Callable[[], float] | None = None) -> Plan: ...

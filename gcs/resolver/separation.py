@@ -1,0 +1,81 @@
+"""Exact continuous-time separation (Eq. 10), by closest approach of straight segments.
+
+Within one step every UAV flies a straight segment at constant velocity (a capture leg
+ends early, at its arrival), and every intruder flies on at constant velocity, so the
+relative motion of any pair is linear on ``[0, T]`` with ``T`` the earlier of the two
+segment ends (after a UAV has arrived it has left the airspace and is no longer
+separated).  The minimum distance over that interval is found in closed form: the
+time of closest approach clamped to ``[0, T]``.  Nothing is sampled.
+
+Pairs checked: every UAV-UAV pair and every UAV-intruder pair (intruders among
+themselves are not ours to separate).  Points and velocities are complex
+``x + 1j * y`` (see :mod:`gcs.resolver.kinematics`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gcs.resolver.kinematics import Geometry, Move, to_complex
+from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, Plan, Problem
+
+
+def segment_min_distance(rel_pos_m: ComplexArray, rel_vel_mps: ComplexArray, t_end_s: FloatArray) -> FloatArray:
+    """``min |rel_pos + rel_vel t|`` over ``t`` in ``[0, t_end]``, elementwise (``t_end`` >= 0)."""
+    vv = rel_vel_mps.real ** 2 + rel_vel_mps.imag ** 2
+    pv = rel_pos_m.real * rel_vel_mps.real + rel_pos_m.imag * rel_vel_mps.imag
+    moving = vv > 0.0
+    t = np.where(moving, np.clip(-pv / np.where(moving, vv, 1.0), 0.0, t_end_s), 0.0)
+    return np.abs(rel_pos_m + rel_vel_mps * t)
+
+
+def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArray, t_end_s: FloatArray,
+                       present: BoolArray, step: int) -> FloatArray:
+    """Minimum distance of every pair during step ``step``, (R, P); ``inf`` for a pair not both present.
+
+    ``pos_m``, ``vel_mps``, ``t_end_s`` and ``present`` (R, n) describe the UAVs' segments.
+    Columns: the UAV pairs ``i < j`` in ``np.triu_indices`` order, then UAV ``i`` against
+    intruder ``j``, ``i`` major.
+    """
+    ia, ib = np.triu_indices(geom.n, 1)
+    d = segment_min_distance(pos_m[:, ia] - pos_m[:, ib], vel_mps[:, ia] - vel_mps[:, ib],
+                             np.minimum(t_end_s[:, ia], t_end_s[:, ib]))
+    d = np.where(present[:, ia] & present[:, ib], d, np.inf)
+    q = geom.intruder_start_m.shape[0]
+    if q == 0:
+        return d
+    intr_pos = geom.intruder_start_m + geom.intruder_velocity_mps * (step * geom.step_s)  # (q,)
+    d_x = segment_min_distance(pos_m[:, :, None] - intr_pos, vel_mps[:, :, None] - geom.intruder_velocity_mps,
+                               np.broadcast_to(t_end_s[:, :, None], (*t_end_s.shape, q)))
+    d_x = np.where(present[:, :, None], d_x, np.inf).reshape(pos_m.shape[0], -1)
+    return np.concatenate([d, d_x], axis=1)
+
+
+def move_min_distances(geom: Geometry, move: Move, step: int) -> FloatArray:
+    """:func:`pair_min_distances` of one :class:`Move` of the colony."""
+    return pair_min_distances(geom, move.start.pos_m, move.vel_mps, move.t_end_s, move.start.active, step)
+
+
+def plan_step_min_distances(problem: Problem, plan: Plan) -> FloatArray:
+    """Per-step pair minima of a finished :class:`Plan`, (steps, P), from its path and speeds alone.
+
+    An independent re-derivation of the segments (for checking a plan, e.g. before it is
+    flown): a step with speed 0 is after arrival; a step's segment lasts
+    ``|p_{k+1} - p_k| / speed`` (``step_s``, or less for the capture leg).
+    """
+    geom = Geometry.from_problem(problem)
+    path = to_complex(np.stack([u.path_m for u in plan.uavs], axis=1))  # (steps + 1, n)
+    speed = np.stack([u.speed_mps for u in plan.uavs], axis=1)  # (steps, n)
+    seg = np.diff(path, axis=0)
+    present = speed > 0.0
+    t_end = np.where(present, np.abs(seg) / np.where(present, speed, 1.0), 0.0)
+    vel = np.where(t_end > 0.0, seg / np.where(t_end > 0.0, t_end, 1.0), 0.0)
+    rows = [pair_min_distances(geom, path[k:k + 1], vel[k:k + 1], t_end[k:k + 1], present[k:k + 1], k)[0]
+            for k in range(geom.steps)]
+    return np.array(rows).reshape(geom.steps, -1)
+
+
+def plan_min_separation(problem: Problem, plan: Plan) -> float:
+    """The continuous minimum separation of a plan over all pairs and the whole horizon."""
+    d = plan_step_min_distances(problem, plan)
+    return float(d.min()) if d.size else float("inf")
