@@ -575,15 +575,24 @@ class MavlinkLink:
                     delay_s = min(delay_s * 2.0, max_s)
                     continue
                 delay_s, attempt = initial_s, 0
-            self._check_connection()
-            now_s = time.monotonic()
-            if now_s >= self._next_tick_s:
-                self._tick(now_s)
-                self._next_tick_s = now_s + self._heartbeat_period_s
-            if self._wait(self._transport.fileno(), self._next_tick_s - now_s):
-                self._read()
-            if self._drop:
-                self._close("a write failed")
+            try:
+                self._serve()
+            except Exception:  # a bug must not end the link: log it and start the connection over
+                _log.exception("link %s: unexpected error", self.name)
+                self._close("restarting after an unexpected error")
+                self._wait(None, initial_s)
+
+    def _serve(self) -> None:
+        """One turn of an open link: greet a new connection, tick, read what came."""
+        self._check_connection()
+        now_s = time.monotonic()
+        if now_s >= self._next_tick_s:
+            self._tick(now_s)
+            self._next_tick_s = now_s + self._heartbeat_period_s
+        if self._wait(self._transport.fileno(), self._next_tick_s - now_s):
+            self._read()
+        if self._drop:
+            self._close("a write failed")
 
     def _open(self) -> None:
         self._transport.open(self._wait_writable)

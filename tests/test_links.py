@@ -496,3 +496,56 @@ def test_a_packet_split_over_datagrams_is_a_truncated_packet() -> None:
     assert framer.feed(p[10:], datagram=True) == []
     assert [m.time_boot_ms for m in framer.feed(p, datagram=True)] == [1]
     assert counters.as_dict() == {"link_garbage": 2}
+
+
+# --------------------------------------------------------------------------- failures
+
+def test_a_failing_sink_does_not_end_the_link(caplog: pytest.LogCaptureFixture) -> None:
+    inbox = Inbox()
+
+    def sink(packet: LinkPacket) -> None:
+        if packet.msg.get_type() == "HEARTBEAT":
+            raise RuntimeError("a bug downstream")
+        inbox.put(packet)
+
+    with (MavlinkLink("udpin:127.0.0.1:0", sink, ManualClock(T0), Counters()) as link,
+          socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw):
+        assert link.local_address is not None
+        veh = vehicle()
+        raw.sendto(heartbeat(veh), link.local_address)
+        raw.sendto(position(veh, 1), link.local_address)
+        inbox.wait_for(is_position(1), "the position after the failed heartbeat")
+    assert "the packet sink failed" in caplog.text
+
+
+def test_a_serial_device_that_goes_away_is_reopened_with_backoff(caplog: pytest.LogCaptureFixture) -> None:
+    pytest.importorskip("serial", reason="serial links need pyserial")
+    caplog.set_level(logging.INFO, logger="gcs.links")
+    inbox = Inbox()
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        with MavlinkLink(f"{os.ttyname(slave)}:115200", inbox.put, ManualClock(T0), Counters(),
+                         reconnect_initial_s=0.02) as link:
+            os.write(master, heartbeat(vehicle()))
+            inbox.wait_for(lambda p: p.msg.get_type() == "HEARTBEAT", "a heartbeat over the pty")
+            os.close(master)  # the device is unplugged
+            master = -1
+            wait_until(lambda: "connection attempt 2 failed" in caplog.text, "reopen attempts")
+            assert not link.connected
+    finally:
+        for fd in (master, slave):
+            if fd >= 0:
+                os.close(fd)
+
+
+def test_the_framer_keeps_the_packet_that_pymavlinks_parser_loses_after_a_truncated_one() -> None:
+    v = vehicle()
+    stream = position(v, 0) + position(v, 1)[:15] + position(v, 2) + position(v, 3)
+    stock = mavlink.MAVLink(None)
+    stock.robust_parsing = True
+    stock_got = [m.time_boot_ms for m in stock.parse_buffer(stream) or [] if m.get_type() != "BAD_DATA"]
+    assert stock_got == [0, 3]  # pymavlink trusts the cut-off packet's length and swallows packet 2
+    counters = Counters()
+    assert [m.time_boot_ms for m in MavlinkFramer(counters.problem).feed(stream)] == [0, 2, 3]
+    assert counters.as_dict() == {"bad_crc": 1}
