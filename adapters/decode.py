@@ -78,6 +78,7 @@ class Translator:
 
     def __init__(self, input_cfg: InputConfig, counters: Counters) -> None:
         self._cfg = input_cfg
+        self._max_speed2 = input_cfg.max_speed_mps ** 2
         self._counters = counters
         self._handlers: dict[int, Callable[[Any, float], PositionReport | HeartbeatReport | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
@@ -112,13 +113,12 @@ class Translator:
     # -- GLOBAL_POSITION_INT ----------------------------------------------------------------
 
     def _global_position(self, msg: Any, time_s: float) -> PositionReport:
-        sysid = msg.get_srcSystem()
-        src = f"GLOBAL_POSITION_INT from sys {sysid}"
-        lat_deg, lon_deg = _lat_lon(src, msg.lat, msg.lon)
-        alt_m = self._altitude(src, msg.alt * _MM)
-        vn, ve, vu = msg.vx * _CM, msg.vy * _CM, -msg.vz * _CM  # NED, vz positive down
-        self._speeds(src, math.hypot(vn, ve), vu)
-        return PositionReport(vehicle_track_id(sysid), time_s, lat_deg, lon_deg, alt_m, vn, ve, vu,
+        lat_e7, lon_e7 = msg.lat, msg.lon
+        lat_deg, lon_deg, alt_m = lat_e7 * _DEG_E7, lon_e7 * _DEG_E7, msg.alt * _MM
+        vn, ve, vu = msg.vx * _CM, msg.vy * _CM, -msg.vz * _CM  # NED: vz is positive down
+        if not self._plausible(lat_e7, lon_e7, lat_deg, lon_deg, alt_m, vn, ve, vu):
+            self._reject(f"GLOBAL_POSITION_INT from sys {msg.get_srcSystem()}", lat_e7, lon_e7, alt_m, vn, ve, vu)
+        return PositionReport(vehicle_track_id(msg.get_srcSystem()), time_s, lat_deg, lon_deg, alt_m, vn, ve, vu,
                               Source.GLOBAL_POSITION, AltitudeKind.MSL)
 
     # -- ADSB_VEHICLE -----------------------------------------------------------------------
@@ -127,12 +127,12 @@ class Translator:
         icao = msg.ICAO_address
         if not 0 < icao <= 0xFFFFFF:
             raise InputError("bad_icao", f"ADSB_VEHICLE via sys {msg.get_srcSystem()}: ICAO address {icao:#x} "
-                                   "out of range (1..0xFFFFFF)")
-        src = f"ADSB_VEHICLE {icao:06X} via sys {msg.get_srcSystem()}"
+                                         "out of range (1..0xFFFFFF)")
         flags = msg.flags
         if not flags & _F_COORDS:
-            raise InputError("adsb_no_coords", f"{src}: coordinates not flagged valid; report unusable")
-        lat_deg, lon_deg = _lat_lon(src, msg.lat, msg.lon)
+            raise InputError("adsb_no_coords", f"{self._adsb_src(msg)}: coordinates not flagged valid; "
+                                               "report unusable")
+        lat_e7, lon_e7 = msg.lat, msg.lon
         not_valid = 0  # fields that carry a value but are not flagged valid (normal; counted silently)
 
         alt_m: float | None = None
@@ -140,18 +140,19 @@ class Translator:
         if flags & _F_ALT:
             kind = _ALT_KINDS.get(msg.altitude_type)
             if kind is None:
-                raise InputError("adsb_bad_altitude_type", f"{src}: unknown altitude_type {msg.altitude_type}")
-            alt_m, alt_kind = self._altitude(src, msg.altitude * _MM), kind
+                raise InputError("adsb_bad_altitude_type",
+                                 f"{self._adsb_src(msg)}: unknown altitude_type {msg.altitude_type}")
+            alt_m, alt_kind = msg.altitude * _MM, kind
         elif msg.altitude:
             not_valid += 1
 
         vn: float | None = None
         ve: float | None = None
-        speed_mps = 0.0
         if flags & _F_HEADING and flags & _F_VELOCITY:
-            course_deg = msg.heading * 0.01  # clockwise from north
+            course_deg = msg.heading * 0.01  # course over ground, clockwise from north
             if not 0.0 <= course_deg < 360.0:
-                raise InputError("adsb_bad_heading", f"{src}: heading {course_deg:g} deg out of range [0, 360)")
+                raise InputError("adsb_bad_heading",
+                                 f"{self._adsb_src(msg)}: heading {course_deg:g} deg out of range [0, 360)")
             speed_mps = msg.hor_velocity * _CM
             course = math.radians(course_deg)
             vn, ve = speed_mps * math.cos(course), speed_mps * math.sin(course)
@@ -163,7 +164,10 @@ class Translator:
             vu = msg.ver_velocity * _CM  # positive up
         elif msg.ver_velocity:
             not_valid += 1
-        self._speeds(src, speed_mps, vu or 0.0)
+
+        lat_deg, lon_deg = lat_e7 * _DEG_E7, lon_e7 * _DEG_E7
+        if not self._plausible(lat_e7, lon_e7, lat_deg, lon_deg, alt_m, vn, ve, vu):
+            self._reject(self._adsb_src(msg), lat_e7, lon_e7, alt_m, vn, ve, vu)
 
         callsign: str | None = None
         raw = msg.callsign
@@ -177,6 +181,10 @@ class Translator:
         return PositionReport(adsb_track_id(icao), time_s, lat_deg, lon_deg, alt_m, vn, ve, vu,
                               Source.ADSB, alt_kind, callsign)
 
+    @staticmethod
+    def _adsb_src(msg: Any) -> str:
+        return f"ADSB_VEHICLE {msg.ICAO_address:06X} via sys {msg.get_srcSystem()}"
+
     # -- HEARTBEAT --------------------------------------------------------------------------
 
     def _heartbeat(self, msg: Any, time_s: float) -> HeartbeatReport | None:
@@ -189,24 +197,38 @@ class Translator:
 
     # -- plausibility -----------------------------------------------------------------------
 
-    def _altitude(self, src: str, alt_m: float) -> float:
+    def _plausible(self, lat_e7: float, lon_e7: float, lat_deg: float, lon_deg: float, alt_m: float | None,
+                   vn: float | None, ve: float | None, vu: float | None) -> bool:
+        """One cheap test of everything :meth:`_reject` checks (NaN and inf fail every comparison)."""
         cfg = self._cfg
-        _finite(src, "altitude", alt_m, "m")
-        if not cfg.min_alt_m <= alt_m <= cfg.max_alt_m:
-            raise InputError("absurd_altitude", f"{src}: altitude {alt_m:g} m out of range "
-                                          f"[{cfg.min_alt_m:g}, {cfg.max_alt_m:g}]")
-        return alt_m
+        return bool(
+            -90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0 and (lat_e7 or lon_e7)
+            and (alt_m is None or cfg.min_alt_m <= alt_m <= cfg.max_alt_m)
+            and (vn is None or ve is None or vn * vn + ve * ve <= self._max_speed2)
+            and (vu is None or -cfg.max_vertical_speed_mps <= vu <= cfg.max_vertical_speed_mps))
 
-    def _speeds(self, src: str, horizontal_mps: float, vertical_mps: float) -> None:
+    def _reject(self, src: str, lat_e7: float, lon_e7: float, alt_m: float | None, vn: float | None,
+                ve: float | None, vu: float | None) -> None:
+        """Raise the InputError that says why a report failed :meth:`_plausible`."""
+        _lat_lon(src, lat_e7, lon_e7)
         cfg = self._cfg
-        _finite(src, "horizontal speed", horizontal_mps, "m/s")
-        _finite(src, "vertical speed", vertical_mps, "m/s")
-        if horizontal_mps > cfg.max_speed_mps:
-            raise InputError("absurd_speed", f"{src}: horizontal speed {horizontal_mps:g} m/s above "
-                                       f"{cfg.max_speed_mps:g} m/s")
-        if abs(vertical_mps) > cfg.max_vertical_speed_mps:
-            raise InputError("absurd_speed", f"{src}: vertical speed {vertical_mps:g} m/s beyond "
-                                       f"±{cfg.max_vertical_speed_mps:g} m/s")
+        if alt_m is not None:
+            _finite(src, "altitude", alt_m, "m")
+            if not cfg.min_alt_m <= alt_m <= cfg.max_alt_m:
+                raise InputError("absurd_altitude", f"{src}: altitude {alt_m:g} m out of range "
+                                                    f"[{cfg.min_alt_m:g}, {cfg.max_alt_m:g}]")
+        if vn is not None and ve is not None:
+            horizontal_mps = math.hypot(vn, ve)
+            _finite(src, "horizontal speed", horizontal_mps, "m/s")
+            if horizontal_mps > cfg.max_speed_mps:
+                raise InputError("absurd_speed", f"{src}: horizontal speed {horizontal_mps:g} m/s above "
+                                                 f"{cfg.max_speed_mps:g} m/s")
+        if vu is not None:
+            _finite(src, "vertical speed", vu, "m/s")
+            if abs(vu) > cfg.max_vertical_speed_mps:
+                raise InputError("absurd_speed", f"{src}: vertical speed {vu:g} m/s beyond "
+                                                 f"±{cfg.max_vertical_speed_mps:g} m/s")
+        raise InputError("implausible", f"{src}: implausible report")  # pragma: no cover - _plausible agrees
 
 
 def _finite(src: str, what: str, value: float, unit: str) -> None:
@@ -214,8 +236,8 @@ def _finite(src: str, what: str, value: float, unit: str) -> None:
         raise InputError("non_finite", f"{src}: {what} {value} {unit} is not finite")
 
 
-def _lat_lon(src: str, lat_e7: int, lon_e7: int) -> tuple[float, float]:
-    """Latitude and longitude in degrees from degE7, or InputError for sentinels / out of range."""
+def _lat_lon(src: str, lat_e7: float, lon_e7: float) -> None:
+    """InputError for a latitude/longitude (degE7) that is a sentinel or out of range."""
     if lat_e7 == _INT32_MAX or lon_e7 == _INT32_MAX:
         raise InputError("lat_lon_unknown", f"{src}: latitude/longitude unknown (INT32_MAX sentinel)")
     if lat_e7 == 0 and lon_e7 == 0:
@@ -227,4 +249,3 @@ def _lat_lon(src: str, lat_e7: int, lon_e7: int) -> tuple[float, float]:
         raise InputError("lat_lon_out_of_range", f"{src}: latitude {lat_deg:g} deg out of range [-90, 90]")
     if not -180.0 <= lon_deg <= 180.0:
         raise InputError("lat_lon_out_of_range", f"{src}: longitude {lon_deg:g} deg out of range [-180, 180]")
-    return lat_deg, lon_deg

@@ -100,19 +100,19 @@ _Frame = tuple[int, int, int, int, int, int]  # status, timestamp µs, record le
 _NOT_A_RECORD: _Frame = (_BAD, 0, 0, 0, 0, 0)
 _CUT_OFF: _Frame = (_SHORT, 0, 0, 0, 0, 0)
 
-_crc16 = mavlink.mcrf4xx  # fastcrc when installed, else None (pure-python x25crc below)
 
 
-def _crc_ok(packet_crc_end: int, buf: bytes, start: int, crc_extra: int) -> bool:
-    """Does the X.25 CRC of the packet at ``buf[start:packet_crc_end]`` (CRC included) check out?"""
-    body = buf[start + 1:packet_crc_end - 2]
-    if _crc16 is not None:
-        crc = _crc16(bytes((crc_extra,)), _crc16(body))
-    else:  # pragma: no cover - fastcrc is a dependency of pymavlink >= 2.4.42
-        acc = mavlink.x25crc(body)
-        acc.accumulate(bytes((crc_extra,)))
-        crc = acc.crc
-    return bool(crc == buf[packet_crc_end - 2] | buf[packet_crc_end - 1] << 8)
+def _crc16_python(data: bytes, initial: int | None = None) -> int:
+    acc = mavlink.x25crc()
+    acc.crc = 0xFFFF if initial is None else initial
+    acc.accumulate(data)
+    return int(acc.crc)
+
+
+# CRC-16/MCRF4XX (MAVLink's X.25): fastcrc's, as pymavlink uses it when installed.
+_crc16: Callable[[bytes, int | None], int] = mavlink.mcrf4xx or _crc16_python
+# The CRC_EXTRA byte of every message id of the dialect (a constant table, as the dialect's own).
+_CRC_EXTRA: dict[int, bytes] = {msgid: bytes((mtype.crc_extra,)) for msgid, mtype in mavlink.mavlink_map.items()}
 
 
 def _frame(buf: bytes, pos: int) -> _Frame:
@@ -151,9 +151,11 @@ def _frame(buf: bytes, pos: int) -> _Frame:
         return _NOT_A_RECORD
     if left < length:
         return _CUT_OFF
-    mtype = mavlink.mavlink_map.get(msgid)
-    if mtype is not None and not _crc_ok(pos + length - sig, buf, pos + 8, mtype.crc_extra):
-        return (_BAD_CRC, ts_us, length, msgid, sysid, compid)
+    extra = _CRC_EXTRA.get(msgid)
+    if extra is not None:
+        end = pos + length - sig  # just after the CRC
+        if _crc16(extra, _crc16(buf[pos + 9:end - 2], None)) != buf[end - 2] | buf[end - 1] << 8:
+            return (_BAD_CRC, ts_us, length, msgid, sysid, compid)
     return (_OK, ts_us, length, msgid, sysid, compid)
 
 

@@ -9,6 +9,8 @@ import struct
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from adapters.decode import Translator
 from adapters.mav import mavlink, mavutil
@@ -368,3 +370,39 @@ def test_messages_from_a_live_udp_link(tr: Translator) -> None:
     r = position(tr, msg)
     assert (r.track_id, r.vel_north_mps, r.vel_east_mps, r.vel_up_mps) == (
         "sys:21", pytest.approx(1.0), pytest.approx(2.0), pytest.approx(0.5))
+
+
+HEADING_AND_VELOCITY = mavlink.ADSB_FLAGS_VALID_HEADING | mavlink.ADSB_FLAGS_VALID_VELOCITY
+INT16 = st.integers(-(2**15), 2**15 - 1)
+INT32 = st.one_of(st.integers(-(2**31), 2**31 - 1), st.sampled_from([0, INT32_MAX, 900_000_000, -1_800_000_001]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(lat=INT32, lon=INT32, alt=INT32, vx=INT16, vy=INT16, vz=INT16)
+def test_global_position_int_accepted_iff_plausible(lat: int, lon: int, alt: int, vx: int, vy: int,
+                                                    vz: int) -> None:
+    cfg = InputConfig(max_speed_mps=150.0, max_vertical_speed_mps=50.0, min_alt_m=-100.0, max_alt_m=5000.0)
+    counters = Counters()
+    msg = wire(mavlink.MAVLink_global_position_int_message(0, lat, lon, alt, 0, vx, vy, vz, 65535))
+    report = Translator(cfg, counters).translate(msg, T)
+    plausible = (abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000 and (lat, lon) != (0, 0)
+                 and -100_000 <= alt <= 5_000_000 and math.hypot(vx, vy) <= 15_000 and abs(vz) <= 5_000)
+    assert (report is not None) == plausible, counters.as_dict()
+    assert counters.total() == (0 if plausible else 1) and counters["implausible"] == 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(lat=INT32, lon=INT32, alt=INT32, heading=st.integers(0, 35999), hor=st.integers(0, 65535), ver=INT16,
+       flags=st.integers(0, 0x1FF))
+def test_adsb_accepted_iff_plausible(lat: int, lon: int, alt: int, heading: int, hor: int, ver: int,
+                                     flags: int) -> None:
+    counters = Counters()
+    report = Translator(InputConfig(), counters).translate(
+        adsb(flags=flags, lat_e7=lat, lon_e7=lon, altitude_mm=alt, heading_cdeg=heading, hor_cmps=hor,
+             ver_cmps=ver), T)
+    plausible = (bool(flags & F_COORDS) and abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000
+                 and (lat, lon) != (0, 0) and (not flags & F_ALT or -1_000_000 <= alt <= 30_000_000)
+                 and (flags & HEADING_AND_VELOCITY != HEADING_AND_VELOCITY or hor <= 60_000)
+                 and (not flags & mavlink.ADSB_FLAGS_VERTICAL_VELOCITY_VALID or abs(ver) <= 20_000))
+    assert (report is not None) == plausible, counters.as_dict()
+    assert counters.total() - counters["adsb_field_not_valid"] == (0 if plausible else 1)

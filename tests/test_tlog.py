@@ -519,3 +519,9 @@ def test_stop_closes_and_start_reopens(tmp_path: Path) -> None:
     reader.stop()
     assert len(list(reader.start())) == 5
     reader.stop()
+
+
+def test_python_crc_fallback_matches_fastcrc() -> None:
+    data = bytes(range(256)) * 3
+    assert tlog._crc16_python(data) == mavlink.mcrf4xx(data)
+    assert tlog._crc16_python(b"\x42", 0x1234) == mavlink.mcrf4xx(b"\x42", 0x1234)
