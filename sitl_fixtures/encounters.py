@@ -16,8 +16,9 @@ A candidate is kept only if, against everything already placed, the outcome is r
 to the errors a correct gcs can make: the set of conflicting pairs is the same for the
 zone scaled by 0.97 and by 1.03; each conflict's t_in moves by at most 0.1 s when the
 zone grows or shrinks by 2 m horizontally and 1 m vertically; and every conflict starts
-at least ``--margin-s`` after the log starts and before it ends.  All tracks exist for
-the whole log.  The truth JSON lists every conflict (absolute UNIX times) for the zone,
+at least ``--margin-s`` after the log starts and before it ends.  These hold up to one
+look-ahead past the end of the log, so no conflict a gcs could predict from inside the
+log falls outside the truth.  All tracks exist for the whole log.  The truth JSON lists every conflict (absolute UNIX times) for the zone,
 computed over the final set of tracks, cross-pair conflicts included.
 """
 
@@ -61,6 +62,11 @@ class EncounterParams:
     lookahead_s: float = 120.0
     start_unix_s: float = 1_750_000_000.0
     name: str = ""
+
+    @property
+    def horizon_s(self) -> float:
+        """Outcomes are checked up to here: what a gcs may predict at the log's last cycle."""
+        return self.duration_s + self.lookahead_s
 
 
 Spec = VehicleSpec | TrafficSpec
@@ -163,13 +169,13 @@ class _Builder:
         old = [(s.track_id, _legs(s)) for s in self.placed]
         d_hor = self.p.d_hor_m * scale + d_hor_extra
         d_ver = self.p.d_ver_m * scale + d_ver_extra
-        return conflicts(new, 0.0, self.p.duration_s, d_hor, d_ver, others=old)
+        return conflicts(new, 0.0, self.p.horizon_s, d_hor, d_ver, others=old)
 
     def acceptable(self, group: Sequence[Spec], background: bool) -> bool:
         p = self.p
         floor = self.station.alt_m + 20.0
         for s in group:
-            ends = (s.motion.alt_m, s.motion.alt_m + s.motion.climb_mps * p.duration_s)
+            ends = (s.motion.alt_m, s.motion.alt_m + s.motion.climb_mps * p.horizon_s)
             if min(ends) < floor or max(ends) > _CEILING_M:
                 return False
         if background:
