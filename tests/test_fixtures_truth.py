@@ -114,10 +114,12 @@ def test_intervals_agree_with_dense_sampling(la: tuple[Leg, ...], lb: tuple[Leg,
     for k in range(int(100.0 / step) + 1):
         t = k * step
         sa, sb = ma.state_at(t), mb.state_at(t)
-        inside = (math.hypot(sb.east_m - sa.east_m, sb.north_m - sa.north_m) < D_HOR
-                  and abs(sb.alt_m - sa.alt_m) < D_VER)
+        hor = math.hypot(sb.east_m - sa.east_m, sb.north_m - sa.north_m) - D_HOR
+        ver = abs(sb.alt_m - sa.alt_m) - D_VER
+        inside = hor < 0.0 and ver < 0.0
         near_edge = any(abs(t - c.t_in_s) < guard or abs(t - c.t_out_s) < guard for c in found)
-        if not near_edge:
+        on_boundary = abs(hor) < 1e-6 or abs(ver) < 1e-6  # floating point decides these, not the truth
+        if not (near_edge or on_boundary):
             assert inside == any(c.t_in_s < t < c.t_out_s or (c.open_at_start and t == 0.0) for c in found), t
     for c in found:
         sa, sb = ma.state_at(c.t_cpa_s), mb.state_at(c.t_cpa_s)
