@@ -49,7 +49,7 @@ class ResolverParams:
     deposit: float = 100.0  # Q, Eq. 16 / 18
     # --- ours ---
     gamma: int = 4  # ranked system: the best gamma joint plans deposit (Eq. 17-18)
-    angle_weight: float = 4.0  # improved: exponent on the angle information (Fig. 4)
+    angle_weight: float = 1.0  # improved: exponent on the angle information (Fig. 4)
     progress_weight: float = 8.0  # improved+: exponent on the progress-to-goal heuristic
     initial_pheromone: float = 1.0  # phi, Step 1
     patience: int = 40  # stop after this many iterations without improvement (0 = never)
