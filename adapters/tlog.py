@@ -324,35 +324,32 @@ class TlogReader:
             return self
         op = f"opening log {self.path}"
         try:
+            mode = os.stat(self.path).st_mode  # before open(): opening a FIFO would block
+            if stat.S_ISDIR(mode):
+                raise LogFileError(op, "is a directory")
+            if not stat.S_ISREG(mode):
+                raise LogFileError(op, "not a regular file")
             fh = open(self.path, "rb")  # noqa: SIM115 - closed in stop()
         except FileNotFoundError:
             raise LogFileError(op, "no such file") from None
-        except IsADirectoryError:
-            raise LogFileError(op, "is a directory") from None
         except PermissionError:
             raise LogFileError(op, "permission denied") from None
         except OSError as exc:
             raise LogFileError(op, exc.strerror or str(exc)) from None
         try:
-            mode = os.fstat(fh.fileno()).st_mode
-            if stat.S_ISDIR(mode):
-                raise LogFileError(op, "is a directory")
-            if not stat.S_ISREG(mode):
-                raise LogFileError(op, "not a regular file")
             head = fh.read(_CHUNK)
+            if not head:
+                raise LogFileError(op, "empty")
+            if not _has_records(head, at_eof=len(head) < _CHUNK):
+                raise LogFileError(op, f"not a tlog: no timestamped MAVLink record in the first {_SNIFF} bytes "
+                                       f"({_describe(head)})")
         except OSError as exc:
             fh.close()
             raise LogFileError(op, exc.strerror or str(exc)) from None
         except LogFileError:
             fh.close()
             raise
-        if not head:
-            fh.close()
-            raise LogFileError(op, "empty")
-        if not _has_records(head, at_eof=len(head) < _CHUNK):
-            fh.close()
-            raise LogFileError(op, f"not a tlog: no timestamped MAVLink record in the first {_SNIFF} bytes "
-                                   f"({_describe(head)})")
+        # the head read is the first buffer: iteration starts at offset 0
         self._fh, self._buf, self._pos, self._base, self._eof = fh, head, 0, 0, False
         self._last_us = None
         return self

@@ -464,6 +464,12 @@ def test_device(tmp_path: Path) -> None:
     not_a_tlog(Path("/dev/null"), "not a regular file")
 
 
+def test_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
+    fifo = tmp_path / "pipe.tlog"
+    os.mkfifo(fifo)
+    not_a_tlog(fifo, "not a regular file")
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root reads files whatever their mode")
 def test_unreadable(tmp_path: Path) -> None:
     path = write(tmp_path / "secret.tlog", records(3))
