@@ -17,9 +17,11 @@ import argparse
 import itertools
 import json
 import math
+import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
+from gcs.errors import GcsError
 from sitl_fixtures.motion import Leg, Motion
 from sitl_fixtures.scenario import Scenario, load_scenario
 
@@ -197,8 +199,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--duration-s", type=float, help="judge over [0, this] (default: the scenario's)")
     ap.add_argument("--start-unix-s", type=float, help="UNIX time of t = 0 (default: the scenario's)")
     args = ap.parse_args(argv)
-    truth = scenario_truth(load_scenario(args.scenario), args.d_hor_m, args.d_ver_m, args.duration_s,
-                           args.start_unix_s)
+    try:
+        scenario = load_scenario(args.scenario)
+    except GcsError as exc:
+        print(f"truth: {exc}", file=sys.stderr)
+        return 2
+    truth = scenario_truth(scenario, args.d_hor_m, args.d_ver_m, args.duration_s, args.start_unix_s)
     print(truth.to_json(), end="")
     return 0
 
