@@ -23,7 +23,8 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
 - ``bad_crc`` / ``bad_packet``: a framed packet that does not check out (skipped);
 - ``tlog_truncated``: a cut-off last record;
 - ``tlog_time_backwards``: a timestamp earlier than the previous one (the record is
-  kept; the consumer's clock must not follow it back).
+  kept; the consumer's clock must not follow it back);
+- ``tlog_read_error``: the file could not be read further (taken as its end).
 """
 
 from __future__ import annotations
@@ -230,8 +231,8 @@ class PacketDecoder:
     ``_payload``, ``_crc``), built from pymavlink's own per-type tables (unpacker, field
     order) without its per-call overhead, which is about half of its time: the CRC is
     already checked by the framing, and the field re-ordering is planned once per type.
-    Types with numeric array fields, unknown ids, and signed packets (whose signature
-    state lives in the ``MAVLink`` object) go to ``MAVLink.decode`` itself.
+    Types with numeric array fields, unknown ids, MAVLink 1 packets and signed packets
+    (whose signature state lives in the ``MAVLink`` object) go to ``MAVLink.decode`` itself.
     Equivalence with ``MAVLink.decode`` is tested over every message type of the dialect.
     """
 
@@ -300,7 +301,9 @@ class TlogReader:
 
     ``want_ids``: message ids to decode (``None`` = all).  Every record is yielded, the
     others with ``msg=None`` and their CRC checked without decoding, so that the caller
-    can re-record every packet.
+    can re-record every packet.  The file is read in 1 MiB chunks, never whole;
+    ``records`` counts the records yielded so far.  Problems go to ``counters`` (see the
+    module docstring); none is raised once :meth:`start` has succeeded.
     """
 
     def __init__(self, path: str | Path, counters: Counters, want_ids: Collection[int] | None = None) -> None:
@@ -378,7 +381,13 @@ class TlogReader:
         parts = [self._buf[self._pos:]]
         have = len(parts[0])
         while have < _LOOKAHEAD:
-            chunk = fh.read(_CHUNK)
+            try:
+                chunk = fh.read(_CHUNK)
+            except OSError as exc:  # e.g. EIO on a failing disk: what was read so far is still good
+                self._counters.problem("tlog_read_error", f"log {self.path}: read error at offset "
+                                                          f"{self._base + self._pos + have}: {exc}; "
+                                                          "treated as the end of the file")
+                chunk = b""
             if not chunk:
                 self._eof = True
                 break

@@ -531,3 +531,18 @@ def test_python_crc_fallback_matches_fastcrc() -> None:
     data = bytes(range(256)) * 3
     assert tlog._crc16_python(data) == mavlink.mcrf4xx(data)
     assert tlog._crc16_python(b"\x42", 0x1234) == mavlink.mcrf4xx(b"\x42", 0x1234)
+
+
+def test_read_error_mid_file_keeps_what_was_read(tmp_path: Path, caplog_warn: pytest.LogCaptureFixture) -> None:
+    """A real EIO (reading /proc/self/mem at offset 0) after the first chunk: counted, the end of the log."""
+    recs = records(70_000)  # more than one chunk
+    path = write(tmp_path / "a.tlog", recs)
+    counters = Counters()
+    with TlogReader(path, counters) as reader, open("/proc/self/mem", "rb") as failing:
+        reader._fh.close()  # type: ignore[union-attr]
+        reader._fh = failing
+        got = list(reader)
+    assert 0 < len(got) < len(recs)
+    same_records(got, recs[:len(got)])
+    assert counters["tlog_read_error"] == 1
+    logged(caplog_warn, "tlog_read_error", "read error", "treated as the end of the file")
