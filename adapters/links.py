@@ -228,8 +228,10 @@ class _Transport:
             self._sock = None
 
     def _resolve(self, kind: socket.SocketKind) -> tuple[socket.AddressFamily, Any]:
-        family, _, _, _, sockaddr = socket.getaddrinfo(self.addr.host, self.addr.port, type=kind)[0]
-        return family, sockaddr
+        """IPv4 unless the host is an IPv6 literal, as mavutil: ``localhost`` must not become ::1
+        while SITL listens on 127.0.0.1."""
+        family = socket.AF_INET6 if ":" in self.addr.host else socket.AF_INET
+        return family, socket.getaddrinfo(self.addr.host, self.addr.port, family, kind)[0][4]
 
 
 class _Udp(_Transport):

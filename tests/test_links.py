@@ -149,7 +149,7 @@ def linked(kind: str, counters: Counters | None = None, **kw: Any) -> Iterator[t
         elif kind == "udpout":
             conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1)
             stack.callback(conn.close)
-            link = make(f"udpout:127.0.0.1:{conn.port.getsockname()[1]}")
+            link = make(f"udpout:localhost:{conn.port.getsockname()[1]}")  # IPv4, as the vehicle
             peer = mavutil_peer(conn)
             peer.collect(lambda ms: bool(gcs_heartbeats(ms)), "the first GCS heartbeat")  # now the vehicle knows where we are
         elif kind == "tcp":
