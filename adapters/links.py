@@ -132,8 +132,11 @@ class MavlinkFramer:
         msgs: list[Any] = []
         pos = 0
         while pos < len(buf):
-            found = _MAGIC.search(buf, pos)
-            start = len(buf) if found is None else found.start()
+            if buf[pos] == _V2 or buf[pos] == _V1:
+                start = pos  # the usual case: a packet right after the last one
+            else:
+                found = _MAGIC.search(buf, pos)
+                start = len(buf) if found is None else found.start()
             if start > pos:
                 self._fault("link_garbage", f"{start - pos} bytes that are not MAVLink")
                 pos = start
