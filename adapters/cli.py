@@ -76,8 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Connect to one or more MAVLink links and run detection every cycle on the "
                        "wall clock.  Stop with Ctrl-C or SIGTERM.")
     p.add_argument("--connect", metavar="URL", action="append", required=True,
-                   help="pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
-                   "serial:/dev/ttyX:BAUD (repeatable; each link is read on its own thread)")
+                   help="connection string: udpin:HOST:PORT (or udp:), udpout:HOST:PORT, tcp:HOST:PORT, "
+                   "tcpin:HOST:PORT, serial:/dev/ttyX:BAUD or /dev/ttyX:BAUD (repeatable; each link is read "
+                   "on its own thread)")
     p.add_argument("--record", metavar="OUT.tlog", help="record every packet received and sent to OUT.tlog")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
     _common(p)
