@@ -11,17 +11,17 @@ Track ids: ``sys:<sysid>`` for a vehicle's own GLOBAL_POSITION_INT, and
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 
-class Source(str, Enum):
+class Source(StrEnum):
     """Which kind of report a position came from."""
 
     GLOBAL_POSITION = "global_position_int"
     ADSB = "adsb_vehicle"
 
 
-class AltitudeKind(str, Enum):
+class AltitudeKind(StrEnum):
     """What an altitude is measured against."""
 
     MSL = "msl"  # GNSS / geometric altitude above mean sea level
