@@ -28,18 +28,22 @@ The screen (Eq. 1 and altitude layering).  A pair whose speeds are bounded by
 ``T_A`` if ``|dp| < D_hor + T_A (s_i + s_j)`` and ``|dz| < D_ver + T_A (w_i + w_j)``.
 With ``s <= v_mh`` this is Eq. 1, ``R_TA = 2 T_A v_mh + D_hor``; :func:`detect` tests
 each candidate pair against the bound of its own speeds, which is never looser.
+
 Candidates come from a uniform grid hash: "slow" tracks (horizontal speed
-``<= v_mh`` and ``|vs| <= v_mv``) are binned into cells of ``R_TA`` by
-``D_ver + 2 T_A v_mv`` (the altitude layers), sorted by cell, and only pairs in the
-same or neighbouring cells (each unordered pair once, through a half
-neighbourhood) are screened.  "Fast" tracks break the Eq. 1 assumption, so each of
-them is screened against every other track whose east coordinate is within its
-reach ``D_hor + T_A (s_fast + max s)`` (a vectorised sweep over the tracks sorted by x).  The screen bounds carry
-a small slack for rounding, so the screen never drops a pair that
-:func:`pair_intervals` would report: :func:`detect` returns exactly the pairs and
-intervals of :func:`detect_all_pairs` for any finite input.  The cost is about
-``N`` times the neighbourhood occupancy plus, per fast track, the tracks in its
-x-window (at most ``N``); never ``N^2`` while fast tracks are few.
+``<= v_mh`` and ``|vs| <= v_mv``) are binned into cells ``R_TA / 2`` wide and
+``D_ver + 2 T_A v_mv`` high (the altitude layers), sorted by cell, and only pairs
+within two cells horizontally and one layer vertically (each unordered pair once,
+through a half neighbourhood) are screened.  "Fast" tracks break the Eq. 1
+assumption, so each of them is screened against every track whose east coordinate
+is within its reach ``D_hor + T_A (s_fast + max s)`` (a vectorised sweep over the
+tracks sorted by east).
+
+The screen bounds carry a small slack for rounding, so the screen never drops a
+pair that :func:`pair_intervals` would report: :func:`detect` returns exactly the
+pairs and intervals of :func:`detect_all_pairs` for any finite input.  The cost is
+about ``N`` times the neighbourhood occupancy plus, per fast track, the tracks in
+its x-window (at most ``N``): not ``N^2`` while fast tracks are few.  See
+docs/detection.md.
 """
 
 from __future__ import annotations
@@ -146,9 +150,9 @@ def _empty_or_always(inside: np.ndarray) -> tuple[FloatArray, FloatArray]:
     return lo, -lo
 
 
-def _horizontal(dp: FloatArray, dv: FloatArray, d_m: float) -> tuple[FloatArray, FloatArray]:
+def _horizontal(dx: FloatArray, dy: FloatArray, vx: FloatArray, vy: FloatArray, d_m: float
+                ) -> tuple[FloatArray, FloatArray]:
     """Open interval (lo, hi) of ``|dp + dv t| < d_m`` per row; empty is (inf, -inf)."""
-    dx, dy, vx, vy = dp[:, 0], dp[:, 1], dv[:, 0], dv[:, 1]
     a = vx * vx + vy * vy
     b = dx * vx + dy * vy
     c = dx * dx + dy * dy - d_m * d_m
@@ -177,7 +181,7 @@ def _vertical(dz: FloatArray, dvz: FloatArray, d_m: float) -> tuple[FloatArray, 
     return lo, hi
 
 
-def pair_intervals(dp: FloatArray, dv: FloatArray, dz: FloatArray, dvz: FloatArray,
+def pair_intervals(dp: ArrayLike, dv: ArrayLike, dz: ArrayLike, dvz: ArrayLike,
                    params: DetectionParams) -> PairIntervals:
     """Conflict intervals of K pairs given their relative states.
 
@@ -185,22 +189,28 @@ def pair_intervals(dp: FloatArray, dv: FloatArray, dz: FloatArray, dvz: FloatArr
     (m/s), ``dz`` (K,) altitude difference (m), ``dvz`` (K,) climb-rate difference
     (m/s).  Rows with an empty ``horizontal ∩ vertical ∩ [0, T_A]`` are left out.
     """
+    dp, dv, dz, dvz = (np.asarray(a, dtype=np.float64) for a in (dp, dv, dz, dvz))
     k = dz.shape[0] if dz.ndim == 1 else -1
     if dp.shape != (k, 2) or dv.shape != (k, 2) or dvz.shape != (k,):
         raise ValueError(f"pair_intervals: expected dp (K, 2), dv (K, 2), dz (K,), dvz (K,); got "
                          f"{dp.shape}, {dv.shape}, {dz.shape}, {dvz.shape}")
+    return _intervals(dp[:, 0], dp[:, 1], dv[:, 0], dv[:, 1], dz, dvz, params)
+
+
+def _intervals(dx: FloatArray, dy: FloatArray, vx: FloatArray, vy: FloatArray, dz: FloatArray,
+               dvz: FloatArray, params: DetectionParams) -> PairIntervals:
+    """The per-pair math of :func:`pair_intervals` (and of both detectors), on columns."""
     t_a = params.lookahead_s
-    h_lo, h_hi = _horizontal(dp, dv, params.horizontal_separation_m)
+    h_lo, h_hi = _horizontal(dx, dy, vx, vy, params.horizontal_separation_m)
     v_lo, v_hi = _vertical(dz, dvz, params.vertical_separation_m)
     t_in = np.maximum(np.maximum(h_lo, v_lo), 0.0)
     t_out = np.minimum(np.minimum(h_hi, v_hi), t_a)
     hit = np.flatnonzero(t_in < t_out)  # strict: an interval that only touches is no conflict
-    dph, dvh = dp[hit], dv[hit]
-    a = dvh[:, 0] * dvh[:, 0] + dvh[:, 1] * dvh[:, 1]
-    b = dph[:, 0] * dvh[:, 0] + dph[:, 1] * dvh[:, 1]
+    dx, dy, vx, vy = dx[hit], dy[hit], vx[hit], vy[hit]
+    a = vx * vx + vy * vy
     moving = a > _EPS_SPEED2_M2PS2
-    t_cpa = np.clip(np.where(moving, -b / np.where(moving, a, 1.0), 0.0), 0.0, t_a)
-    d_cpa = np.hypot(dph[:, 0] + dvh[:, 0] * t_cpa, dph[:, 1] + dvh[:, 1] * t_cpa)
+    t_cpa = np.clip(np.where(moving, -(dx * vx + dy * vy) / np.where(moving, a, 1.0), 0.0), 0.0, t_a)
+    d_cpa = np.hypot(dx + vx * t_cpa, dy + vy * t_cpa)
     return PairIntervals(hit=hit, t_in_s=t_in[hit], t_out_s=t_out[hit], t_cpa_s=t_cpa, d_cpa_m=d_cpa)
 
 
@@ -277,9 +287,8 @@ def _assemble(parts: list[tuple[IntArray, IntArray, PairIntervals]], n: int, can
 def _evaluate(i: IntArray, j: IntArray, tr: _Tracks, params: DetectionParams
               ) -> tuple[IntArray, IntArray, PairIntervals]:
     """Run the interval math on pairs (i, j), i < j, from the original arrays."""
-    dp = np.stack((tr.x[j] - tr.x[i], tr.y[j] - tr.y[i]), axis=1)
-    dv = np.stack((tr.vx[j] - tr.vx[i], tr.vy[j] - tr.vy[i]), axis=1)
-    return i, j, pair_intervals(dp, dv, tr.z[j] - tr.z[i], tr.vz[j] - tr.vz[i], params)
+    return i, j, _intervals(tr.x[j] - tr.x[i], tr.y[j] - tr.y[i], tr.vx[j] - tr.vx[i], tr.vy[j] - tr.vy[i],
+                            tr.z[j] - tr.z[i], tr.vz[j] - tr.vz[i], params)
 
 
 def detect_all_pairs(pos_m: ArrayLike, vel_mps: ArrayLike, alt_m: ArrayLike, vs_mps: ArrayLike,
