@@ -7,7 +7,6 @@ import logging
 import os
 import select
 import socket
-import stat
 import threading
 import time
 import tty
@@ -203,12 +202,8 @@ def test_not_a_link(url: str) -> None:
     assert url in str(err.value)
 
 
-def test_an_executable_path_is_refused_not_run(tmp_path: Path) -> None:
-    marker = tmp_path / "ran"
-    script = tmp_path / "bin" / "vehicle"
-    script.parent.mkdir()
-    script.write_text(f"#!/bin/sh\ntouch {marker}\n")
-    script.chmod(script.stat().st_mode | stat.S_IXUSR)
+def test_an_executable_path_is_refused_not_run(script_under_bin: tuple[Path, Path]) -> None:
+    script, marker = script_under_bin
     for url in (str(script), f"serial:{script}"):
         with pytest.raises(LinkError, match=str(script)):
             MavlinkLink(url, lambda p: None, ManualClock(T0), Counters()).start()

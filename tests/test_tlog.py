@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import os
 import random
-import stat
 import struct
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -500,13 +499,9 @@ def test_tlog_behind_more_than_the_sniffed_head_of_garbage(tmp_path: Path) -> No
     not_a_tlog(path, "not a tlog")
 
 
-def test_path_with_bin_is_never_executed(tmp_path: Path) -> None:
+def test_path_with_bin_is_never_executed(script_under_bin: tuple[Path, Path]) -> None:
     """mavutil.mavlink_connection would run this; the reader opens it as a file and refuses it."""
-    marker = tmp_path / "executed"
-    script = tmp_path / "bin" / "evil"
-    script.parent.mkdir()
-    script.write_text(f"#!/bin/sh\ntouch {marker}\n")
-    script.chmod(script.stat().st_mode | stat.S_IXUSR)
+    script, marker = script_under_bin
     not_a_tlog(script, "not a tlog", "text file")
     assert "/bin/" in str(script) and not marker.exists()
 
