@@ -20,6 +20,7 @@ from gcs.resolver import (
     Problem,
     ResolverParams,
     UavState,
+    flying_on_min_separation,
     make_resolver,
     parse_scenario,
     plan_min_separation,
@@ -86,6 +87,7 @@ def test_intruder_avoided() -> None:
     assert plan.feasible
     _check_plan(problem, plan)
     # the intruder did constrain the plan: flying on at 10 m/s would have met it
+    assert flying_on_min_separation(problem) == pytest.approx(0.0, abs=1e-6)
     assert sampled_min_separation(straight, _straight_plan(straight)) < 1000.0
 
 
@@ -100,7 +102,7 @@ def _straight_plan(problem: Problem) -> Plan:
 @pytest.mark.parametrize("seed", range(5))
 def test_table1_improved_plus_is_conflict_free_with_low_delay(seed: int) -> None:
     problem = _table1()
-    assert sampled_min_separation(problem, _straight_plan(problem)) < 1000.0  # Table 1 is a conflict
+    assert flying_on_min_separation(problem) < 1000.0  # Table 1 is a conflict (Fig. 5)
     plan = ImprovedPlusACO().solve(problem, seed=seed)
     assert plan.feasible
     assert plan.total_delay_m < 1000.0
@@ -193,3 +195,26 @@ def test_priority_weights_the_objective() -> None:
 def test_unknown_algorithm() -> None:
     with pytest.raises(ValueError, match="unknown algorithm"):
         make_resolver("greedy")
+
+
+def _circle(n: int) -> Problem:
+    """n UAVs on a 9 km circle, each bound for the opposite point: all meet at the centre together."""
+    uavs = []
+    for i in range(n):
+        c, s = math.cos(2 * math.pi * i / n), math.sin(2 * math.pi * i / n)
+        uavs.append(_uav(f"C{i}", (9000 + 9000 * c, 9000 + 9000 * s), (9000 - 9000 * c, 9000 - 9000 * s)))
+    return Problem(tuple(uavs))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_local_search_resolves_what_the_colony_alone_does_not(seed: int) -> None:
+    from gcs.resolver.aco import ColonyResolver, Variant
+
+    problem = _circle(8)
+    assert flying_on_min_separation(problem) == pytest.approx(0.0, abs=1e-6)
+    alone = ColonyResolver(Variant("no-polish", heuristic="progress", ranked=True)).solve(problem, seed=seed)
+    plan = ImprovedPlusACO().solve(problem, seed=seed)
+    # the colony alone is left in conflict (seed 1) or with kilometres of delay (seed 2)
+    assert not alone.feasible or alone.total_delay_m > 1000.0
+    assert plan.feasible and plan.total_delay_m < 1000.0
+    _check_plan(problem, plan)

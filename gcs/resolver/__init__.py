@@ -10,7 +10,7 @@ from +x/east).
 from gcs.resolver.aco import ALGORITHMS, BasicACO, ImprovedACO, ImprovedPlusACO, make_resolver
 from gcs.resolver.model import Intruder, Plan, Problem, Resolver, ResolverParams, UavPlan, UavState
 from gcs.resolver.scenario import parse_scenario
-from gcs.resolver.separation import plan_min_separation, segment_min_distance
+from gcs.resolver.separation import flying_on_min_separation, plan_min_separation, segment_min_distance
 
 __all__ = [
     "ALGORITHMS",
@@ -24,6 +24,7 @@ __all__ = [
     "ResolverParams",
     "UavPlan",
     "UavState",
+    "flying_on_min_separation",
     "make_resolver",
     "parse_scenario",
     "plan_min_separation",

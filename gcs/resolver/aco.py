@@ -217,13 +217,13 @@ def _best_of(geom: Geometry, params: ResolverParams, rollout: _Rollout) -> tuple
     return _Best(rollout.choice[i], bool(conflict[i]), float(objective[i]), float(score[i])), order, score
 
 
-def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray) -> tuple[IntArray, IntArray]:
+def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray, window: int) -> tuple[IntArray, IntArray]:
     """Joint plans one local move away from ``choice`` (steps, n): (N, steps, n) and each one's first changed step.
 
     Moves, for one UAV on steps where ``movable`` (steps, n): any other manoeuvre at one step; a
-    turn at step k shifted by one yaw and the opposite shift at a later step j (the
-    heading after j is unchanged: a jog); a speed one level up at step k and one down at
-    step j (or the reverse: a time shift).
+    turn at step k shifted by one yaw and the opposite shift at a later step j <= k + window
+    (the heading after j is unchanged: a jog); a speed one level up at step k and one down
+    at step j (or the reverse: a time shift).
     """
     s_count = geom.k // 3
     turn, speed = choice // s_count, choice % s_count
@@ -231,6 +231,8 @@ def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray) -> tuple[I
     singles = (np.repeat(i, geom.k), np.repeat(k, geom.k), np.tile(np.arange(geom.k), k.size))
     moves = [(singles[0], singles[1], singles[2], singles[1], singles[2])]
     k1, k2 = np.triu_indices(geom.steps, 1)
+    near = k2 - k1 <= window
+    k1, k2 = k1[near], k2[near]
     for uav in range(geom.n):
         both = movable[k1, uav] & movable[k2, uav]
         a, b = k1[both], k2[both]
@@ -256,10 +258,12 @@ def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray) -> tuple[I
 def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Callable[[], bool]) -> _Best:
     """Local search: move to the best of :func:`_neighbours` while that improves.
 
-    While the plan is not conflict-free only the UAVs of its conflicting pairs move.  A
-    neighbour is flown only from its first changed step on (the prefix is the base plan's).
+    While the plan is not conflict-free only the UAVs of its conflicting pairs move (with
+    two-step moves of any span); once it is, every UAV may, with two-step moves spanning at
+    most ``local_search_window`` steps.  A neighbour is flown only from its first changed
+    step on (the prefix is the base plan's).
     """
-    ia, ib = np.triu_indices(geom.n, 1)
+    ia, ib = geom.pair_a, geom.pair_b
     for _ in range(params.local_search_rounds):
         if (not best.conflict and best.objective <= 0.0) or out_of_time():
             break
@@ -272,7 +276,8 @@ def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Ca
             in_conflict[ia[uav_pairs]] = in_conflict[ib[uav_pairs]] = True
             in_conflict |= hit[ia.size:].reshape(geom.n, -1).any(axis=1)  # UAV-intruder pairs
             movable &= in_conflict
-        neigh, first = _neighbours(geom, best.choice, movable)
+        window = geom.steps if best.conflict else params.local_search_window
+        neigh, first = _neighbours(geom, best.choice, movable, window)
         cand = best
         for k in np.unique(first):
             rows = neigh[first == k]

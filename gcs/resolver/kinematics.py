@@ -53,6 +53,8 @@ class Geometry:
     steps: int
     step_s: float
     separation_m: float
+    pair_a: IntArray  # (n (n - 1) / 2,) the UAV pairs i < j, np.triu_indices order
+    pair_b: IntArray
 
     @classmethod
     def from_problem(cls, problem: Problem) -> Geometry:
@@ -60,6 +62,7 @@ class Geometry:
         speeds = np.asarray(p.speeds_mps, dtype=float)
         yaw = np.deg2rad(p.yaw_deg)
         turns = np.array([-yaw, 0.0, yaw])
+        pair_a, pair_b = np.triu_indices(len(problem.uavs), 1)
         return cls(
             start_m=to_complex([u.start_m for u in problem.uavs]),
             goal_m=to_complex([u.goal_m for u in problem.uavs]),
@@ -72,6 +75,8 @@ class Geometry:
             steps=p.steps,
             step_s=p.step_s,
             separation_m=p.separation_m,
+            pair_a=pair_a,
+            pair_b=pair_b,
         )
 
     @property

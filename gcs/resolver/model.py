@@ -57,6 +57,7 @@ class ResolverParams:
     delay_floor_m: float = 100.0  # deposit is Q / (f + floor): a zero-delay plan deposits finitely
     violation_weight: float = 10.0  # best-effort score = objective + weight * separation shortfall
     local_search_rounds: int = 30  # improved+: at most this many local-search moves per polish
+    local_search_window: int = 5  # improved+: longest span (steps) of a two-step move on a conflict-free plan
     polish_after: int = 10  # improved+: polish the best plan once it has stood this many iterations
 
     def __post_init__(self) -> None:
@@ -80,6 +81,7 @@ class ResolverParams:
             "delay_floor_m": (self.delay_floor_m > 0, "must be > 0"),
             "violation_weight": (self.violation_weight >= 0, "must be >= 0"),
             "local_search_rounds": (self.local_search_rounds >= 0, "must be >= 0"),
+            "local_search_window": (self.local_search_window >= 1, "must be >= 1"),
             "polish_after": (self.polish_after >= 0, "must be >= 0"),
         }
         for f in fields(self):

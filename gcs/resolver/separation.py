@@ -37,7 +37,7 @@ def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArra
     Columns: the UAV pairs ``i < j`` in ``np.triu_indices`` order, then UAV ``i`` against
     intruder ``j``, ``i`` major.
     """
-    ia, ib = np.triu_indices(geom.n, 1)
+    ia, ib = geom.pair_a, geom.pair_b
     d = segment_min_distance(pos_m[:, ia] - pos_m[:, ib], vel_mps[:, ia] - vel_mps[:, ib],
                              np.minimum(t_end_s[:, ia], t_end_s[:, ib]))
     d = np.where(present[:, ia] & present[:, ib], d, np.inf)
@@ -46,7 +46,7 @@ def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArra
         return d
     intr_pos = geom.intruder_start_m + geom.intruder_velocity_mps * (step * geom.step_s)  # (q,)
     d_x = segment_min_distance(pos_m[:, :, None] - intr_pos, vel_mps[:, :, None] - geom.intruder_velocity_mps,
-                               np.broadcast_to(t_end_s[:, :, None], (*t_end_s.shape, q)))
+                               t_end_s[:, :, None])
     d_x = np.where(present[:, :, None], d_x, np.inf).reshape(pos_m.shape[0], -1)
     return np.concatenate([d, d_x], axis=1)
 
@@ -78,4 +78,14 @@ def plan_step_min_distances(problem: Problem, plan: Plan) -> FloatArray:
 def plan_min_separation(problem: Problem, plan: Plan) -> float:
     """The continuous minimum separation of a plan over all pairs and the whole horizon."""
     d = plan_step_min_distances(problem, plan)
+    return float(d.min()) if d.size else float("inf")
+
+
+def flying_on_min_separation(problem: Problem) -> float:
+    """The minimum separation if nobody manoeuvres (Fig. 5): every UAV flies on at its current
+    heading and speed for the whole horizon, goals ignored; intruders as always."""
+    geom = Geometry.from_problem(problem)
+    vel = np.array([u.speed_mps for u in problem.uavs]) * np.exp(1j * geom.heading0_rad)
+    horizon = np.full((1, geom.n), problem.params.horizon_s)
+    d = pair_min_distances(geom, geom.start_m[None], vel[None], horizon, np.ones((1, geom.n), dtype=bool), 0)
     return float(d.min()) if d.size else float("inf")
