@@ -73,20 +73,46 @@ def same(a: Conflicts, b: Conflicts) -> bool:
 
 
 def ms(t: float) -> str:
-    return f"{t * 1e3:,.1f}" if t < 10 else f"{t * 1e3:,.0f}"
+    return f"{t * 1e3:,.1f}" if t < 1 else f"{t * 1e3:,.0f}"
 
 
-def row(label: str, n: int, snapshot: Tracks, params: DetectionParams, repeat: int, all_pairs: bool) -> str:
+@dataclass(frozen=True)
+class Row:
+    line: str
+    ours: Timing
+    ref: Timing | None
+
+
+def row(label: str, snapshot: Tracks, params: DetectionParams, repeat: int, all_pairs: bool) -> Row:
     ours = timed(lambda: detect(*snapshot, params), repeat)
+    ref = None
     cells = [label, f"{ours.result.candidates:,}", f"{len(ours.result):,}", ms(ours.wall_s), ms(ours.cpu_s)]
     if all_pairs:
         ref = timed(lambda: detect_all_pairs(*snapshot, params), min(repeat, 3))
-        cells += [ms(ref.wall_s), f"{ref.wall_s / ours.wall_s:,.0f}x", "yes" if same(ours.result, ref.result) else "**NO**"]
+        cells += [ms(ref.wall_s), ms(ref.cpu_s), f"{ref.cpu_s / ours.cpu_s:,.0f}x",
+                  "yes" if same(ours.result, ref.result) else "**NO**"]
     else:
-        cells += ["-", "-", "-"]
+        cells += ["-", "-", "-", "-"]
     line = "| " + " | ".join(cells) + " |"
     print(line, file=sys.stderr, flush=True)
-    return line
+    return Row(line, ours, ref)
+
+
+def verdict(rows: dict[int, Row]) -> str:
+    """The two targets, as measured in this run."""
+    out = []
+    if 10_000 in rows:
+        t = rows[10_000].ours
+        out.append(f"10,000 tracks: {ms(t.wall_s)} ms wall, {ms(t.cpu_s)} ms CPU a cycle (target <= 50 ms: "
+                   f"{'met' if t.wall_s <= 0.05 else 'MISSED'})")
+    ref = rows[5000].ref if 5000 in rows else None
+    if ref is not None:
+        ours, up = rows[5000].ours, ref.cpu_s / rows[5000].ours.cpu_s
+        ok = up >= 20 and same(ours.result, ref.result)
+        out.append(f"5,000 tracks: {up:,.0f}x faster than all-pairs in CPU time, {ref.wall_s / ours.wall_s:,.0f}x "
+                   f"in wall time, same conflict set: {same(ours.result, ref.result)} (target >= 20x: "
+                   f"{'met' if ok else 'MISSED'})")
+    return "; ".join(out) + "." if out else ""
 
 
 def main() -> None:
@@ -100,13 +126,13 @@ def main() -> None:
     params = DetectionParams.from_config(cfg)
     load_before = load()
     table = ["| tracks | candidates | conflicts | `detect` ms (wall) | `detect` ms (CPU) "
-             "| all-pairs ms (wall) | speed-up | same set |",
-             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | :---: |"]
-    for n in args.sizes:
-        table.append(row(f"{n:,}", n, tracks(n), params, args.repeat, n <= args.all_pairs_max))
+             "| all-pairs ms (wall) | all-pairs ms (CPU) | speed-up (CPU) | same set |",
+             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | :---: |"]
+    rows = {n: row(f"{n:,}", tracks(n), params, args.repeat, n <= args.all_pairs_max) for n in args.sizes}
     n_fast = 10_000
-    table.append(row(f"{n_fast:,}, 1 % at 100-250 m/s", n_fast, tracks(n_fast, fast_share=0.01), params,
-                     args.repeat, n_fast <= args.all_pairs_max))
+    fast = row(f"{n_fast:,}, 1 % at 100-250 m/s", tracks(n_fast, fast_share=0.01), params, args.repeat,
+               n_fast <= args.all_pairs_max)
+    table += [r.line for r in rows.values()] + [fast.line]
     load_after = load()
     command = "python bench/bench_detection.py" + ("" if args.sizes == list(SIZES) else
                                                    " --sizes " + " ".join(map(str, args.sizes)))
@@ -122,9 +148,10 @@ def main() -> None:
         f"{cfg.vertical_separation_m:g} m, T_A {cfg.lookahead_s:g} s, v_mh {cfg.max_horizontal_speed_mps:g} m/s, "
         f"v_mv {cfg.max_vertical_speed_mps:g} m/s (R_TA = {params.screen_radius_m:g} m, layer "
         f"{params.layer_height_m:g} m). Median of {args.repeat} cycles after a warm-up (the all-pairs "
-        f"reference: median of {min(args.repeat, 3)}); speed-up on wall time. \"candidates\" are the pairs that "
+        f"reference: median of {min(args.repeat, 3)}); speed-up on CPU time. \"candidates\" are the pairs that "
         "pass the screen; \"same set\": same pairs, intervals within 1e-9.", "",
         *table, "",
+        verdict(rows), "",
         "Targets: 10,000 tracks <= 50 ms a cycle; at 5,000 tracks >= 20x faster than all-pairs with the same "
         "conflict set. For scale, BlueSky's all-pairs state-based detector takes about 1 s a call at 5,000 "
         "aircraft in C++, 9 s in numpy. The all-pairs reference is chunked numpy over all N(N-1)/2 pairs "
