@@ -124,6 +124,15 @@ def per_uav(problem: Problem, results: dict[str, list[Run]], plain: dict[str, li
     return rows
 
 
+def verdict(runs: list[Run]) -> str:
+    """Issue 3's targets on Table 1, met or not."""
+    checks = [(all(r.plan.feasible for r in runs), "conflict-free in every run"),
+              (statistics.mean(r.plan.total_delay_m for r in runs) < 1000.0,
+               "mean total delay under 1 km (BlueSky's MVP resolver leaves 1.06 km)"),
+              (statistics.median(r.wall_s for r in runs) < 1.0, "median solve under 1 s (wall clock)")]
+    return "; ".join(f"{'meets' if ok else 'MISSES'} {what}" for ok, what in checks) + "."
+
+
 def full_budget(problem: Problem, runs: int) -> list[str]:
     """Every algorithm for the whole C_max = 200 iterations (patience 0), as the seed times its runs."""
     params = replace(problem.params, patience=0)
@@ -231,6 +240,7 @@ def main() -> None:
              "the scenario's parameters (the seed's: M = 80 ants, rho = 0.3, Q = 100, C_max = 200, 20 steps of 90 s, "
              "yaw 30 deg, speeds 5/10/15 m/s, separation 1 km) and our defaults for the rest (docs/resolver.md).", ""]
     plain: dict[str, list[Run]] | None = None
+    targets = ""
     for (title, file), tag in zip(SCENARIOS.items(), ("table1", "priority"), strict=True):
         problem = parse_scenario((ROOT / "sitl_fixtures" / "scenarios" / file).read_text(), file)
         results = {name: run_all(problem, name, args.runs) for name in ALGORITHMS}
@@ -239,6 +249,7 @@ def main() -> None:
                   f"Flying on (no resolution, Fig. 5): minimum separation {flying_on_min_separation(problem):.0f} m.",
                   "", *table(results, problem.params.separation_m), ""]
         if plain is None:
+            targets = verdict(results["improved+"])
             lines += [*relative(results), "", "Full C_max runs (no early stop), same seeds:", "",
                       *full_budget(problem, args.runs), ""]
         lines += [*per_uav(problem, results, plain), "", f"![convergence, {title}](img/{png.name})", ""]
@@ -248,6 +259,14 @@ def main() -> None:
             plot_convergence(results, f"{title}: best objective per iteration, mean ± 1 std", png,
                              problem.params.iterations)
         print("\n".join(lines[-12:]), file=sys.stderr, flush=True)
+    lines += ["Reading the Table 1 figures:", "",
+              "* `improved` (the seed's algorithm, as we read it) cuts the delay against `basic` by about a third, "
+              "where the seed reports 58 %. It does not save time here. Per iteration both cost the same (the "
+              "angle information is a few array operations). With early stopping, `improved` runs longer because "
+              "it keeps finding better plans, where `basic` stalls. The seed's time saving is not reproduced.",
+              f"* `improved+` (ours: the progress heuristic and a local search, docs/resolver.md): {targets}",
+              "* Every plan's minimum separation is re-checked by `plan_min_separation`, which re-derives the "
+              "segments from the plan's points and speeds.", ""]
     lines += ["### Harder geometries (`improved+`, default parameters, "
               f"seeds 0..{args.harder_runs - 1})", "", *harder(args.harder_runs), ""]
     lines += [f"Load average {load_before} before, {load()} after (the machine is shared with other jobs: wall "
