@@ -114,8 +114,9 @@ class Conflicts:
     """The conflicting pairs of one snapshot, sorted by (i, j), with i < j.
 
     Times are relative to the snapshot time: ``0 <= t_in_s < t_out_s <= T_A``;
-    ``t_cpa_s`` is the horizontal time of closest approach clamped to ``[0, T_A]``
-    and ``d_cpa_m`` the horizontal distance then.  ``candidates`` counts the pairs
+    ``t_cpa_s`` is the horizontal time of closest approach of the extrapolated tracks
+    (0 when they are already diverging; it may lie beyond T_A, as the conflict's CPA
+    need not fall inside the look-ahead) and ``d_cpa_m`` the horizontal distance then.  ``candidates`` counts the pairs
     that passed the screen (all N(N-1)/2 for :func:`detect_all_pairs`).
     The arrays are read-only.
     """
@@ -209,7 +210,8 @@ def _intervals(dx: FloatArray, dy: FloatArray, vx: FloatArray, vy: FloatArray, d
     dx, dy, vx, vy = dx[hit], dy[hit], vx[hit], vy[hit]
     a = vx * vx + vy * vy
     moving = a > _EPS_SPEED2_M2PS2
-    t_cpa = np.clip(np.where(moving, -(dx * vx + dy * vy) / np.where(moving, a, 1.0), 0.0), 0.0, t_a)
+    # Not clipped to T_A: a distance at the horizon would read as a (wrong) miss distance.
+    t_cpa = np.maximum(np.where(moving, -(dx * vx + dy * vy) / np.where(moving, a, 1.0), 0.0), 0.0)
     d_cpa = np.hypot(dx + vx * t_cpa, dy + vy * t_cpa)
     return PairIntervals(hit=hit, t_in_s=t_in[hit], t_out_s=t_out[hit], t_cpa_s=t_cpa, d_cpa_m=d_cpa)
 

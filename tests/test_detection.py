@@ -169,8 +169,9 @@ def test_conflict_beginning_exactly_at_lookahead_none() -> None:
 
 
 def test_conflict_running_past_lookahead_is_clipped() -> None:
-    # (57.5, 67.5) -> [57.5, 60]; CPA at 62.5 clamped to 60, where the distance is 50 m
-    assert one(two((1250, 0), (-20, 0))) == pytest.approx((57.5, 60, 60, 50), abs=1e-9)
+    # (57.5, 67.5) -> [57.5, 60]; the CPA itself, at 62.5 s and 0 m, is reported as predicted
+    # (beyond T_A: the distance at the horizon would be a misleading miss distance)
+    assert one(two((1250, 0), (-20, 0))) == pytest.approx((57.5, 60, 62.5, 0), abs=1e-9)
 
 
 def test_diverging_none(base: dict) -> None:
@@ -193,10 +194,11 @@ def test_vertical_boundary_now_and_separating_none() -> None:
 
 @pytest.mark.parametrize("heading_deg", [0.0, 45.0, 100.0, 225.0])  # counter-clockwise from east
 def test_worst_case_of_eq1_is_found(heading_deg: float) -> None:
-    # both at v_mh head-on, R_TA - 1 m apart: |3699 - 60 t| < 100 -> (59.98, 63.3) -> [59.98, 60]
+    # both at v_mh head-on, R_TA - 1 m apart: |3699 - 60 t| < 100 -> (59.98, 63.3) -> [59.98, 60];
+    # they meet (CPA 0 m) at 3699 / 60 = 61.65 s, beyond the look-ahead
     u = np.array([math.cos(math.radians(heading_deg)), math.sin(math.radians(heading_deg))])
     got = one(two(tuple(3699.0 * u), tuple(-60.0 * u), base_v=tuple(30.0 * u)))
-    assert got == pytest.approx((3599 / 60, 60, 60, 99), abs=1e-9)
+    assert got == pytest.approx((3599 / 60, 60, 3699 / 60, 0), abs=1e-9)
 
 
 @pytest.mark.parametrize("axis", [(1.0, 0.0), (0.0, -1.0)])
@@ -447,9 +449,9 @@ def test_intervals_against_sampled_trajectories() -> None:
         outside = (t < t_in) | (t > t_out)
         assert not np.any(strictly_in_zone & outside), f"t={t}: in zone but not reported"
     # and the closest approach is where the sampled horizontal distance is smallest
-    ts = np.linspace(0.0, TA, 6001)
     for a, b, t_cpa, d_cpa in zip(c.i, c.j, c.t_cpa_s, c.d_cpa_m, strict=True):
+        ts = np.linspace(0.0, 2.0 * max(TA, t_cpa), 6001)  # the CPA may lie beyond T_A
         d = np.hypot(*((pos[b] - pos[a])[:, None] + (vel[b] - vel[a])[:, None] * ts))
         assert d.min() >= d_cpa - 1e-9
         assert d_cpa == pytest.approx(np.hypot(*((pos[b] - pos[a]) + (vel[b] - vel[a]) * t_cpa)), abs=1e-9)
-        assert abs(ts[d.argmin()] - t_cpa) <= 0.01 + 1e-9 or d.min() - d_cpa < 1e-6
+        assert abs(ts[d.argmin()] - t_cpa) <= ts[1] + 1e-9 or d.min() - d_cpa < 1e-6
