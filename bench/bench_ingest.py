@@ -21,16 +21,13 @@ from __future__ import annotations
 import argparse
 import datetime
 import math
-import platform
 import random
-import re
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
-from importlib import metadata
 from pathlib import Path
+
+from benchdoc import DOC, emit, load, machine
 
 from adapters.decode import Translator
 from adapters.mav import mavlink, mavutil
@@ -43,7 +40,6 @@ from gcs.tracks import TrackStore
 LAT0_DEG, LON0_DEG = 47.3977, 8.5455
 STATION = StationConfig(lat_deg=LAT0_DEG, lon_deg=LON0_DEG, alt_m=400.0)
 T0 = 1_700_000_000.0
-DOC = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 SECTION = "## Ingest"
 
 # Share of each message type in the log (a real one is mostly attitude and status).
@@ -161,25 +157,6 @@ def best_rate(run: Callable[[], int], repeat: int) -> float:
     return n / best
 
 
-def machine() -> str:
-    cpu = "?"
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        cpu = re.search(r"Model name:\s*(.+)", lscpu).group(1).strip()  # type: ignore[union-attr]
-    except (OSError, AttributeError):
-        pass
-    nproc = subprocess.run(["nproc"], capture_output=True, text=True, check=False).stdout.strip()
-    return (f'{nproc}-core "{cpu}" (`nproc` = {nproc}), Python {platform.python_version()}, '
-            f"pymavlink {metadata.version('pymavlink')} with fastcrc {metadata.version('fastcrc')}")
-
-
-def load() -> str:
-    try:
-        return Path("/proc/loadavg").read_text().split()[0]
-    except OSError:
-        return "?"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--records", type=int, default=300_000)
@@ -211,7 +188,7 @@ def main() -> None:
     text = "\n".join([
         SECTION, "",
         f"`python bench/bench_ingest.py --records {args.records} --repeat {args.repeat}` (best of {args.repeat}), "
-        f"{datetime.date.today().isoformat()}, {machine()}. Load average {load_before} before, {load_after} "
+        f"{datetime.date.today().isoformat()}, {machine('pymavlink', 'fastcrc')}. Load average {load_before} before, {load_after} "
         "after (the machine is shared with other jobs; the loops run interleaved in one process, so the ratios "
         "are steadier than the rates).", "",
         f"One tlog of {args.records:,} records ({size_mb:.1f} MB): {mix}; 50 vehicles, 500 ADS-B aircraft "
@@ -224,21 +201,7 @@ def main() -> None:
         "pymavlink's byte-stream parser (`parse_char`), which is why it is much slower than the bare decode.",
         "",
     ])
-    print(text)
-    if args.write:
-        write_section(text)
-        print(f"updated {DOC}", file=sys.stderr)
-
-
-def write_section(text: str) -> None:
-    """Replace (or append) the ``## Ingest`` section of docs/benchmarks.md, keeping the others."""
-    doc = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
-    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
-    if pattern.search(doc):
-        doc = pattern.sub(lambda _: text + "\n", doc, count=1)
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text
-    DOC.write_text(doc.rstrip("\n") + "\n")
+    emit(SECTION, text, args.write)
 
 
 if __name__ == "__main__":
