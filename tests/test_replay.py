@@ -148,3 +148,33 @@ def test_print_config_resolves_file_env_and_flags() -> None:
     assert cfg.detection.horizontal_separation_m == 1000.0  # file
     assert cfg.detection.confirm_cycles == 5  # environment
     assert cfg.detection.cycle_s == 0.5  # flag
+
+
+def test_corrupt_copy_of_a_log_loses_no_valid_data(tmp_path: Path) -> None:
+    """Garbage between records, a record with a broken CRC and a cut-off last record: the events
+    are those of the clean log, and each problem is counted."""
+    clean = (LOGS / "seed4.tlog").read_bytes()
+    from adapters.tlog import TlogReader
+
+    with TlogReader(LOGS / "seed4.tlog", Counters()) as reader:
+        ends = []
+        pos = 0
+        for rec in reader:
+            pos += 8 + len(rec.packet)
+            ends.append(pos)
+    cut_a, cut_b = ends[len(ends) // 3], ends[2 * len(ends) // 3]
+    heartbeat_end = next(e for e, s in zip(ends[1:], ends, strict=False) if e - s == 8 + 21)  # a HEARTBEAT
+    broken = bytearray(clean[:heartbeat_end])
+    broken[-1] ^= 0xFF  # that heartbeat's CRC (heartbeats only refresh identity: no position is lost)
+    corrupt = (bytes(broken) + clean[heartbeat_end:cut_a] + b"\xfd\x00garbage\xfe\x11" * 7 + clean[cut_a:cut_b]
+               + bytes(range(256)) + clean[cut_b:] + clean[ends[-2]:ends[-1] - 5])  # last: cut off
+    path = tmp_path / "corrupt.tlog"
+    path.write_bytes(corrupt)
+    cfg = canned_config("seed4")
+    want, _ = run_replay(LOGS / "seed4.tlog", cfg)
+    got, counters = run_replay(path, cfg)
+    assert strip_summary(got) == strip_summary(want)
+    assert got[-1]["reports"] == want[-1]["reports"]
+    c = counters.as_dict()
+    assert c.get("tlog_garbage", 0) + c.get("bad_crc", 0) >= 3, c
+    assert c.get("tlog_truncated", 0) == 1, c
