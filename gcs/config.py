@@ -21,9 +21,14 @@ from gcs.errors import ConfigError
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
-       optional: bool = False, doc: str = "") -> Any:
-    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open,
-                                            "optional": optional, "doc": doc})
+       optional: bool = False, doc: str = "", kind: str | None = None,
+       choices: tuple[str, ...] | None = None) -> Any:
+    meta: dict[str, Any] = {"lo": lo, "hi": hi, "lo_open": lo_open, "optional": optional, "doc": doc}
+    if kind is not None:
+        meta["kind"] = kind
+    if choices is not None:
+        meta["choices"] = choices
+    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
@@ -67,32 +72,64 @@ class InputConfig:
 
 
 @dataclass(frozen=True)
+class FleetConfig:
+    """The vehicles gcs controls.
+
+    gcs plans manoeuvres for these (and, from the guided-command issue, commands them);
+    it never commands any other system.  Every other track — ADS-B traffic and vehicles
+    not listed — is non-cooperative: predicted at constant velocity and kept clear of.
+    """
+
+    sysids: tuple[int, ...] = _f((), lo=1, hi=255, kind="ints", doc="MAVLink system ids of our vehicles")
+
+
+@dataclass(frozen=True)
 class Config:
     station: StationConfig = field(default_factory=StationConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
     input: InputConfig = field(default_factory=InputConfig)
+    fleet: FleetConfig = field(default_factory=FleetConfig)
 
 
 _ALIASES: dict[str, dict[str, str]] = {"station": {"lat": "lat_deg", "lon": "lon_deg"}}
 
-def _coerce(key: str, fld: dataclasses.Field[Any], value: Any, source: str) -> Any:
-    meta = fld.metadata
-    if value is None:
-        if meta.get("optional"):
-            return None
-        raise ConfigError(key, "must be set", source)
-    want_int = fld.default is not None and type(fld.default) is int
-    if isinstance(value, str):  # from the environment or --set
-        text = value.strip()
-        if meta.get("optional") and text.lower() in ("", "auto", "none"):
-            return None
+def _kind(fld: dataclasses.Field[Any]) -> str:
+    """What a key holds, from its metadata or its default: bool, int, float, str, ints, floats."""
+    if "kind" in fld.metadata:
+        return str(fld.metadata["kind"])
+    d = fld.default
+    if isinstance(d, tuple):
+        return "ints" if d and all(type(x) is int for x in d) else "floats"
+    return {bool: "bool", int: "int", str: "str"}.get(type(d), "float")
+
+
+_WANT = {"bool": "true or false", "int": "an integer", "float": "a number", "str": "a string",
+         "ints": "a list of integers", "floats": "a list of numbers"}
+
+
+def _scalar(key: str, kind: str, value: Any, meta: Mapping[str, Any], source: str) -> Any:
+    want = _WANT[kind]
+    if isinstance(value, str) and kind != "str":  # from the environment or --set
+        text = value.strip().lower()
         try:
-            value = int(text) if want_int else float(text)
-        except ValueError:
-            raise ConfigError(key, f"expected {'an integer' if want_int else 'a number'}, got {value!r}", source) from None
+            value = {"true": True, "false": False}[text] if kind == "bool" else (
+                int(text) if kind == "int" else float(text))
+        except (KeyError, ValueError):
+            raise ConfigError(key, f"expected {want}, got {value!r}", source) from None
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"expected {want}, got {value!r}", source)
+        return value
+    if kind == "str":
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected {want}, got {value!r}", source)
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(key, f"expected one of {', '.join(choices)}, got {value!r}", source)
+        return value
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(key, f"expected {'an integer' if want_int else 'a number'}, got {value!r}", source)
-    if want_int:
+        raise ConfigError(key, f"expected {want}, got {value!r}", source)
+    if kind == "int":
         if isinstance(value, float):
             if not value.is_integer():
                 raise ConfigError(key, f"expected an integer, got {value!r}", source)
@@ -107,6 +144,25 @@ def _coerce(key: str, fld: dataclasses.Field[Any], value: Any, source: str) -> A
     if hi is not None and value > hi:
         raise ConfigError(key, f"must be <= {hi}, got {value!r}", source)
     return value
+
+
+def _coerce(key: str, fld: dataclasses.Field[Any], value: Any, source: str) -> Any:
+    meta = fld.metadata
+    if value is None or (meta.get("optional") and isinstance(value, str)
+                         and value.strip().lower() in ("", "auto", "none")):
+        if meta.get("optional"):
+            return None
+        raise ConfigError(key, "must be set", source)
+    kind = _kind(fld)
+    if kind not in ("ints", "floats"):
+        return _scalar(key, kind, value, meta, source)
+    if isinstance(value, str):  # "5,10,15" or "[5, 10, 15]" from the environment or --set
+        text = value.strip().removeprefix("[").removesuffix("]")
+        value = [part for part in (p.strip() for p in text.split(",")) if part]
+    if not isinstance(value, list | tuple):
+        raise ConfigError(key, f"expected {_WANT[kind]}, got {value!r}", source)
+    item = kind[:-1]
+    return tuple(_scalar(f"{key}[{n}]", item, v, meta, source) for n, v in enumerate(value))
 
 
 def _apply(cfg: Config, section: str, key: str, value: Any, source: str) -> Config:
@@ -127,6 +183,8 @@ def _check(cfg: Config, source: str) -> Config:
     if (st.lat_deg is None) != (st.lon_deg is None):
         raise ConfigError("station.lat_deg" if st.lat_deg is None else "station.lon_deg",
                           "set both station.lat_deg and station.lon_deg, or neither (auto)", source)
+    if len(set(cfg.fleet.sysids)) != len(cfg.fleet.sysids):
+        raise ConfigError("fleet.sysids", f"lists a system twice: {list(cfg.fleet.sysids)}", source)
     return cfg
 
 
@@ -187,7 +245,10 @@ def describe(cfg: Config) -> str:
         lines.append(f"[{sec.name}]")
         for f in dataclasses.fields(obj):
             v = getattr(obj, f.name)
-            shown = '"auto"' if v is None else repr(v)
+            shown = '"auto"' if v is None else (
+                "[" + ", ".join(repr(x) for x in v) + "]" if isinstance(v, tuple) else
+                ("true" if v else "false") if isinstance(v, bool) else
+                f'"{v}"' if isinstance(v, str) else repr(v))
             doc = f.metadata.get("doc", "")
             lines.append(f"{f.name} = {shown}" + (f"  # {doc}" if doc else ""))
         lines.append("")

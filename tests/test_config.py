@@ -46,11 +46,22 @@ def test_station_aliases_and_auto() -> None:
     (None, {}, ["detection.horizontal_separation_m=0"], "detection.horizontal_separation_m"),
     (None, {}, ["detection.horizontal_separation_m"], "detection.horizontal_separation_m"),
     (None, {}, ["input.max_speed_mps=nan"], "input.max_speed_mps"),
+    ("[fleet]\nsysids = [1, 0]\n", {}, [], "fleet.sysids[1]"),
+    ("[fleet]\nsysids = [1, 1]\n", {}, [], "fleet.sysids"),
+    ("[fleet]\nsysids = 3\n", {}, [], "fleet.sysids"),
+    (None, {"GCS_FLEET_SYSIDS": "1,x"}, [], "fleet.sysids[1]"),
 ])
 def test_bad_values_name_the_key(text: str | None, env: dict[str, str], flags: list[str], key: str) -> None:
     with pytest.raises(ConfigError) as info:
         load_config(text, env, flags)
     assert key in str(info.value)
+
+
+def test_lists_from_file_environment_and_flags() -> None:
+    assert load_config("[fleet]\nsysids = [1, 2, 3]\n").fleet.sysids == (1, 2, 3)
+    assert load_config(env={"GCS_FLEET_SYSIDS": "[4, 5]"}).fleet.sysids == (4, 5)
+    assert load_config(overrides=["fleet.sysids=7"]).fleet.sysids == (7,)
+    assert load_config(overrides=["fleet.sysids="]).fleet.sysids == ()
 
 
 def test_not_toml_is_a_clear_error() -> None:
@@ -59,6 +70,7 @@ def test_not_toml_is_a_clear_error() -> None:
 
 
 def test_describe_round_trips() -> None:
-    cfg = load_config("[station]\nlat_deg = 1.5\nlon_deg = 2.5\n[detection]\nconfirm_cycles = 7\n")
+    cfg = load_config("[station]\nlat_deg = 1.5\nlon_deg = 2.5\n[detection]\nconfirm_cycles = 7\n"
+                      "[fleet]\nsysids = [3, 4]\n")
     assert load_config(describe(cfg)) == cfg
     assert load_config(describe(Config())) == Config()
