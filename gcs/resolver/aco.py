@@ -4,7 +4,7 @@ A colony of ``M = n x m`` ants is ``m`` batches, each one candidate joint plan (
 per UAV).  Pheromone ``tau[i, k, c]`` lives on (UAV, step, manoeuvre).  Every iteration:
 
 1. Step by step, every batch draws each UAV's manoeuvre with probability proportional
-   to ``tau * eta ** angle_weight`` (Eq. 11; ``eta`` = 1 for ``basic``).
+   to ``tau * eta`` (Eq. 11; the heuristic ``eta`` = 1 for ``basic``).
 2. Step 3 of the seed: a batch whose draw loses separation during the step (exact,
    continuous, :mod:`gcs.resolver.separation`) redraws the whole batch's joint choice,
    never the same combination twice, at most ``redraws`` times; a batch with no
@@ -24,7 +24,8 @@ Variants (see docs/resolver.md):
 * ``improved+``: ours.  The heuristic is the candidate's progress towards the goal from
   the CURRENT node, ``eta = (1 + (d_now - d_next) / L) / 2`` with ``L`` the longest step
   (it rewards heading at the goal and flying fast; power ``progress_weight``), the
-  ranked deposit, and a local search on every new best plan (:func:`_polish`).
+  ranked deposit, and a local search (:func:`_polish`) on the best plan once it has
+  stood ``polish_after`` iterations (and at the last iteration).
 
 Anytime: the best plan so far is always kept; the run stops at the iteration cap, when
 the budget ``deadline_s`` is spent, when a conflict-free plan has zero delay (it cannot
@@ -62,7 +63,7 @@ class Variant:
     name: str
     heuristic: str  # "none", "angle" (Fig. 4, from the start) or "progress" (towards the goal, from here)
     ranked: bool  # only the best gamma batches deposit (Eq. 17-18)
-    local_search: bool = False  # polish every new best plan
+    local_search: bool = False  # polish the best plan once it stands (improved+)
 
 
 BASIC = Variant("basic", heuristic="none", ranked=False)
@@ -398,7 +399,7 @@ class ImprovedACO(ColonyResolver):
 
 
 class ImprovedPlusACO(ColonyResolver):
-    """Ours: progress-to-goal heuristic, ranked deposit, local search on each new best plan."""
+    """Ours: progress-to-goal heuristic, ranked deposit, local search on the standing best plan."""
 
     def __init__(self, params: ResolverParams | None = None) -> None:
         super().__init__(IMPROVED_PLUS, params)
