@@ -12,6 +12,15 @@ Everything downstream of :class:`Translator` sees SI units and the types of
   ``ver_velocity`` cm/s positive **up**.  A field is used only when its ``ADSB_FLAGS`` bit
   says it is valid.  The report time is the receipt time (``tslc``, whole seconds since the
   receiver last heard the aircraft, is not subtracted).
+- POSITION_TARGET_GLOBAL_INT: a vehicle's guided position target (its goal), lat/lon
+  ``lat_int``/``lon_int`` degE7, ``alt`` in metres (a float) against ``coordinate_frame``:
+  MAV_FRAME_GLOBAL (0, sent by recent ArduPilot) and GLOBAL_INT (5, older) are above MSL;
+  GLOBAL_RELATIVE_ALT(_INT) (3, 6) is above home and GLOBAL_TERRAIN_ALT(_INT) (10, 11)
+  above terrain, neither known here, so their altitude is ``None``; any other frame is bad
+  input.  ``type_mask`` bits say which fields the vehicle ignores: X_IGNORE or Y_IGNORE set
+  means no position target (velocity-only guided control): no report, counted silently
+  as ``target_not_position``; Z_IGNORE makes the altitude ``None``.  Bits beyond those
+  (ArduPilot sets 0xF000) are not looked at.  The report time is the receipt time.
 - HEARTBEAT: identity of vehicles; other ground stations (MAV_TYPE_GCS) and components
   without an autopilot (MAV_AUTOPILOT_INVALID) are not vehicles.
 
@@ -33,7 +42,9 @@ from gcs.model import (
     AltitudeKind,
     HeartbeatReport,
     PositionReport,
+    Report,
     Source,
+    TargetReport,
     adsb_track_id,
     vehicle_track_id,
 )
@@ -55,6 +66,11 @@ _ALT_KINDS = {
 }
 _NOT_VEHICLE_TYPES = frozenset({mavlink.MAV_TYPE_GCS})
 _NOT_VEHICLE_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_INVALID})
+_TARGET_NO_POSITION = mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+_TARGET_NO_ALT = mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+_MSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
+_UNKNOWN_ALT_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                 mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
 
 
 def _unknown_msgid(msg: Any) -> tuple[int, int]:
@@ -68,29 +84,33 @@ def _unknown_msgid(msg: Any) -> tuple[int, int]:
 
 
 class Translator:
-    """Translates pymavlink messages into :class:`PositionReport` / :class:`HeartbeatReport`."""
+    """Translates pymavlink messages into :class:`PositionReport` / :class:`HeartbeatReport` /
+    :class:`TargetReport`."""
 
     WANTED_IDS: frozenset[int] = frozenset({
         mavlink.MAVLINK_MSG_ID_HEARTBEAT,
         mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
         mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE,
+        mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
     })
 
     def __init__(self, input_cfg: InputConfig, counters: Counters) -> None:
         self._cfg = input_cfg
         self._max_speed2 = input_cfg.max_speed_mps ** 2
         self._counters = counters
-        self._handlers: dict[int, Callable[[Any, float], PositionReport | HeartbeatReport | None]] = {
+        self._handlers: dict[int, Callable[[Any, float], Report | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
             mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE: self._adsb,
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: self._position_target,
         }
 
-    def translate(self, msg: Any, time_s: float) -> PositionReport | HeartbeatReport | None:
+    def translate(self, msg: Any, time_s: float) -> Report | None:
         """The report carried by ``msg``, received at ``time_s`` (UNIX s), or ``None``.
 
         ``None`` for a message type that is not translated (counted silently as
-        ``ignored:<TYPE>``) and for bad input (counted and logged).
+        ``ignored:<TYPE>``), for a POSITION_TARGET_GLOBAL_INT without a position (counted
+        silently as ``target_not_position``) and for bad input (counted and logged).
         """
         handler = self._handlers.get(msg.get_msgId())  # not msg.id: 0 on UNKNOWN/BAD_DATA
         if handler is not None:
@@ -184,6 +204,27 @@ class Translator:
     @staticmethod
     def _adsb_src(msg: Any) -> str:
         return f"ADSB_VEHICLE {msg.ICAO_address:06X} via sys {msg.get_srcSystem()}"
+
+    # -- POSITION_TARGET_GLOBAL_INT --------------------------------------------------------
+
+    def _position_target(self, msg: Any, time_s: float) -> TargetReport | None:
+        mask = msg.type_mask
+        if mask & _TARGET_NO_POSITION:  # velocity-only guided control: no goal to report
+            self._counters.count("target_not_position")
+            return None
+        sysid = msg.get_srcSystem()
+        src = f"POSITION_TARGET_GLOBAL_INT from sys {sysid}"
+        frame = msg.coordinate_frame
+        alt_m: float | None = None
+        if frame in _MSL_FRAMES:
+            alt_m = None if mask & _TARGET_NO_ALT else float(msg.alt)
+        elif frame not in _UNKNOWN_ALT_FRAMES:  # relative to home or terrain: unknown here
+            raise InputError("target_bad_frame", f"{src}: coordinate_frame {frame} is not a global frame")
+        lat_e7, lon_e7 = msg.lat_int, msg.lon_int
+        lat_deg, lon_deg = lat_e7 * _DEG_E7, lon_e7 * _DEG_E7
+        if not self._plausible(lat_e7, lon_e7, lat_deg, lon_deg, alt_m, None, None, None):
+            self._reject(src, lat_e7, lon_e7, alt_m, None, None, None)
+        return TargetReport(vehicle_track_id(sysid), time_s, lat_deg, lon_deg, alt_m)
 
     # -- HEARTBEAT --------------------------------------------------------------------------
 

@@ -15,8 +15,9 @@ data so that no intact packet is lost to a damaged one.
 Each link, on its own thread: delivers every valid packet to its sink as a
 :class:`LinkPacket` stamped with the injected clock; sends the ground station's
 HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID) every ``heartbeat_period_s``; asks
-each autopilot it hears for GLOBAL_POSITION_INT and ADSB_VEHICLE with
-MAV_CMD_SET_MESSAGE_INTERVAL on its first HEARTBEAT, after every reconnect, and again
+each autopilot it hears for GLOBAL_POSITION_INT and ADSB_VEHICLE (every
+``stream_interval_s``) and POSITION_TARGET_GLOBAL_INT (its goal, every
+``target_interval_s``) with MAV_CMD_SET_MESSAGE_INTERVAL on its first HEARTBEAT, after every reconnect, and again
 (a bounded number of times) while no GLOBAL_POSITION_INT comes; and reopens a
 connection that failed (a TCP link that drops, a serial device unplugged) with
 exponential backoff, without ever blocking the caller or another link.
@@ -52,7 +53,6 @@ _MAGIC = re.compile(rb"[\xfd\xfe]")
 _READ_SIZE = 65536
 _NOT_VEHICLES = frozenset({mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB,
                            mavlink.MAV_TYPE_ONBOARD_CONTROLLER})
-_STREAMED_IDS = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE)
 
 
 # --------------------------------------------------------------------------- URLs
@@ -458,7 +458,7 @@ class MavlinkLink:
 
     def __init__(self, url: str, sink: Callable[[LinkPacket], None], clock: Clock, counters: Counters, *,
                  name: str | None = None, source_system: int = 255, source_component: int = 190,
-                 stream_interval_s: float = 0.2, baud: int = 57600,
+                 stream_interval_s: float = 0.2, target_interval_s: float = 1.0, baud: int = 57600,
                  reconnect_initial_s: float = 0.5, reconnect_max_s: float = 10.0,
                  on_sent: Callable[[float, bytes], None] | None = None,
                  heartbeat_period_s: float = 1.0, stream_retry_s: float = 3.0, stream_requests_max: int = 5,
@@ -474,7 +474,10 @@ class MavlinkLink:
         self._clock = clock
         self._counters = counters
         self._on_sent = on_sent
-        self._interval_us = float(round(stream_interval_s * 1e6))
+        stream_us, target_us = float(round(stream_interval_s * 1e6)), float(round(target_interval_s * 1e6))
+        self._intervals_us = ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, stream_us),
+                              (mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE, stream_us),
+                              (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, target_us))
         self._backoff = (reconnect_initial_s, reconnect_max_s)
         self._heartbeat_period_s = heartbeat_period_s
         self._stream_retry_s = stream_retry_s
@@ -689,13 +692,13 @@ class MavlinkLink:
     def _request_streams(self, sysid: int, streams: _Streams, now_s: float) -> None:
         streams.requests += 1
         streams.last_request_s = now_s
-        _log.info("link %s: asking vehicle %d (component %d) for GLOBAL_POSITION_INT and ADSB_VEHICLE "
-                  "every %.0f us (request %d)", self.name, sysid, streams.compid, self._interval_us,
-                  streams.requests)
-        for msgid in _STREAMED_IDS:
+        _log.info("link %s: asking vehicle %d (component %d) for %s (request %d)", self.name, sysid,
+                  streams.compid, ", ".join(f"{mavlink.mavlink_map[msgid].msgname} every {us:.0f} us"
+                                            for msgid, us in self._intervals_us), streams.requests)
+        for msgid, interval_us in self._intervals_us:
             self._send_quietly(self.mav.command_long_encode(
                 sysid, streams.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                msgid, self._interval_us, 0, 0, 0, 0, 0))
+                msgid, interval_us, 0, 0, 0, 0, 0))
 
     def _send_quietly(self, msg: Any) -> None:
         """Send from the link's own thread: nobody to hear yet is not an error."""

@@ -1,7 +1,7 @@
 """Typed updates: what every adapter (live link, tlog replay) yields.
 
-The adapters translate wire messages (GLOBAL_POSITION_INT, ADSB_VEHICLE, HEARTBEAT)
-into these, in SI units, at the edge.  Live links and tlog replay yield exactly the
+The adapters translate wire messages (GLOBAL_POSITION_INT, ADSB_VEHICLE, HEARTBEAT,
+POSITION_TARGET_GLOBAL_INT) into these, in SI units, at the edge.  Live links and tlog replay yield exactly the
 same objects, so everything downstream is blind to where data came from.
 
 Track ids: ``sys:<sysid>`` for a vehicle's own GLOBAL_POSITION_INT, and
@@ -72,4 +72,21 @@ class HeartbeatReport:
     system_status: int
 
 
-Report = PositionReport | HeartbeatReport
+@dataclass(frozen=True, slots=True)
+class TargetReport:
+    """A vehicle's current guided position target (its goal), from POSITION_TARGET_GLOBAL_INT.
+
+    Only a real position target makes one: a vehicle under velocity-only guided control
+    reports none.  ``alt_m`` is the target's altitude above MSL when the message gives
+    it (frame MAV_FRAME_GLOBAL / GLOBAL_INT), ``None`` when it is relative to home or to
+    terrain (neither is known here) or ignored by the target's type mask.
+    """
+
+    track_id: str  # the vehicle's, ``sys:<sysid>``
+    time_s: float  # time of the report (receipt), UNIX s (log clock in replay)
+    lat_deg: float
+    lon_deg: float
+    alt_m: float | None  # above MSL; None: unknown
+
+
+Report = PositionReport | HeartbeatReport | TargetReport

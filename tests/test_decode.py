@@ -16,7 +16,7 @@ from adapters.decode import Translator
 from adapters.mav import mavlink, mavutil
 from gcs.config import InputConfig
 from gcs.counters import Counters
-from gcs.model import AltitudeKind, HeartbeatReport, PositionReport, Source
+from gcs.model import AltitudeKind, HeartbeatReport, PositionReport, Source, TargetReport
 
 T = 1_700_000_000.25
 INT32_MAX = 2**31 - 1
@@ -26,6 +26,12 @@ F_ALT = mavlink.ADSB_FLAGS_VALID_ALTITUDE
 OPTIONAL = (F_ALT, mavlink.ADSB_FLAGS_VALID_HEADING, mavlink.ADSB_FLAGS_VALID_VELOCITY,
             mavlink.ADSB_FLAGS_VERTICAL_VELOCITY_VALID, mavlink.ADSB_FLAGS_VALID_CALLSIGN)
 ALL_FLAGS = F_COORDS | sum(OPTIONAL)
+TM_X, TM_Y, TM_Z = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+                    mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+POSITION_ONLY = 0x0DF8  # velocity, acceleration, yaw and yaw rate ignored (the simulator's)
+ARDUPILOT_MASK = 0xFDF8  # recent ArduCopter: the same, plus its 0xF000 "last byte"
+VELOCITY_ONLY = 0x0FC7  # ArduCopter under guided velocity control: x, y, z, accelerations, yaw ignored
+FRAME_GLOBAL, FRAME_GLOBAL_INT = mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT
 
 
 def wire(msg: Any, sysid: int = 3, compid: int = 1, v1: bool = False) -> Any:
@@ -48,6 +54,13 @@ def adsb(icao: int = 0xA1B2C3, flags: int = ALL_FLAGS, lat_e7: int = 473_977_000
     msg = mavlink.MAVLink_adsb_vehicle_message(icao, lat_e7, lon_e7, altitude_type, altitude_mm, heading_cdeg,
                                                hor_cmps, ver_cmps, callsign, mavlink.ADSB_EMITTER_TYPE_LIGHT,
                                                1, flags, 1200)
+    return wire(msg, sysid)
+
+
+def target(lat_e7: int = 473_977_000, lon_e7: int = 85_455_000, alt: float = 538.5,
+           frame: int = FRAME_GLOBAL_INT, mask: int = POSITION_ONLY, sysid: int = 5) -> Any:
+    msg = mavlink.MAVLink_position_target_global_int_message(
+        424242, frame, mask, lat_e7, lon_e7, alt, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0.5, 0.0)
     return wire(msg, sysid)
 
 
@@ -86,7 +99,7 @@ def rejected(tr: Translator, counters: Counters, caplog: pytest.LogCaptureFixtur
 # -- GLOBAL_POSITION_INT -------------------------------------------------------------------
 
 def test_wanted_ids() -> None:
-    assert {0, 33, 246} == Translator.WANTED_IDS
+    assert {0, 33, 87, 246} == Translator.WANTED_IDS
 
 
 def test_global_position_int_fields(tr: Translator) -> None:
@@ -210,6 +223,69 @@ def test_adsb_max_icao_is_valid(tr: Translator) -> None:
 
 def test_adsb_bad_heading(tr: Translator, counters: Counters, caplog: pytest.LogCaptureFixture) -> None:
     rejected(tr, counters, caplog, adsb(heading_cdeg=36000), "adsb_bad_heading", "heading 360 deg")
+
+
+# -- POSITION_TARGET_GLOBAL_INT ------------------------------------------------------------
+
+def test_position_target_fields(tr: Translator, counters: Counters) -> None:
+    r = tr.translate(target(lat_e7=-338_688_000, lon_e7=1_512_093_000, alt=123.25, sysid=7), T)
+    assert isinstance(r, TargetReport)
+    assert (r.track_id, r.time_s, r.alt_m) == ("sys:7", T, 123.25)
+    assert r.lat_deg == pytest.approx(-33.8688, abs=1e-9) and r.lon_deg == pytest.approx(151.2093, abs=1e-9)
+    assert counters.total() == 0
+
+
+@pytest.mark.parametrize("mask", [POSITION_ONLY, ARDUPILOT_MASK, 0xFFF8, 0])
+@pytest.mark.parametrize("frame", [FRAME_GLOBAL, FRAME_GLOBAL_INT])
+def test_position_target_msl_frames(tr: Translator, frame: int, mask: int) -> None:
+    """Recent ArduPilot sends MAV_FRAME_GLOBAL with 0xFDF8, older GLOBAL_INT with 0xFFF8: both MSL."""
+    r = tr.translate(target(alt=-12.5, frame=frame, mask=mask), T)
+    assert isinstance(r, TargetReport) and r.alt_m == -12.5
+
+
+@pytest.mark.parametrize("frame", [mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                   mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT])
+def test_position_target_relative_or_terrain_altitude_is_unknown(tr: Translator, counters: Counters,
+                                                                 frame: int) -> None:
+    r = tr.translate(target(alt=99_999.0, frame=frame), T)  # not an MSL altitude: not range-checked either
+    assert isinstance(r, TargetReport)
+    assert (r.lat_deg, r.lon_deg, r.alt_m) == (pytest.approx(47.3977), pytest.approx(8.5455), None)
+    assert counters.total() == 0
+
+
+def test_position_target_altitude_ignored(tr: Translator) -> None:
+    r = tr.translate(target(mask=POSITION_ONLY | TM_Z), T)
+    assert isinstance(r, TargetReport) and r.alt_m is None and r.lat_deg == pytest.approx(47.3977)
+
+
+@pytest.mark.parametrize("mask", [VELOCITY_ONLY, POSITION_ONLY | TM_X, POSITION_ONLY | TM_Y, 0xFFFF])
+def test_position_target_without_a_position_is_counted_silently(tr: Translator, counters: Counters,
+                                                                caplog: pytest.LogCaptureFixture,
+                                                                mask: int) -> None:
+    with caplog.at_level(logging.DEBUG):
+        assert tr.translate(target(mask=mask, lat_e7=0, lon_e7=0), T) is None  # 0/0: nothing is checked
+    assert counters.as_dict() == {"target_not_position": 1} and caplog.records == []
+
+
+@pytest.mark.parametrize("frame", [mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED, 99])
+def test_position_target_in_a_frame_that_is_not_global(tr: Translator, counters: Counters,
+                                                       caplog: pytest.LogCaptureFixture, frame: int) -> None:
+    rejected(tr, counters, caplog, target(frame=frame, sysid=6), "target_bad_frame",
+             f"POSITION_TARGET_GLOBAL_INT from sys 6: coordinate_frame {frame} is not a global frame")
+
+
+@pytest.mark.parametrize(("kwargs", "kind", "text"), [
+    ({"lat_e7": 950_000_000}, "lat_lon_out_of_range", "latitude 95 deg out of range [-90, 90]"),
+    ({"lon_e7": -1_800_000_001}, "lat_lon_out_of_range", "longitude -180 deg out of range"),
+    ({"lat_e7": INT32_MAX}, "lat_lon_unknown", "latitude/longitude unknown (INT32_MAX sentinel)"),
+    ({"lat_e7": 0, "lon_e7": 0}, "lat_lon_unknown", "latitude/longitude 0/0 (no fix)"),
+    ({"alt": 40_000.0}, "absurd_altitude", "altitude 40000 m out of range"),
+    ({"alt": math.nan}, "non_finite", "altitude nan m is not finite"),
+    ({"alt": math.inf}, "non_finite", "altitude inf m is not finite"),
+])
+def test_position_target_bad_input(tr: Translator, counters: Counters, caplog: pytest.LogCaptureFixture,
+                                   kwargs: dict[str, Any], kind: str, text: str) -> None:
+    rejected(tr, counters, caplog, target(sysid=8, **kwargs), kind, f"POSITION_TARGET_GLOBAL_INT from sys 8: {text}")
 
 
 # -- HEARTBEAT -----------------------------------------------------------------------------
@@ -345,12 +421,13 @@ def test_bad_data(tr: Translator, counters: Counters, caplog: pytest.LogCaptureF
 
 def test_bad_input_costs_no_valid_data(tr: Translator, counters: Counters) -> None:
     stream = [gpi(sysid=1), gpi(lat=95.0, sysid=2), adsb(icao=0x111111), adsb(icao=0), heartbeat(sysid=1),
-              adsb(flags=0), gpi(sysid=3, alt_mm=99_000_000), gpi(sysid=4)]
+              adsb(flags=0), target(sysid=2, frame=1), target(sysid=3), gpi(sysid=3, alt_mm=99_000_000),
+              target(sysid=4, mask=VELOCITY_ONLY), gpi(sysid=4)]
     out = [tr.translate(m, T) for m in stream]
     assert [r.track_id if r else None for r in out] == [
-        "sys:1", None, "icao:111111", None, "sys:1", None, None, "sys:4"]
+        "sys:1", None, "icao:111111", None, "sys:1", None, None, "sys:3", None, None, "sys:4"]
     assert counters.as_dict() == {"lat_lon_out_of_range": 1, "bad_icao": 1, "adsb_no_coords": 1,
-                                  "absurd_altitude": 1}
+                                  "absurd_altitude": 1, "target_bad_frame": 1, "target_not_position": 1}
 
 
 def test_messages_from_a_live_udp_link(tr: Translator) -> None:
@@ -406,3 +483,25 @@ def test_adsb_accepted_iff_plausible(lat: int, lon: int, alt: int, heading: int,
                  and (not flags & mavlink.ADSB_FLAGS_VERTICAL_VELOCITY_VALID or abs(ver) <= 20_000))
     assert (report is not None) == plausible, counters.as_dict()
     assert counters.total() - counters["adsb_field_not_valid"] == (0 if plausible else 1)
+
+
+FRAMES = st.sampled_from([0, 1, 3, 5, 6, 10, 11, 8])
+
+
+@settings(max_examples=300, deadline=None)
+@given(lat=INT32, lon=INT32, alt=st.floats(-2000.0, 40_000.0, width=32), frame=FRAMES,
+       mask=st.integers(0, 0xFFFF))
+def test_position_target_accepted_iff_a_plausible_position(lat: int, lon: int, alt: float, frame: int,
+                                                           mask: int) -> None:
+    counters = Counters()
+    report = Translator(InputConfig(), counters).translate(target(lat, lon, alt, frame, mask), T)
+    has_position = not mask & (TM_X | TM_Y)
+    msl = frame in (0, 5) and not mask & TM_Z
+    plausible = (frame in (0, 3, 5, 6, 10, 11) and abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000
+                 and (lat, lon) != (0, 0) and (not msl or -1000.0 <= alt <= 30_000.0))
+    assert (report is not None) == (has_position and plausible), counters.as_dict()
+    if report is not None:
+        assert isinstance(report, TargetReport) and (report.alt_m is not None) == msl
+        assert report.alt_m is None or report.alt_m == alt
+    assert counters.total() == 1 - (report is not None)
+    assert counters["target_not_position"] == (not has_position)

@@ -29,6 +29,7 @@ T0 = 1_700_000_000.0  # the injected clock: every timestamp must come from it
 WAIT_S = 10.0  # generous: how long to wait for something that must happen
 CMD = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
 GPI, ADSB = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE
+TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT
 
 
 # --------------------------------------------------------------------------- packets
@@ -125,7 +126,7 @@ def gcs_heartbeats(msgs: list[Any]) -> list[Any]:
 
 
 def asked_for_streams(msgs: list[Any]) -> bool:
-    return bool(stream_requests(msgs, GPI) and stream_requests(msgs, ADSB) and gcs_heartbeats(msgs))
+    return bool(all(stream_requests(msgs, msgid) for msgid in (GPI, ADSB, TARGET)) and gcs_heartbeats(msgs))
 
 
 @contextlib.contextmanager
@@ -231,7 +232,7 @@ def test_a_port_in_use_is_an_error(scheme: str) -> None:
 @pytest.mark.parametrize("kind", ["udpin", "udpout", "tcp", "tcpin", "serial"])
 def test_link_delivers_and_asks_for_streams(kind: str) -> None:
     veh = vehicle(sysid=7)
-    with linked(kind, stream_interval_s=0.25) as (link, inbox, peer):
+    with linked(kind, stream_interval_s=0.25, target_interval_s=2.0) as (link, inbox, peer):
         peer.send(heartbeat(veh) + position(veh, 1))
         hb = inbox.wait_for(lambda p: p.msg.get_type() == "HEARTBEAT", "the vehicle's heartbeat")
         pos = inbox.wait_for(is_position(1), "the vehicle's position")
@@ -243,10 +244,10 @@ def test_link_delivers_and_asks_for_streams(kind: str) -> None:
         assert link.connected
 
         msgs = peer.collect(asked_for_streams, "stream requests and a GCS heartbeat")
-        for msgid in (GPI, ADSB):
+        for msgid, interval_us in ((GPI, 250_000.0), (ADSB, 250_000.0), (TARGET, 2_000_000.0)):
             req = stream_requests(msgs, msgid)[0]
             assert (req.target_system, req.target_component) == (7, 1)
-            assert req.param2 == 250000.0  # µs
+            assert req.param2 == interval_us
             assert (req.get_srcSystem(), req.get_srcComponent()) == (255, 190)
         hb_out = gcs_heartbeats(msgs)[0]
         assert hb_out.autopilot == mavlink.MAV_AUTOPILOT_INVALID
@@ -265,6 +266,8 @@ def test_stream_requests_are_repeated_while_no_position_comes_but_bounded(
         msgs = peer.collect(lambda ms: len(gcs_heartbeats(ms)) >= 20, "more heartbeats")
         assert len(stream_requests(msgs, GPI)) == 3
         assert len(stream_requests(msgs, ADSB)) == 3
+        assert len(stream_requests(msgs, TARGET)) == 3
+        assert {m.param2 for m in stream_requests(msgs, TARGET)} == {1_000_000.0}  # goals: 1 Hz by default
         assert {(m.get_srcSystem(), m.get_srcComponent()) for m in msgs} == {(250, 191)}
 
         peer.send(position(veh, 1))  # it answers at last, then falls silent: ask again
