@@ -130,7 +130,7 @@ def verdict(runs: list[Run]) -> str:
               (statistics.mean(r.plan.total_delay_m for r in runs) < 1000.0,
                "mean total delay under 1 km (BlueSky's MVP resolver leaves 1.06 km)"),
               (statistics.median(r.wall_s for r in runs) < 1.0, "median solve under 1 s (wall clock)")]
-    return "; ".join(f"{'meets' if ok else 'MISSES'} {what}" for ok, what in checks) + "."
+    return "issue 3's targets: " + "; ".join(f"{what}: {'met' if ok else 'MISSED'}" for ok, what in checks) + "."
 
 
 def full_budget(problem: Problem, runs: int) -> list[str]:
