@@ -59,22 +59,10 @@ def _positive(text: str) -> float:
 
 
 def plan_to_json(plan: Plan, runtime_s: float) -> dict[str, Any]:
-    """The ``--json`` object (also the payload of a plan event)."""
-    return {
-        "algorithm": plan.algorithm,
-        "seed": plan.seed,
-        "feasible": plan.feasible,
-        "total_delay_m": plan.total_delay_m,
-        "objective": plan.objective,
-        "min_separation_m": plan.min_separation_m if math.isfinite(plan.min_separation_m) else None,
-        "runtime_s": runtime_s,
-        "iterations_run": plan.iterations_run,
-        "stop_reason": plan.stop_reason,
-        "best_history": list(plan.best_history),
-        "uavs": [{"id": u.id, "delay_m": u.delay_m, "arrived_step": u.arrived_step,
-                  "path_m": u.path_m.tolist(), "speed_mps": u.speed_mps.tolist(),
-                  "heading_deg": u.heading_deg.tolist()} for u in plan.uavs],
-    }
+    """The ``--json`` object: the plan's JSON form with the solve's wall time."""
+    out = plan.to_dict()
+    out["runtime_s"] = runtime_s
+    return out
 
 
 def _table(problem: Problem, plan: Plan, runtime_s: float) -> str:

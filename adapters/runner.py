@@ -12,7 +12,7 @@ import contextlib
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from gcs.clock import ManualClock
 from gcs.config import Config
 from gcs.counters import Counters
 from gcs.monitor import ConfirmedConflictHandler, Monitor
+from gcs.resolution import ResolutionHandler
 from gcs.scheduler import Scheduler
 
 _log = logging.getLogger("gcs.runner")
@@ -46,11 +47,18 @@ class RunStats:
 
 
 class Pipeline:
-    """Translator → monitor → scheduler → sink, shared by replay and live."""
+    """Translator → monitor → scheduler → sink, shared by replay and live.
+
+    ``handler`` is the resolution seam; by default a :class:`ResolutionHandler`, with a
+    deadline measured by ``solve_clock`` (live) or none (replay: exact and reproducible).
+    """
 
     def __init__(self, config: Config, counters: Counters, sink: EventSink,
-                 handler: ConfirmedConflictHandler | None = None) -> None:
+                 handler: ConfirmedConflictHandler | None = None,
+                 solve_clock: Callable[[], float] | None = None) -> None:
         self.counters = counters
+        if handler is None:
+            handler = ResolutionHandler(config, now_s=solve_clock)
         self.translator = Translator(config.input, counters)
         self.monitor = Monitor(config, counters, handler)
         self.scheduler = Scheduler(self.monitor, config.detection.cycle_s)
@@ -113,7 +121,7 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, sink: Even
              handler: ConfirmedConflictHandler | None = None,
              stop: threading.Event | None = None, link_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run on live links until ``stop`` is set (or ``duration_s`` of wall time has passed)."""
-    pipe = Pipeline(config, counters, sink, handler)
+    pipe = Pipeline(config, counters, sink, handler, solve_clock=time.perf_counter)
     clock = WallClock()
     stop = stop or threading.Event()
     end_s = None if duration_s is None else clock.now_s() + duration_s

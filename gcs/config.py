@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from gcs.errors import ConfigError
+from gcs.resolver.model import ResolverParams
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
@@ -84,11 +85,32 @@ class FleetConfig:
 
 
 @dataclass(frozen=True)
+class ResolutionConfig:
+    """What the daemon does with a confirmed conflict among fleet vehicles.
+
+    The algorithm's own knobs are the ``[resolver]`` section, with the same keys as
+    ``[resolver]`` in a ``gcs resolve`` scenario file (defaults here sized for small UAVs:
+    20 steps of 6 s, 120 m separation; the seed's Table 1 uses 90 s and 1000 m).
+    """
+
+    enabled: bool = _f(True, doc="plan when a conflict among fleet vehicles is confirmed")
+    algorithm: str = _f("improved+", choices=("basic", "improved", "improved+"), doc="ant colony variant")
+    seed: int = _f(0, lo=0, doc="base seed; each plan's seed also depends on its cluster and time")
+    deadline_s: float = _f(1.0, lo=0.0, lo_open=True, doc="live time budget per plan (replay: none, so it is exact)")
+
+
+def _daemon_resolver() -> ResolverParams:
+    return ResolverParams(step_s=6.0, separation_m=120.0)
+
+
+@dataclass(frozen=True)
 class Config:
     station: StationConfig = field(default_factory=StationConfig)
     detection: DetectionConfig = field(default_factory=DetectionConfig)
     input: InputConfig = field(default_factory=InputConfig)
     fleet: FleetConfig = field(default_factory=FleetConfig)
+    resolution: ResolutionConfig = field(default_factory=ResolutionConfig)
+    resolver: ResolverParams = field(default_factory=_daemon_resolver)
 
 
 _ALIASES: dict[str, dict[str, str]] = {"station": {"lat": "lat_deg", "lon": "lon_deg"}}
@@ -183,6 +205,11 @@ def _check(cfg: Config, source: str) -> Config:
     if (st.lat_deg is None) != (st.lon_deg is None):
         raise ConfigError("station.lat_deg" if st.lat_deg is None else "station.lon_deg",
                           "set both station.lat_deg and station.lon_deg, or neither (auto)", source)
+    planning = cfg.resolution.enabled and cfg.fleet.sysids
+    if planning and cfg.resolver.separation_m < cfg.detection.horizontal_separation_m:
+        raise ConfigError("resolver.separation_m", f"must be >= detection.horizontal_separation_m "
+                          f"({cfg.detection.horizontal_separation_m}), got {cfg.resolver.separation_m}: a plan "
+                          "that keeps less than the alert zone would alert again (set resolver.separation_m)", source)
     if len(set(cfg.fleet.sysids)) != len(cfg.fleet.sysids):
         raise ConfigError("fleet.sysids", f"lists a system twice: {list(cfg.fleet.sysids)}", source)
     return cfg

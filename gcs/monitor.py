@@ -8,7 +8,7 @@ on the injected clock.  A confirmed conflict is handed to the resolution seam
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -17,7 +17,7 @@ from gcs.counters import Counters
 from gcs.detection import Conflicts, DetectionParams, detect
 from gcs.events import Event, TrackEvent
 from gcs.lifecycle import ActiveConflict, ConflictLifecycle, PairKey, Prediction
-from gcs.model import HeartbeatReport, PositionReport, Report
+from gcs.model import HeartbeatReport, PositionReport, Report, TargetReport
 from gcs.tracks import TrackSnapshot, TrackStore
 
 
@@ -25,12 +25,14 @@ class ConfirmedConflictHandler(Protocol):
     """The resolution seam: called in the cycle where conflicts become confirmed.
 
     ``newly_confirmed`` are the pairs confirmed in this cycle; ``active`` is every pair
-    currently in predicted conflict (so a handler can build conflict clusters).
-    Returns the events it wants published (a plan, later).
+    currently in predicted conflict (so a handler can build conflict clusters);
+    ``goals_m`` the east/north of the position targets known for the tracks involved.
+    Returns the events it wants published (a plan).
     """
 
     def on_confirmed(self, time_s: float, newly_confirmed: Sequence[ActiveConflict],
-                     active: Sequence[ActiveConflict], snapshot: TrackSnapshot) -> Sequence[Event]: ...
+                     active: Sequence[ActiveConflict], snapshot: TrackSnapshot,
+                     goals_m: Mapping[str, tuple[float, float]] | None = None) -> Sequence[Event]: ...
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,8 @@ class Monitor:
                 self.reports += 1
         elif isinstance(report, HeartbeatReport):
             self.store.ingest_heartbeat(report)
+        elif isinstance(report, TargetReport):
+            self.store.ingest_target(report)
 
     def cycle(self, now_s: float) -> CycleResult:
         snap = self.store.snapshot(now_s)
@@ -86,6 +90,7 @@ class Monitor:
         events.extend(upd.events)
         active = tuple(self.lifecycle.active[k] for k in sorted(self.lifecycle.active))
         if upd.newly_confirmed and self.handler is not None:
-            events.extend(self.handler.on_confirmed(now_s, upd.newly_confirmed, active, snap))
+            goals = self.store.goals_m({x for c in active for x in (c.a, c.b)})
+            events.extend(self.handler.on_confirmed(now_s, upd.newly_confirmed, active, snap, goals))
         self.cycles += 1
         return CycleResult(now_s, tuple(events), snap, found, active)

@@ -36,6 +36,7 @@ are on the station's east/north axes.  Altitude (not ENU up) carries the vertica
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cached_property
 from itertools import compress
@@ -48,7 +49,7 @@ from numpy.typing import NDArray
 from gcs.config import StationConfig
 from gcs.counters import Counters
 from gcs.geodesy import FloatArray, LocalFrame, north_east_offset_m
-from gcs.model import AltitudeKind, HeartbeatReport, PositionReport, Source
+from gcs.model import AltitudeKind, HeartbeatReport, PositionReport, Source, TargetReport
 
 _log = logging.getLogger("gcs.tracks")
 
@@ -137,6 +138,7 @@ class TrackStore:
         self._callsigns: dict[str, str] = {}
         self._windows: dict[str, tuple[float, float, float]] = {}  # velocity estimation: (t, lat, lon)
         self._heartbeats: dict[str, HeartbeatReport] = {}
+        self._targets: dict[str, TargetReport] = {}
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -275,6 +277,31 @@ class TrackStore:
                 return
         self._heartbeats[hb.track_id] = hb
 
+    # -- position targets (goals) ---------------------------------------------------
+
+    def ingest_target(self, report: TargetReport) -> bool:
+        """Keep a vehicle's latest position target; False if stale or unusable."""
+        old = self._targets.get(report.track_id)
+        if old is not None and not report.time_s > old.time_s:
+            self._counters.count("stale_target")
+            return False
+        if not (isfinite(report.lat_deg) and isfinite(report.lon_deg) and isfinite(report.time_s)):
+            self._counters.problem("non_finite_position", f"{report.track_id}: non-finite target; ignored")
+            return False
+        self._targets[report.track_id] = report
+        return True
+
+    def goals_m(self, track_ids: Iterable[str]) -> dict[str, tuple[float, float]]:
+        """East/north of the position targets of those ``track_ids`` that have one (called rarely)."""
+        known = [tid for tid in track_ids if tid in self._targets]
+        if self.frame is None or not known:
+            return {}
+        reps = [self._targets[tid] for tid in known]
+        h = [self._station.alt_m if r.alt_m is None else r.alt_m for r in reps]
+        east, north, _ = self.frame.to_enu(np.array([r.lat_deg for r in reps]),
+                                           np.array([r.lon_deg for r in reps]), np.array(h))
+        return {tid: (float(e), float(n)) for tid, e, n in zip(known, east, north, strict=True)}
+
     # -- per cycle ------------------------------------------------------------------
 
     def info(self, track_id: str) -> TrackInfo:
@@ -323,6 +350,7 @@ class TrackStore:
         for track_id in (self._ids[row] for row in dead):
             self._callsigns.pop(track_id, None)
             self._windows.pop(track_id, None)
+            self._targets.pop(track_id, None)
         keep = alive.tolist()
         for column in self._columns:
             column[:] = compress(column, keep)

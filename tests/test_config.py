@@ -74,3 +74,18 @@ def test_describe_round_trips() -> None:
                       "[fleet]\nsysids = [3, 4]\n")
     assert load_config(describe(cfg)) == cfg
     assert load_config(describe(Config())) == Config()
+
+
+def test_resolver_must_keep_at_least_the_alert_zone_when_planning() -> None:
+    text = "[detection]\nhorizontal_separation_m = 500\n[fleet]\nsysids = [1]\n"
+    with pytest.raises(ConfigError, match=r"resolver\.separation_m"):
+        load_config(text)
+    assert load_config(text + "[resolver]\nseparation_m = 600\n").resolver.separation_m == 600.0
+    assert load_config("[detection]\nhorizontal_separation_m = 500\n").fleet.sysids == ()  # not planning: fine
+
+
+def test_resolver_keys_are_the_scenario_files_keys() -> None:
+    cfg = load_config("[resolver]\nsteps = 12\nspeeds_mps = [4, 8]\n[resolution]\nalgorithm = \"basic\"\n")
+    assert (cfg.resolver.steps, cfg.resolver.speeds_mps, cfg.resolution.algorithm) == (12, (4.0, 8.0), "basic")
+    with pytest.raises(ConfigError, match=r"resolver\.ants"):
+        load_config("[resolver]\nants = 0\n")

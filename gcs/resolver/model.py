@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -174,6 +174,30 @@ class Plan:
     best_history: tuple[float, ...]
     uavs: tuple[UavPlan, ...]
     stop_reason: str = "iterations"  # "iterations", "converged", "zero_delay" or "deadline"
+
+    def to_dict(self, digits: int | None = None, history: bool = True) -> dict[str, Any]:
+        """The JSON form (``gcs resolve --json`` and the daemon's plan event).
+
+        Numbers are rounded to ``digits`` decimals when given; ``min_separation_m`` is
+        None when there was nothing to separate.  Headings are in the seed convention.
+        """
+
+        def r(x: float) -> float:
+            return float(x) if digits is None else round(float(x), digits)
+
+        out: dict[str, Any] = {
+            "algorithm": self.algorithm, "seed": self.seed, "feasible": self.feasible,
+            "total_delay_m": r(self.total_delay_m), "objective": r(self.objective),
+            "min_separation_m": r(self.min_separation_m) if math.isfinite(self.min_separation_m) else None,
+            "iterations_run": self.iterations_run, "stop_reason": self.stop_reason,
+        }
+        if history:
+            out["best_history"] = [r(f) for f in self.best_history]
+        out["uavs"] = [{"id": u.id, "delay_m": r(u.delay_m), "arrived_step": u.arrived_step,
+                        "path_m": [[r(x), r(y)] for x, y in u.path_m],
+                        "speed_mps": [r(v) for v in u.speed_mps],
+                        "heading_deg": [r(h) for h in u.heading_deg]} for u in self.uavs]
+        return out
 
 
 class Resolver(Protocol):

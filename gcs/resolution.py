@@ -1,0 +1,194 @@
+"""The resolution seam: a confirmed conflict among fleet vehicles becomes a plan.
+
+:class:`ResolutionHandler` implements :class:`gcs.monitor.ConfirmedConflictHandler`.
+In the cycle where pairs become confirmed it
+
+1. groups the active confirmed conflicts into clusters (connected components);
+2. for each cluster that holds at least one fleet vehicle and a newly confirmed pair,
+   builds a resolver :class:`~gcs.resolver.Problem`: the cluster's fleet vehicles are
+   planned; every other track that could come within reach during the plan's horizon
+   (ADS-B traffic, vehicles not in the fleet, and fleet vehicles outside the cluster,
+   which fly on unperturbed) is a constant-velocity intruder the plan must keep clear of.
+   If no conflict-free plan exists that way, the fleet vehicles among those intruders
+   join the cluster and the problem is solved again, jointly;
+3. solves it and emits a :class:`PlanEvent`.
+
+Frames and angles: positions are the station's ENU metres; the resolver works in the
+seed's convention (heading counter-clockwise from +x/east); the plan event carries
+both that ``heading_deg`` and the compass ``course_deg`` (clockwise from north) that
+MAVLink guidance uses.  A vehicle's goal is its reported position target
+(POSITION_TARGET_GLOBAL_INT) when known, otherwise the point it would reach flying on
+at its current velocity for the plan's horizon (so the delay is the deviation from its
+present course).
+
+Determinism: each plan's seed is derived from the configured seed, the cluster's ids
+and the cycle time; in replay no deadline applies (``now_s`` is None), so a replay
+reproduces its plans exactly.  Live, ``deadline_s`` bounds each solve.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import zlib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from gcs.config import Config
+from gcs.events import Event
+from gcs.geodesy import seed_to_compass_deg
+from gcs.lifecycle import ActiveConflict
+from gcs.model import vehicle_track_id
+from gcs.resolver import Intruder, Plan, Problem, UavState, make_resolver
+from gcs.tracks import TrackSnapshot
+
+_log = logging.getLogger("gcs.resolution")
+
+Vec2 = tuple[float, float]
+
+
+def _r(x: float, nd: int = 3) -> float:
+    return round(float(x), nd)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanEvent:
+    """A joint escape plan for one conflict cluster, from the cycle at ``time_s``."""
+
+    time_s: float
+    cluster: tuple[str, ...]  # the fleet vehicles planned, sorted
+    intruders: tuple[str, ...]  # tracks kept clear of, flying on at constant velocity
+    trigger: tuple[tuple[str, str], ...]  # the confirmed conflicts of the cluster
+    step_s: float
+    plan: Plan
+
+    def to_dict(self) -> dict[str, Any]:
+        body = self.plan.to_dict(digits=3, history=False)
+        for u in body["uavs"]:  # also the compass course (clockwise from north) that guidance flies
+            u["course_deg"] = [round(float(c), 3) for c in np.atleast_1d(seed_to_compass_deg(
+                np.asarray(u["heading_deg"], dtype=np.float64)))]
+        return {"event": "plan", "time": _r(self.time_s), "cluster": list(self.cluster),
+                "intruders": list(self.intruders), "trigger": [list(t) for t in self.trigger],
+                "step_s": self.step_s, **body}
+
+
+def clusters(conflicts: Sequence[ActiveConflict]) -> list[tuple[str, ...]]:
+    """Connected components of the confirmed conflicts, each sorted, in a stable order."""
+    parent: dict[str, str] = {}
+
+    def find(x: str) -> str:
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for c in conflicts:
+        if c.confirmed:
+            ra, rb = find(c.a), find(c.b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[str, list[str]] = {}
+    for x in parent:
+        groups.setdefault(find(x), []).append(x)
+    return sorted(tuple(sorted(g)) for g in groups.values())
+
+
+class ResolutionHandler:
+    """Plans for confirmed conflicts that involve fleet vehicles."""
+
+    def __init__(self, config: Config, now_s: Callable[[], float] | None = None) -> None:
+        self.config = config
+        self.fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
+        self.resolver = make_resolver(config.resolution.algorithm, config.resolver)
+        self.now_s = now_s  # monotonic seconds for the live deadline; None in replay
+        self.plans = 0
+
+    def on_confirmed(self, time_s: float, newly_confirmed: Sequence[ActiveConflict],
+                     active: Sequence[ActiveConflict], snapshot: TrackSnapshot,
+                     goals_m: Mapping[str, Vec2] | None = None) -> Sequence[Event]:
+        if not self.config.resolution.enabled or not self.fleet:
+            return ()
+        fresh = {x for c in newly_confirmed for x in (c.a, c.b)}
+        present = set(snapshot.ids)
+        events: list[Event] = []
+        for members in clusters(active):
+            if not fresh.intersection(members):
+                continue
+            ours = [m for m in members if m in self.fleet and m in present]
+            if not ours:
+                _log.info("conflict cluster %s has no fleet vehicle: nothing to plan", ", ".join(members))
+                continue
+            trigger = tuple((c.a, c.b) for c in active if c.confirmed and c.a in members and c.b in members)
+            events.append(self._plan(time_s, tuple(ours), trigger, snapshot, goals_m or {}))
+        return events
+
+    def _plan(self, time_s: float, ours: tuple[str, ...], trigger: tuple[tuple[str, str], ...],
+              snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> PlanEvent:
+        params = self.config.resolver
+        cluster = ours
+        for _ in range(3):  # at most: alone, then with the fleet intruders that block a plan
+            others = self._within_reach(cluster, snapshot)
+            problem = Problem(uavs=tuple(self._uav(t, snapshot, goals_m) for t in cluster),
+                              intruders=tuple(self._intruder(t, snapshot) for t in others), params=params)
+            seed = (self.config.resolution.seed + zlib.crc32((",".join(cluster) + f"@{time_s:.3f}").encode())) \
+                % (2**31)
+            deadline = self.config.resolution.deadline_s if self.now_s is not None else None
+            plan = self.resolver.solve(problem, seed=seed, deadline_s=deadline, now_s=self.now_s)
+            blocking = tuple(t for t in others if t in self.fleet)
+            if plan.feasible or not blocking:
+                break
+            _log.info("no conflict-free plan for %s with %s flying on: planning them jointly",
+                      ", ".join(cluster), ", ".join(blocking))
+            cluster = tuple(sorted(set(cluster) | set(blocking)))
+        self.plans += 1
+        _log.log(logging.INFO if plan.feasible else logging.WARNING,
+                 "plan for %s: %s, total delay %.0f m, min separation %.0f m, %d iterations",
+                 ", ".join(cluster), "conflict-free" if plan.feasible else "NOT conflict-free",
+                 plan.total_delay_m, plan.min_separation_m, plan.iterations_run)
+        return PlanEvent(time_s, cluster, tuple(others), trigger, params.step_s, plan)
+
+    def _uav(self, track_id: str, snap: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> UavState:
+        k = snap.index(track_id)
+        x, y = (float(v) for v in snap.pos_m[k])
+        ve, vn = (float(v) for v in snap.vel_mps[k])
+        speed = math.hypot(ve, vn)
+        goal = goals_m.get(track_id)
+        if goal is None or math.hypot(goal[0] - x, goal[1] - y) < 1.0:
+            horizon = self.config.resolver.horizon_s
+            goal = (x + ve * horizon, y + vn * horizon)
+            if speed < 0.1:  # hovering with no target: nowhere to go; hold the position as the goal
+                goal = (x + 1.0, y)
+        # seed convention: counter-clockwise from +x (east)
+        heading = math.atan2(vn, ve) if speed >= 0.1 else math.atan2(goal[1] - y, goal[0] - x)
+        return UavState(track_id, (x, y), (float(goal[0]), float(goal[1])), heading, speed)
+
+    @staticmethod
+    def _intruder(track_id: str, snap: TrackSnapshot) -> Intruder:
+        k = snap.index(track_id)
+        return Intruder(track_id, (float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1])),
+                        (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1])))
+
+    def _within_reach(self, cluster: tuple[str, ...], snap: TrackSnapshot) -> list[str]:
+        """Tracks outside the cluster that could come within separation of it during the horizon.
+
+        Horizontally: closer than separation + horizon x (the fastest planned speed + the
+        track's speed).  Vertically: their altitudes may come within D_ver (the resolver is
+        horizontal, so a target that stays vertically clear is no constraint).
+        """
+        if not len(snap):
+            return []
+        params = self.config.resolver
+        horizon = params.horizon_s
+        idx = np.array([snap.index(t) for t in cluster])
+        speed = np.hypot(snap.vel_mps[:, 0], snap.vel_mps[:, 1])
+        reach = params.separation_m + horizon * (max(params.speeds_mps) + speed)
+        d = np.min(np.hypot(snap.pos_m[:, None, 0] - snap.pos_m[None, idx, 0],
+                            snap.pos_m[:, None, 1] - snap.pos_m[None, idx, 1]), axis=1)
+        dz = np.min(np.abs(snap.alt_m[:, None] - snap.alt_m[None, idx])
+                    - horizon * np.abs(snap.vs_mps[:, None] - snap.vs_mps[None, idx]), axis=1)
+        near = (d < reach) & (dz < self.config.detection.vertical_separation_m)
+        near[idx] = False
+        return [snap.ids[k] for k in np.flatnonzero(near)]
