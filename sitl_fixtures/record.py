@@ -3,7 +3,9 @@ truth JSON and a gcs config TOML.  Deterministic: same inputs, same bytes.
 
 The tlog holds, with sim-time timestamps (``start_unix_s + t``), what a gcs connected
 to the simulator would have received after asking for GLOBAL_POSITION_INT at
-``position_rate_hz``: every vehicle's HEARTBEAT, its GLOBAL_POSITION_INT stream and,
+``position_rate_hz`` and POSITION_TARGET_GLOBAL_INT at ``target_rate_hz``: every
+vehicle's HEARTBEAT, its GLOBAL_POSITION_INT stream, the POSITION_TARGET_GLOBAL_INT
+stream of every GUIDED vehicle with a goal (:func:`~sitl_fixtures.wire.guided_goal`) and,
 from the first vehicle, one ADSB_VEHICLE per traffic target at ``adsb_rate_hz``.
 Streams are phase-shifted across each period (as independent autopilots are), every
 event time is a whole microsecond and each position is computed at exactly the
@@ -21,13 +23,14 @@ from adapters.mav import mavlink
 from adapters.tlog import TlogWriter
 from gcs.config import load_config
 from sitl_fixtures import wire
-from sitl_fixtures.motion import Motion
+from sitl_fixtures.motion import Motion, State
 from sitl_fixtures.scenario import Scenario, Station
 from sitl_fixtures.truth import Truth
 
 _BATCH = 4096  # events converted to WGS84 in one vectorised call
 
-HEARTBEAT, POSITION, ADSB = "heartbeat", "position", "adsb"
+HEARTBEAT, POSITION, ADSB, TARGET = "heartbeat", "position", "adsb", "target"
+_SLOT = {HEARTBEAT: 2, POSITION: 4, ADSB: 6, TARGET: 7}  # eighth-of-a-slot offsets keep kinds apart
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,23 +38,26 @@ class Stream:
     """A periodic message of one track: ``kind`` of track ``index`` every ``period_us``."""
 
     kind: str
-    index: int  # into scenario.vehicles (heartbeat, position) or scenario.traffic (adsb)
+    index: int  # into scenario.vehicles (heartbeat, position, target) or scenario.traffic (adsb)
     period_us: int
     phase_us: int
 
 
 def streams(s: Scenario, position_rate_hz: float = 2.0, adsb_rate_hz: float = 1.0,
-            heartbeat_rate_hz: float = 1.0) -> list[Stream]:
-    """The streams of a connected, requested fleet, each phase-shifted within its period."""
+            heartbeat_rate_hz: float = 1.0, target_rate_hz: float = 1.0) -> list[Stream]:
+    """The streams of a connected, requested fleet, each phase-shifted within its period
+    (track i of n in the i-th of n slots; each kind at its own offset within the slot)."""
     out: list[Stream] = []
-    for kind, count, rate in ((HEARTBEAT, len(s.vehicles), heartbeat_rate_hz),
-                              (POSITION, len(s.vehicles), position_rate_hz),
-                              (ADSB, len(s.traffic), adsb_rate_hz)):
+    fleet = range(len(s.vehicles))
+    guided = [i for i in fleet if wire.guided_goal(s.vehicles[i]) is not None]
+    for kind, indices, count, rate in ((HEARTBEAT, fleet, len(s.vehicles), heartbeat_rate_hz),
+                                       (POSITION, fleet, len(s.vehicles), position_rate_hz),
+                                       (ADSB, range(len(s.traffic)), len(s.traffic), adsb_rate_hz),
+                                       (TARGET, guided, len(s.vehicles), target_rate_hz)):
         if rate <= 0.0:
             continue
         period_us = round(1e6 / rate)
-        shift = {HEARTBEAT: 1, POSITION: 2, ADSB: 3}[kind]  # quarter-slot offsets keep kinds apart
-        out += [Stream(kind, i, period_us, period_us * (4 * i + shift) // (4 * count)) for i in range(count)]
+        out += [Stream(kind, i, period_us, period_us * (8 * i + _SLOT[kind]) // (8 * count)) for i in indices]
     return out
 
 
@@ -68,7 +74,7 @@ def events(stream_list: Sequence[Stream], duration_s: float) -> Iterator[tuple[i
 
 
 def record_tlog(s: Scenario, path: str | Path, *, duration_s: float | None = None, position_rate_hz: float = 2.0,
-                adsb_rate_hz: float = 1.0, heartbeat_rate_hz: float = 1.0) -> int:
+                adsb_rate_hz: float = 1.0, heartbeat_rate_hz: float = 1.0, target_rate_hz: float = 1.0) -> int:
     """Write the scenario's tlog; returns the number of records."""
     duration = s.duration_s if duration_s is None else duration_s
     frame = wire.station_frame(s.station)
@@ -76,25 +82,34 @@ def record_tlog(s: Scenario, path: str | Path, *, duration_s: float | None = Non
     traffic = [Motion(t.motion.legs()) for t in s.traffic]
     packers = [wire.Packer(v.sysid) for v in s.vehicles]
     heartbeats = [wire.heartbeat(v.mode) for v in s.vehicles]
+    goals = [wire.guided_goal(v) for v in s.vehicles]
     pending: list[tuple[int, Stream]] = []
 
+    def state(t_us: int, st: Stream) -> State:
+        if st.kind == ADSB:
+            return traffic[st.index].state_at(t_us / 1e6)
+        now = vehicles[st.index].state_at(t_us / 1e6)
+        goal = goals[st.index] if st.kind == TARGET else None
+        return now if goal is None else wire.goal_state(now, goal)
+
     def flush(writer: TlogWriter) -> None:
-        moving = [(t_us, st) for t_us, st in pending if st.kind != HEARTBEAT]
-        geos = iter(wire.to_geo(frame, [(traffic if st.kind == ADSB else vehicles)[st.index].state_at(t_us / 1e6)
-                                        for t_us, st in moving]))
+        geos = iter(wire.to_geo(frame, [state(t_us, st) for t_us, st in pending if st.kind != HEARTBEAT]))
         for t_us, st in pending:
             msg: mavlink.MAVLink_message
             if st.kind == HEARTBEAT:
                 msg = heartbeats[st.index]
             elif st.kind == POSITION:
                 msg = wire.global_position_int(next(geos), t_us / 1e6, s.station.alt_m)
+            elif st.kind == TARGET:
+                msg = wire.position_target_global_int(next(geos), t_us / 1e6)
             else:
                 msg = wire.adsb_vehicle(s.traffic[st.index], next(geos))
             writer.write(s.start_unix_s + t_us / 1e6, packers[0 if st.kind == ADSB else st.index].pack(msg))
         pending.clear()
 
     with TlogWriter(path) as writer:
-        for t_us, _, st in events(streams(s, position_rate_hz, adsb_rate_hz, heartbeat_rate_hz), duration):
+        for t_us, _, st in events(streams(s, position_rate_hz, adsb_rate_hz, heartbeat_rate_hz, target_rate_hz),
+                                  duration):
             pending.append((t_us, st))
             if len(pending) >= _BATCH:
                 flush(writer)

@@ -17,11 +17,15 @@ Like ArduPilot:
   sends HEARTBEAT at 1 Hz on every link that carries it;
 * nothing else until asked: COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL (param1 = msgid,
   param2 = interval in µs; 0 = the default rate, -1 = stop) sets the rate of
-  GLOBAL_POSITION_INT (default 4 Hz), HEARTBEAT (1 Hz) or ADSB_VEHICLE (1 Hz per
-  target) on the link it came in on, answered by a COMMAND_ACK from the vehicle,
+  GLOBAL_POSITION_INT (default 4 Hz), HEARTBEAT (1 Hz), ADSB_VEHICLE (1 Hz per
+  target) or POSITION_TARGET_GLOBAL_INT (1 Hz) on the link it came in on, answered by a COMMAND_ACK from the vehicle,
   addressed to the requester (target_system/target_component); other commands are
   answered MAV_RESULT_UNSUPPORTED.  Rates belong to the link and survive a TCP client
   reconnecting (as ArduPilot's serial channels do);
+* POSITION_TARGET_GLOBAL_INT, once asked for, only from a vehicle that has a guided
+  position target (:attr:`SimVehicle.goal_m`: the scenario's ``goal_m`` of a GUIDED
+  vehicle), as ArduCopter sends it only while its flight mode has a position target;
+  the others accept the request and send nothing;
 * ADS-B traffic is relayed as ADSB_VEHICLE by the first vehicle (a vehicle with an ADS-B
   receiver forwards what it hears): ON by default at 1 Hz per target, or only once
   asked with ``--adsb-on-request``;
@@ -35,7 +39,8 @@ positions follow sim time, positions computed analytically at each message's own
 
 Seam for guided control (next issue): :meth:`Simulator.handle` dispatches incoming
 messages by type (add SET_POSITION_TARGET_LOCAL_NED there) and each
-:class:`SimVehicle` owns a mutable :class:`~sitl_fixtures.motion.Motion`.
+:class:`SimVehicle` owns a mutable :class:`~sitl_fixtures.motion.Motion` and the goal it
+reports (``goal_m``; None under velocity control).
 """
 
 from __future__ import annotations
@@ -57,7 +62,7 @@ from types import FrameType
 from adapters.mav import mavlink
 from gcs.errors import GcsError, LinkError
 from sitl_fixtures import wire
-from sitl_fixtures.motion import Motion
+from sitl_fixtures.motion import Motion, State
 from sitl_fixtures.scenario import Scenario, VehicleSpec, load_scenario
 
 _log = logging.getLogger("sitl_fixtures.sim")
@@ -65,7 +70,8 @@ _log = logging.getLogger("sitl_fixtures.sim")
 MSG_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 MSG_POSITION = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 MSG_ADSB = mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE
-DEFAULT_RATE_HZ = {MSG_HEARTBEAT: 1.0, MSG_POSITION: 4.0, MSG_ADSB: 1.0}
+MSG_TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT
+DEFAULT_RATE_HZ = {MSG_HEARTBEAT: 1.0, MSG_POSITION: 4.0, MSG_ADSB: 1.0, MSG_TARGET: 1.0}
 MAX_RATE_HZ = 50.0
 TCP_BASE_STEP = 10
 _MAX_WAIT_S = 0.1  # the loop wakes at least this often (to notice a stop request)
@@ -78,6 +84,7 @@ class SimVehicle:
 
     spec: VehicleSpec
     motion: Motion
+    goal_m: tuple[float, float] | None = None  # the position target it reports (east, north m); None: none
 
     @property
     def sysid(self) -> int:
@@ -248,7 +255,7 @@ class Simulator:
         self.scenario = scenario
         self.time_scale = time_scale
         self.adsb_on_request = adsb_on_request
-        self.vehicles = [SimVehicle(v, Motion(v.motion.legs())) for v in scenario.vehicles]
+        self.vehicles = [SimVehicle(v, Motion(v.motion.legs()), wire.guided_goal(v)) for v in scenario.vehicles]
         self.traffic = [Motion(t.motion.legs()) for t in scenario.traffic]
         self.frame = wire.station_frame(scenario.station)
         self.heartbeats = [wire.heartbeat(v.mode) for v in scenario.vehicles]
@@ -272,7 +279,7 @@ class Simulator:
     # links and streams ------------------------------------------------------------
     def add_link(self, link: Link) -> Link:
         for i in link.vehicles:
-            for msgid in (MSG_HEARTBEAT, MSG_POSITION):
+            for msgid in (MSG_HEARTBEAT, MSG_POSITION, MSG_TARGET):
                 link.streams[(i, msgid)] = [_Stream(link, msgid, i, 1.0 / DEFAULT_RATE_HZ[MSG_HEARTBEAT]
                                                     if msgid == MSG_HEARTBEAT else None)]
         if link.relay and link.vehicles and self.traffic:
@@ -330,18 +337,30 @@ class Simulator:
             link.send(i, wire.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent()))
 
     # outgoing -----------------------------------------------------------------------
+    def _state(self, st: _Stream) -> State:
+        """The local state a positional message of ``st`` encodes, at its due time."""
+        if st.msgid == MSG_ADSB:
+            return self.traffic[st.index].state_at(st.next_t_s)
+        vehicle = self.vehicles[st.index]
+        state = vehicle.motion.state_at(st.next_t_s)
+        if st.msgid == MSG_TARGET:
+            assert vehicle.goal_m is not None
+            return wire.goal_state(state, vehicle.goal_m)
+        return state
+
     def _emit(self, due: list[_Stream]) -> None:
         """Send the due messages, each computed at its own due time (one geodesy call for all)."""
-        moving = [st for st in due if st.msgid != MSG_HEARTBEAT]
-        states = [(self.traffic[st.index] if st.msgid == MSG_ADSB else self.vehicles[st.index].motion)
-                  .state_at(st.next_t_s) for st in moving]
-        geos = dict(zip(map(id, moving), wire.to_geo(self.frame, states), strict=True))
-        for st in due:
+        sending = [st for st in due if st.msgid != MSG_TARGET or self.vehicles[st.index].goal_m is not None]
+        moving = [st for st in sending if st.msgid != MSG_HEARTBEAT]
+        geos = dict(zip(map(id, moving), wire.to_geo(self.frame, [self._state(st) for st in moving]), strict=True))
+        for st in sending:
             link = st.link
             if st.msgid == MSG_HEARTBEAT:
                 link.send(st.index, self.heartbeats[st.index])
             elif st.msgid == MSG_POSITION:
                 link.send(st.index, wire.global_position_int(geos[id(st)], st.next_t_s, self.scenario.station.alt_m))
+            elif st.msgid == MSG_TARGET:
+                link.send(st.index, wire.position_target_global_int(geos[id(st)], st.next_t_s))
             else:
                 link.send(link.vehicles[0], wire.adsb_vehicle(self.scenario.traffic[st.index], geos[id(st)]))
 

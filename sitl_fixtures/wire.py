@@ -10,6 +10,10 @@ north/east/down axes, degE7, mm, cm/s and centidegrees clockwise from north.
 * GLOBAL_POSITION_INT: vz positive down; hdg = course, UINT16_MAX when still.
 * ADSB_VEHICLE: heading = course, ver_velocity positive up, flags as valid as the
   scenario allows (``invalid_flags`` clears bits).
+* POSITION_TARGET_GLOBAL_INT: the guided goal of a GUIDED vehicle with a ``goal_m``, at
+  the vehicle's current altitude, frame MAV_FRAME_GLOBAL_INT (alt in metres above MSL),
+  type_mask ignoring velocity, acceleration, yaw and yaw rate (a position target only).
+  A vehicle without a goal, or not in GUIDED, reports none.
 """
 
 from __future__ import annotations
@@ -22,12 +26,17 @@ import numpy as np
 from adapters.mav import mavlink
 from gcs.geodesy import LocalFrame
 from sitl_fixtures.motion import STILL_SPEED_MPS, State
-from sitl_fixtures.scenario import ALTITUDE_TYPES, MODES, Station, TrafficSpec
+from sitl_fixtures.scenario import ALTITUDE_TYPES, MODES, Station, TrafficSpec, VehicleSpec
 
 UINT16_MAX = 0xFFFF
 COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 BASE_MODE = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
              | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+POSITION_TARGET_MASK = (  # a position target: everything else ignored
+    mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
 _FLAG_BITS = {
     "coords": mavlink.ADSB_FLAGS_VALID_COORDS,
     "altitude": mavlink.ADSB_FLAGS_VALID_ALTITUDE,
@@ -76,6 +85,16 @@ def to_geo(frame: LocalFrame, states: Sequence[State]) -> list[Geo]:
                                        own_u.tolist(), strict=True)]
 
 
+def guided_goal(v: VehicleSpec) -> tuple[float, float] | None:
+    """The goal (east, north m) a vehicle reports as its position target: ``goal_m`` in GUIDED, else None."""
+    return v.motion.goal_m if v.mode == "GUIDED" else None
+
+
+def goal_state(state: State, goal_m: tuple[float, float]) -> State:
+    """The goal as a still state at the vehicle's altitude (``state``), to convert with :func:`to_geo`."""
+    return State(state.t_s, goal_m[0], goal_m[1], state.alt_m, 0.0, 0.0, 0.0)
+
+
 def station_frame(station: Station) -> LocalFrame:
     return LocalFrame(station.lat_deg, station.lon_deg, station.alt_m)
 
@@ -97,6 +116,13 @@ def global_position_int(g: Geo, time_boot_s: float, home_alt_m: float) -> mavlin
         round(g.alt_m * 1000.0), round((g.alt_m - home_alt_m) * 1000.0),
         _i16(g.vn_mps * 100.0), _i16(g.ve_mps * 100.0), _i16(-g.vu_mps * 100.0),
         UINT16_MAX if course is None else course)
+
+
+def position_target_global_int(g: Geo, time_boot_s: float) -> mavlink.MAVLink_position_target_global_int_message:
+    """The position target at ``g`` (a :func:`goal_state` converted), altitude above MSL."""
+    return mavlink.MAVLink_position_target_global_int_message(
+        round(time_boot_s * 1000.0) & 0xFFFFFFFF, mavlink.MAV_FRAME_GLOBAL_INT, POSITION_TARGET_MASK,
+        round(g.lat_deg * 1e7), round(g.lon_deg * 1e7), g.alt_m, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def adsb_vehicle(t: TrafficSpec, g: Geo) -> mavlink.MAVLink_adsb_vehicle_message:

@@ -12,15 +12,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from adapters.mav import mavutil
-from gcs.config import load_config
+from adapters.decode import Translator
+from adapters.mav import mavlink, mavutil
+from adapters.tlog import TlogReader
+from gcs.config import InputConfig, load_config
+from gcs.counters import Counters
 from gcs.geodesy import LocalFrame
+from gcs.model import TargetReport
 from sitl_fixtures.encounters import EncounterParams, generate
 from sitl_fixtures.make_logs import CANNED, LOGS_DIR, SCENARIOS_DIR, CannedLog, make
 from sitl_fixtures.motion import Motion
 from sitl_fixtures.record import record_tlog
 from sitl_fixtures.scenario import Scenario, load_scenario
 from sitl_fixtures.truth import scenario_truth
+from sitl_fixtures.wire import POSITION_TARGET_MASK, guided_goal
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_LOG_BYTES = 3_000_000
@@ -71,6 +76,23 @@ def _check_positions(s: Scenario, msgs: list[Any]) -> None:
     assert np.abs(got[2] - exp[2]).max() < 0.002  # altitude, mm resolution
     assert np.abs(ve - exp[3]).max() < 0.02 and np.abs(vn - exp[4]).max() < 0.02
     assert np.abs(got[5] - exp[5]).max() < 0.006  # vertical speed (altitude rate), cm/s resolution
+    _check_targets(s, msgs)
+
+
+def _check_targets(s: Scenario, msgs: list[Any]) -> None:
+    """Every position target is its GUIDED vehicle's goal, at the vehicle's altitude at its record's time."""
+    frame = LocalFrame(s.station.lat_deg, s.station.lon_deg, s.station.alt_m)
+    by_sysid = {v.sysid: v for v in s.vehicles}
+    targets = [m for m in msgs if m.get_type() == "POSITION_TARGET_GLOBAL_INT"]
+    for m in targets:
+        v = by_sysid[m.get_srcSystem()]
+        goal = guided_goal(v)
+        assert goal is not None, v
+        assert (m.coordinate_frame, m.type_mask) == (mavlink.MAV_FRAME_GLOBAL_INT, POSITION_TARGET_MASK)
+        alt = Motion(v.motion.legs()).state_at(m._timestamp - s.start_unix_s).alt_m
+        east, north, _ = frame.to_enu(m.lat_int / 1e7, m.lon_int / 1e7, m.alt)
+        assert abs(east - goal[0]) < 0.02 and abs(north - goal[1]) < 0.02
+        assert abs(m.alt - alt) < 1e-3  # float32 metres
 
 
 @pytest.mark.parametrize("log", CANNED, ids=[c.name for c in CANNED])
@@ -84,9 +106,12 @@ def test_canned_log_is_what_a_gcs_would_have_recorded(log: CannedLog) -> None:
         key = f"icao:{m.ICAO_address:06X}" if m.get_type() == "ADSB_VEHICLE" else f"sys:{m.get_srcSystem()}"
         stamps[(m.get_type(), key)].append(m._timestamp)
     duration = s.duration_s if log.duration_s is None else log.duration_s
+    guided = [v.track_id for v in s.vehicles if guided_goal(v) is not None]
+    assert {key for kind, key in stamps if kind == "POSITION_TARGET_GLOBAL_INT"} == set(guided)
     for kind, ids, period in (("HEARTBEAT", [v.track_id for v in s.vehicles], 1.0),
                               ("GLOBAL_POSITION_INT", [v.track_id for v in s.vehicles], 1.0 / log.position_rate_hz),
-                              ("ADSB_VEHICLE", [t.track_id for t in s.traffic], 1.0)):
+                              ("ADSB_VEHICLE", [t.track_id for t in s.traffic], 1.0),
+                              ("POSITION_TARGET_GLOBAL_INT", guided, 1.0)):
         for tid in ids:  # every stream from the first period to the last, evenly spaced
             ts = np.array(stamps[(kind, tid)])
             assert len(ts) == round(duration / period), (kind, tid)
@@ -109,6 +134,30 @@ def test_canned_truth_and_config_agree(log: CannedLog) -> None:
     assert truth["conflicts"] and all(c["a"] < c["b"] for c in truth["conflicts"])
     fastest = max(np.hypot(leg.ve_mps, leg.vn_mps) for _, legs in s.tracks() for leg in legs)
     assert fastest <= cfg.detection.max_horizontal_speed_mps
+
+
+def test_seed4_carries_every_goal_to_a_target_report() -> None:
+    """End to end: the canned 4-UAV log, read and translated as gcs does, gives each vehicle's goal."""
+    s = load_scenario(SCENARIOS_DIR / "seed_table1.toml")
+    frame = LocalFrame(s.station.lat_deg, s.station.lon_deg, s.station.alt_m)
+    counters = Counters()
+    translate = Translator(InputConfig(), counters).translate
+    reports: dict[str, list[TargetReport]] = defaultdict(list)
+    with TlogReader(LOGS_DIR / "seed4.tlog", counters, want_ids=Translator.WANTED_IDS) as reader:
+        for rec in reader:
+            report = None if rec.msg is None else translate(rec.msg, rec.time_s)
+            if isinstance(report, TargetReport):
+                reports[report.track_id].append(report)
+    assert counters.as_dict() == {}
+    assert set(reports) == {v.track_id for v in s.vehicles}
+    for v in s.vehicles:
+        got = reports[v.track_id]
+        assert len(got) == round(s.duration_s)  # 1 Hz for the whole log
+        east, north, _ = frame.to_enu(np.array([r.lat_deg for r in got]), np.array([r.lon_deg for r in got]),
+                                      np.array([r.alt_m for r in got], dtype=float))
+        assert v.motion.goal_m is not None
+        assert np.abs(east - v.motion.goal_m[0]).max() < 0.02 and np.abs(north - v.motion.goal_m[1]).max() < 0.02
+        assert {r.alt_m for r in got} == {v.motion.alt_m}  # level flight at 120 m (exact in float32)
 
 
 def test_busy_is_busy_with_a_handful_of_conflicts() -> None:

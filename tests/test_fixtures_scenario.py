@@ -53,6 +53,7 @@ def test_seed_table1_is_the_papers_table() -> None:
         assert math.isclose(math.degrees(math.atan2(first.vn_mps, first.ve_mps)), heading, abs_tol=1e-9)
         assert math.isclose(math.hypot(first.ve_mps, first.vn_mps), speed)
     assert len({v.motion.alt_m for v in s.vehicles}) == 1
+    assert {v.mode for v in s.vehicles} == {"GUIDED"}  # guided towards their goals: they report them
 
 
 def test_minimal_defaults() -> None:

@@ -16,10 +16,15 @@ from pathlib import Path
 
 import pytest
 
+from adapters.decode import Translator
 from adapters.mav import mavlink, mavutil
+from gcs.config import InputConfig
+from gcs.counters import Counters
 from gcs.geodesy import LocalFrame
+from gcs.model import TargetReport
 from sitl_fixtures.motion import Motion
 from sitl_fixtures.scenario import load_scenario
+from sitl_fixtures.wire import POSITION_TARGET_MASK
 
 REPO = Path(__file__).resolve().parents[1]
 HEADON = REPO / "sitl_fixtures" / "scenarios" / "headon.toml"
@@ -71,6 +76,40 @@ alt_m = 1500.0
 altitude_type = "pressure"
 invalid_flags = ["heading", "velocity"]
 """
+
+
+# A GUIDED vehicle flying to its goal (climbing), the same in AUTO, and a GUIDED one on a velocity.
+GOALS_SCENARIO = """
+[scenario]
+name = "goals-test"
+duration_s = 600.0
+[station]
+lat_deg = -33.9
+lon_deg = 151.2
+alt_m = 20.0
+[[vehicle]]
+sysid = 1
+start_m = [-800.0, 300.0]
+goal_m = [1200.0, -700.0]
+speed_mps = 8.0
+alt_m = 100.0
+climb_mps = 1.0
+mode = "GUIDED"
+[[vehicle]]
+sysid = 2
+start_m = [0.0, 0.0]
+goal_m = [500.0, 500.0]
+speed_mps = 5.0
+alt_m = 150.0
+mode = "AUTO"
+[[vehicle]]
+sysid = 3
+start_m = [100.0, 100.0]
+velocity_mps = [3.0, 4.0]
+alt_m = 200.0
+mode = "GUIDED"
+"""
+TARGET = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT
 
 
 # ---- running the simulator ------------------------------------------------------------
@@ -214,6 +253,34 @@ def test_global_position_int_matches_the_scenario_through_geodesy(live_scenario:
     assert (east_bound.vx, east_bound.vy, east_bound.vz) == (0, 1000, 0) and abs(east_bound.hdg - 9000) <= 1
     assert (climber.vx, climber.vz) == (-500, -200) and abs(climber.hdg - 18000) <= 1  # NED: climbing is vz < 0
     assert (parked.vx, parked.vy, parked.hdg) == (0, 0, 65535)  # still: heading unknown
+
+
+def test_position_target_only_from_guided_vehicles_with_a_goal(tmp_path: Path) -> None:
+    path = tmp_path / "goals.toml"
+    path.write_text(GOALS_SCENARIO)
+    s = load_scenario(path)
+    frame = LocalFrame(s.station.lat_deg, s.station.lon_deg, s.station.alt_m)
+    with simulator(path, "--tcp", "0", "--time-scale", "4") as sim:
+        conn = connect(f"tcp:127.0.0.1:{sim.port('tcp')}")
+        wait_for(conn, of_type("HEARTBEAT", 3))
+        assert not [m for m in drain(conn, 1.0) if m.get_type() == "POSITION_TARGET_GLOBAL_INT"]  # not until asked
+        for sysid in (1, 2, 3):  # every vehicle accepts the request ...
+            assert request(conn, sysid, TARGET, 250_000 if sysid == 1 else 0).result == mavlink.MAV_RESULT_ACCEPTED
+        msgs = collect(conn, of_type("POSITION_TARGET_GLOBAL_INT"), 8)
+        msgs += [m for m in drain(conn, 1.5) if m.get_type() == "POSITION_TARGET_GLOBAL_INT"]
+        conn.close()
+    assert {m.get_srcSystem() for m in msgs} == {1}  # ... but only a GUIDED vehicle with a goal has one
+    stamps = [m.time_boot_ms for m in msgs]
+    assert [b - a for a, b in itertools.pairwise(stamps)] == [250] * (len(stamps) - 1)
+    motion = Motion(s.vehicles[0].motion.legs())
+    translate = Translator(InputConfig(), Counters()).translate
+    for m in msgs:
+        assert (m.coordinate_frame, m.type_mask) == (mavlink.MAV_FRAME_GLOBAL_INT, POSITION_TARGET_MASK)
+        assert abs(m.alt - motion.state_at(m.time_boot_ms / 1000.0).alt_m) < 1e-3  # the vehicle's, climbing
+        report = translate(m, 0.0)
+        assert isinstance(report, TargetReport) and report.track_id == "sys:1" and report.alt_m == m.alt
+        east, north, _ = frame.to_enu(report.lat_deg, report.lon_deg, m.alt)
+        assert abs(east - 1200.0) < 0.02 and abs(north + 700.0) < 0.02
 
 
 def _on_track(frame: LocalFrame, m: mavlink.MAVLink_message, motion: Motion) -> tuple[float, float]:
