@@ -49,6 +49,16 @@ def _describe(ev: dict[str, Any]) -> str:
                 f"(until {ev['t_out_s']:6.1f} s), CPA {ev['d_cpa_m']:8.1f} m at {ev['t_cpa_s']:6.1f} s")
     if kind == "conflict_cleared":
         return f"{when}  cleared   {ev['a']:>12} / {ev['b']:<12} ({ev['reason']})"
+    if kind == "plan":
+        head = (f"{when}  PLAN      {', '.join(ev['cluster'])}: "
+                f"{'conflict-free' if ev['feasible'] else 'NOT CONFLICT-FREE (best effort)'}, "
+                f"total delay {ev['total_delay_m']:.0f} m, min separation {ev['min_separation_m'] or 0:.0f} m, "
+                f"{ev['algorithm']} x{ev['iterations_run']}"
+                + (f"; keeping clear of {', '.join(ev['intruders'])}" if ev["intruders"] else ""))
+        legs = [f"{'':14}{u['id']:>12}: " + " ".join(f"{c:03.0f}/{v:g}" for c, v in
+                                                      zip(u["course_deg"], u["speed_mps"], strict=True))
+                for u in ev["uavs"]]
+        return "\n".join([head, f"{'':14}{'course/speed per ' + str(ev['step_s']) + ' s step':>12}", *legs])
     if kind in ("track_new", "track_lost"):
         return f"{when}  {kind.replace('_', ' '):<9} {ev['track']}"
     return f"{when}  {kind} " + json.dumps({k: v for k, v in ev.items() if k not in ('event', 'time')})

@@ -18,6 +18,7 @@ import heapq
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from adapters.mav import mavlink
 from adapters.tlog import TlogWriter
@@ -121,12 +122,16 @@ def write_truth(truth: Truth, path: str | Path) -> None:
     Path(path).write_text(truth.to_json(), encoding="utf-8")
 
 
-def gcs_config_toml(station: Station, detection: Mapping[str, float | int], comment: str = "") -> str:
-    """A gcs config (``[station]``, ``[detection]``), checked by gcs's own loader."""
+def gcs_config_toml(station: Station, detection: Mapping[str, float | int], comment: str = "",
+                    sections: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """A gcs config (``[station]``, ``[detection]`` and any further ``sections``), checked by gcs's loader."""
     lines = [f"# {line}".rstrip() for line in comment.splitlines()]
     lines += ["[station]", f"lat_deg = {station.lat_deg!r}", f"lon_deg = {station.lon_deg!r}",
               f"alt_m = {station.alt_m!r}", "", "[detection]"]
     lines += [f"{key} = {value!r}" for key, value in detection.items()]
+    for name, table in (sections or {}).items():
+        lines += ["", f"[{name}]"]
+        lines += [f"{key} = {list(value) if isinstance(value, tuple) else value!r}" for key, value in table.items()]
     text = "\n".join(lines) + "\n"
     load_config(text, source="generated gcs config")  # raises ConfigError on an unknown key
     return text

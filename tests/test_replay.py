@@ -178,3 +178,19 @@ def test_corrupt_copy_of_a_log_loses_no_valid_data(tmp_path: Path) -> None:
     c = counters.as_dict()
     assert c.get("tlog_garbage", 0) + c.get("bad_crc", 0) >= 3, c
     assert c.get("tlog_truncated", 0) == 1, c
+
+
+def test_seed_log_plans_every_confirmed_cluster_conflict_free() -> None:
+    """The canned 4-UAV log with all four in the fleet: every cycle that confirms a conflict re-plans
+    its cluster (a new confirmation is new information), and every plan is conflict-free."""
+    events, _ = run_replay(LOGS / "seed4.tlog", canned_config("seed4"))
+    plans = [e for e in events if e["event"] == "plan"]
+    confirmations = sorted({e["time"] for e in events if e["event"] == "conflict" and e["confirmed"]})
+    assert [p["time"] for p in plans] == confirmations
+    assert [len(p["cluster"]) for p in plans] == [2, 3, 4, 4]  # the cluster grows as pairs confirm
+    assert plans[-1]["cluster"] == ["sys:1", "sys:2", "sys:3", "sys:4"]
+    for p in plans:
+        assert p["feasible"] and p["min_separation_m"] > 1000.0
+        for u in p["uavs"]:
+            assert len(u["path_m"]) == 21 and len(u["course_deg"]) == len(u["speed_mps"]) == 20
+            assert set(u["speed_mps"]) <= {0.0, 5.0, 10.0, 15.0}
