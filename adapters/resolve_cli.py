@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gcs.errors import ScenarioError
+from gcs.errors import GcsError, ScenarioError
 from gcs.resolver import ALGORITHMS, Plan, Problem, make_resolver, parse_scenario
 
 _log = logging.getLogger("gcs.resolve")
@@ -85,7 +85,10 @@ def plot_plan(problem: Problem, plan: Plan, out: str | Path) -> None:
 
     Two circles that overlap belong to two aircraft closer than the separation at that instant.
     """
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise GcsError(f"plotting to {out}", "matplotlib is not installed: pip install -e '.[plot]'") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
