@@ -120,6 +120,20 @@ def test_udp_live_run_survives_garbage_and_bad_crc_on_the_link() -> None:
     assert re.search(r"bad_crc|garbage", err)
 
 
+def test_live_fleet_conflict_is_planned() -> None:
+    """With both vehicles in the fleet, the confirmed head-on yields a conflict-free plan (live deadline)."""
+    with simulator("--tcp", "0") as ready:
+        events, err = finish(gcs_run("--connect", f"tcp:127.0.0.1:{ready['tcp']}", "--set", "fleet.sysids=1,2"))
+    check_headon(events, float(ready["start_unix_s"]))
+    plans = [e for e in events if e["event"] == "plan"]
+    assert plans, err
+    p = plans[0]
+    assert p["cluster"] == ["sys:1", "sys:2"] and p["feasible"] and p["min_separation_m"] > 120.0
+    assert "icao:A1B2C3" not in p["intruders"]  # 8 km away and 500 m above: no constraint
+    confirmed = next(e for e in events if e["event"] == "conflict" and e["confirmed"])
+    assert p["time"] == confirmed["time"]
+
+
 def test_two_links_at_once_one_dead() -> None:
     """A TCP link to nothing (refused, retried with backoff) does not hold up a live one."""
     with socket.socket() as s:
