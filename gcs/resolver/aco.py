@@ -36,10 +36,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from gcs.resolver.kinematics import Geometry, State, advance, candidate_positions, delays, to_xy
+from gcs.resolver.kinematics import Geometry, Move, State, advance, candidate_positions, delays, to_xy
 from gcs.resolver.model import (
     BoolArray,
     ComplexArray,
@@ -50,10 +52,12 @@ from gcs.resolver.model import (
     ResolverParams,
     UavPlan,
 )
-from gcs.resolver.separation import move_min_distances
+from gcs.resolver.separation import move_min_distances, pair_columns, pair_min_distances
+from gcs.resolver.sequential import replan, sequential_plan
 
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
 _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
+_STALL_GAIN = 0.99  # in conflict, the shortfall must fall by 1 % to count as progress (stop when stalled)
 
 
 @dataclass(frozen=True)
@@ -64,11 +68,15 @@ class Variant:
     heuristic: str  # "none", "angle" (Fig. 4, from the start) or "progress" (towards the goal, from here)
     ranked: bool  # only the best gamma batches deposit (Eq. 17-18)
     local_search: bool = False  # polish the best plan once it stands (improved+)
+    beam_search: bool = False  # improved+: a prioritised beam-search warm start, and single-UAV re-planning in
+    # the local search (gcs.resolver.sequential)
+    repair_first: bool = False  # rank plans in conflict by separation shortfall first, then objective (improved+)
 
 
 BASIC = Variant("basic", heuristic="none", ranked=False)
 IMPROVED = Variant("improved", heuristic="angle", ranked=True)
-IMPROVED_PLUS = Variant("improved+", heuristic="progress", ranked=True, local_search=True)
+IMPROVED_PLUS = Variant("improved+", heuristic="progress", ranked=True, local_search=True, beam_search=True,
+                        repair_first=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,6 +88,8 @@ class _Rollout:
     heading_rad: FloatArray  # (R, T + 1, n)
     active: BoolArray  # (R, T + 1, n) still flying at the boundary
     step_min_m: FloatArray  # (R, T, P) pair minima per step
+    vel_mps: ComplexArray  # (R, T, n) each step's segments: velocity
+    t_end_s: FloatArray  # (R, T, n) and duration (0 once arrived)
 
     @property
     def final(self) -> State:
@@ -88,30 +98,32 @@ class _Rollout:
     def state(self, row: int, t: int) -> State:
         return State(self.pos_m[row:row + 1, t], self.heading_rad[row:row + 1, t], self.active[row:row + 1, t])
 
-    def scores(self, geom: Geometry, params: ResolverParams) -> tuple[BoolArray, FloatArray, FloatArray]:
-        """(conflict, objective, best-effort score) per row."""
+    def scores(self, geom: Geometry, params: ResolverParams) -> tuple[BoolArray, FloatArray, FloatArray, FloatArray]:
+        """(conflict, objective, separation shortfall, best-effort score) per row."""
         shortfall = np.maximum(geom.separation_m - self.step_min_m, 0.0).sum(axis=(1, 2))
         conflict = np.asarray((self.step_min_m <= geom.separation_m).any(axis=(1, 2)), dtype=bool)
         objective = delays(geom, self.final) @ geom.weight
-        return conflict, objective, objective + params.violation_weight * shortfall
+        return conflict, objective, shortfall, objective + params.violation_weight * shortfall
 
 
-def _record(choice: IntArray, states: list[State], minima: list[FloatArray]) -> _Rollout:
+def _record(choice: IntArray, moves: list[Move], minima: list[FloatArray]) -> _Rollout:
+    states = [moves[0].start] + [m.end for m in moves]
     return _Rollout(choice, np.stack([s.pos_m for s in states], axis=1),
                     np.stack([s.heading_rad for s in states], axis=1),
-                    np.stack([s.active for s in states], axis=1), np.stack(minima, axis=1))
+                    np.stack([s.active for s in states], axis=1), np.stack(minima, axis=1),
+                    np.stack([m.vel_mps for m in moves], axis=1), np.stack([m.t_end_s for m in moves], axis=1))
 
 
 def simulate(geom: Geometry, choice: IntArray, start: State | None = None, first_step: int = 0) -> _Rollout:
     """Fly fixed joint plans ``choice`` (R, steps, n) from ``start`` at step ``first_step`` (default: the start)."""
     state = State.initial(geom, choice.shape[0]) if start is None else start
-    states, minima = [state], []
+    moves, minima = [], []
     for k in range(first_step, geom.steps):
         move = advance(geom, state, choice[:, k])
         minima.append(move_min_distances(geom, move, k))
+        moves.append(move)
         state = move.end
-        states.append(state)
-    return _record(choice, states, minima)
+    return _record(choice, moves, minima)
 
 
 def _heuristic(geom: Geometry, params: ResolverParams, state: State, variant: Variant) -> FloatArray | None:
@@ -162,7 +174,7 @@ def _construct(geom: Geometry, params: ResolverParams, variant: Variant, tau: Fl
                rng: np.random.Generator) -> _Rollout:
     """One iteration's colony: ``batches`` joint plans built step by step (Steps 2-3)."""
     state = State.initial(geom, batches)
-    choices, states, minima = [], [state], []
+    choices, moves, minima = [], [], []
     for k in range(geom.steps):
         weights = np.broadcast_to(tau[:, k, :], (batches, geom.n, geom.k))
         eta = _heuristic(geom, params, state, variant)
@@ -178,9 +190,9 @@ def _construct(geom: Geometry, params: ResolverParams, variant: Variant, tau: Fl
             d = move_min_distances(geom, move, k)
         choices.append(choice)
         minima.append(d)
+        moves.append(move)
         state = move.end
-        states.append(state)
-    return _record(np.stack(choices, axis=1), states, minima)
+    return _record(np.stack(choices, axis=1), moves, minima)
 
 
 def _deposit(geom: Geometry, rollout: _Rollout, rows: IntArray, amount: FloatArray) -> FloatArray:
@@ -197,29 +209,42 @@ def _deposit(geom: Geometry, rollout: _Rollout, rows: IntArray, amount: FloatArr
 
 @dataclass(frozen=True, eq=False)
 class _Best:
-    """The best joint plan so far, ranked feasible first, then by best-effort score."""
+    """A ranked joint plan: conflict-free first, then by best-effort score (or, to repair, by shortfall first)."""
 
     choice: IntArray  # (steps, n)
     conflict: bool
     objective: float
+    shortfall: float  # sum over steps and pairs of the separation shortfall (0 when conflict-free)
     score: float
 
-    def beats(self, other: _Best | None) -> bool:
+    def beats(self, other: _Best | None, repair: bool = False) -> bool:
+        """Better than ``other``?  With ``repair``, among plans in conflict the smaller shortfall wins."""
         if other is None or self.conflict != other.conflict:
             return other is None or not self.conflict
-        return self.score < other.score - _IMPROVEMENT * max(1.0, abs(other.score))
+        if repair and self.conflict and not _close(self.shortfall, other.shortfall):
+            return self.shortfall < other.shortfall
+        mine, theirs = (self.objective, other.objective) if repair else (self.score, other.score)
+        return mine < theirs and not _close(mine, theirs)
 
 
-def _best_of(geom: Geometry, params: ResolverParams, rollout: _Rollout) -> tuple[_Best, IntArray, FloatArray]:
-    """The best row, the ranking of all rows and their scores."""
-    conflict, objective, score = rollout.scores(geom, params)
-    order = np.lexsort((score, conflict))
+def _close(a: float, b: float) -> bool:
+    return abs(a - b) <= _IMPROVEMENT * max(1.0, abs(b))
+
+
+def _best_of(geom: Geometry, params: ResolverParams, rollout: _Rollout,
+             repair: bool = False) -> tuple[_Best, IntArray, FloatArray]:
+    """The best row, the ranking of all rows (as :meth:`_Best.beats`) and their best-effort scores."""
+    conflict, objective, shortfall, score = rollout.scores(geom, params)
+    order = np.lexsort((objective, shortfall, conflict)) if repair else np.lexsort((score, conflict))
     i = int(order[0])
-    return _Best(rollout.choice[i], bool(conflict[i]), float(objective[i]), float(score[i])), order, score
+    return _Best(rollout.choice[i], bool(conflict[i]), float(objective[i]), float(shortfall[i]),
+                 float(score[i])), order, score
 
 
-def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray, window: int) -> tuple[IntArray, IntArray]:
-    """Joint plans one local move away from ``choice`` (steps, n): (N, steps, n) and each one's first changed step.
+def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray,
+                window: int) -> tuple[IntArray, IntArray, IntArray]:
+    """Joint plans one local move away from ``choice`` (steps, n): (N, steps, n), each one's first changed
+    step, and the UAVs it changes (N, 2) (the same one twice here).
 
     Moves, for one UAV on steps where ``movable`` (steps, n): any other manoeuvre at one step; a
     turn at step k shifted by one yaw and the opposite shift at a later step j <= k + window
@@ -253,44 +278,138 @@ def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray, window: in
     rows = np.arange(uav_i.size)
     neigh[rows, ka, uav_i] = ca
     neigh[rows, kb, uav_i] = cb
-    return neigh, np.minimum(ka, kb)
+    return neigh, np.minimum(ka, kb), np.stack([uav_i, uav_i], axis=1)
 
 
-def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Callable[[], bool]) -> _Best:
+def _pair_moves(geom: Geometry, choice: IntArray, run: _Rollout) -> tuple[IntArray, IntArray, IntArray]:
+    """Joint plans where both UAVs of a pair in conflict change manoeuvre at one step (any of K x K).
+
+    For every UAV-UAV pair of row 0 of ``run`` that loses separation, at every step up to its
+    last conflicting one where both still fly.  Returns (N, steps, n), each one's step and its two UAVs.
+    """
+    ia, ib, kk = geom.pair_a, geom.pair_b, geom.k
+    hit = run.step_min_m[0, :, :ia.size] <= geom.separation_m  # (steps, UAV pairs)
+    a_new, b_new = (g.ravel() for g in np.meshgrid(np.arange(kk), np.arange(kk), indexing="ij"))
+    plans, steps = [np.empty((0, *choice.shape), dtype=choice.dtype)], [np.empty(0, dtype=np.int64)]
+    who = [np.empty((0, 2), dtype=np.int64)]
+    for pair in np.flatnonzero(hit.any(axis=0)):
+        a, b = ia[pair], ib[pair]
+        for k in range(int(np.flatnonzero(hit[:, pair]).max()) + 1):
+            if run.active[0, k, a] and run.active[0, k, b]:
+                neigh = np.repeat(choice[None], kk * kk, axis=0)
+                neigh[:, k, a], neigh[:, k, b] = a_new, b_new
+                plans.append(neigh)
+                steps.append(np.full(kk * kk, k))
+                who.append(np.tile([a, b], (kk * kk, 1)))
+    return np.concatenate(plans), np.concatenate(steps), np.concatenate(who)
+
+
+def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Callable[[], bool],
+            repair: bool, rng: np.random.Generator | None) -> _Best:
     """Local search: move to the best of :func:`_neighbours` while that improves.
 
     While the plan is not conflict-free only the UAVs of its conflicting pairs move (with
     two-step moves of any span); once it is, every UAV may, with two-step moves spanning at
     most ``local_search_window`` steps.  A neighbour is flown only from its first changed
-    step on (the prefix is the base plan's).
+    step on (the prefix is the base plan's).  With ``rng`` (improved+), a plan that no
+    neighbour improves gets its UAVs re-planned one at a time (:func:`_replan_one`).
     """
-    ia, ib = geom.pair_a, geom.pair_b
     for _ in range(params.local_search_rounds):
         if (not best.conflict and best.objective <= 0.0) or out_of_time():
             break
         base = simulate(geom, best.choice[None])
-        movable = base.active[0, :-1].copy()
-        if best.conflict:
-            hit = (base.step_min_m[0] <= geom.separation_m).any(axis=0)  # (P,)
-            uav_pairs = hit[:ia.size]
-            in_conflict = np.zeros(geom.n, dtype=bool)
-            in_conflict[ia[uav_pairs]] = in_conflict[ib[uav_pairs]] = True
-            in_conflict |= hit[ia.size:].reshape(geom.n, -1).any(axis=1)  # UAV-intruder pairs
-            movable &= in_conflict
+        movable = base.active[0, :-1].copy()  # (a move changes one UAV's delay only: a UAV on time stays put)
+        movable &= (_in_conflict(geom, base) if best.conflict else delays(geom, base.final)[0] > 0)[None, :]
         window = geom.steps if best.conflict else params.local_search_window
-        neigh, first = _neighbours(geom, best.choice, movable, window)
+        neigh, first, who = _neighbours(geom, best.choice, movable, window)
+        if best.conflict and rng is not None:
+            extra = _pair_moves(geom, best.choice, base)
+            neigh, first, who = (np.concatenate([a, b]) for a, b in zip((neigh, first, who), extra, strict=True))
         cand = best
-        for k in np.unique(first):
-            rows = neigh[first == k]
-            part = simulate(geom, rows, base.state(0, k).take(np.zeros(rows.shape[0], dtype=np.int64)), k)
-            minima = np.concatenate([np.repeat(base.step_min_m[:, :k], rows.shape[0], axis=0), part.step_min_m], axis=1)
-            whole = _Rollout(rows, part.pos_m, part.heading_rad, part.active, minima)
-            group_best, _, _ = _best_of(geom, params, whole)
-            if group_best.beats(cand):
-                cand = group_best
+        groups, group = np.unique(who, axis=0, return_inverse=True)
+        for g, uavs in enumerate(groups):
+            mine = group.ravel() == g
+            # a conflict-free plan improves only by a delay: moves that shorten none are not even checked
+            below = None if cand.conflict else cand.objective - _IMPROVEMENT * max(1.0, cand.objective)
+            run = _rollout_from(geom, base, neigh[mine], first[mine], np.unique(uavs), below)
+            if run is not None:
+                group_best, _, _ = _best_of(geom, params, run, repair)
+                if group_best.beats(cand, repair):
+                    cand = group_best
+        if cand is best and rng is not None:
+            cand = _replan_one(geom, params, best, base, repair, rng, out_of_time)
         if cand is best:
             break
         best = cand
+    return best
+
+
+def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArray, uavs: IntArray,
+                  objective_below: float | None = None) -> _Rollout | None:
+    """Joint plans ``rows`` that differ from ``base`` (one row) only for ``uavs``, each from its step ``first``.
+
+    Only ``uavs`` are flown, each row from its own first changed step, and only the pairs
+    involving them are re-measured: everything else is the base's.  With ``objective_below``
+    the rows whose objective is not below it are dropped before any separation is measured
+    (None when none is left).
+    """
+    order = np.argsort(first, kind="stable")
+    rows, first = rows[order], first[order]
+    sub = geom.subset(uavs)
+    out: dict[str, npt.NDArray[Any]] = {
+        name: np.repeat(getattr(base, name), rows.shape[0], axis=0)
+        for name in ("pos_m", "heading_rad", "active", "step_min_m", "vel_mps", "t_end_s")}
+    for j in range(int(first[0]), geom.steps):
+        m = int(np.searchsorted(first, j, side="right"))  # rows [0, m) have changed by step j
+        state = State(out["pos_m"][:m, j][:, uavs], out["heading_rad"][:m, j][:, uavs], out["active"][:m, j][:, uavs])
+        move = advance(sub, state, rows[:m, j][:, uavs])
+        done: list[tuple[str, int, npt.NDArray[Any]]] = [
+            ("vel_mps", j, move.vel_mps), ("t_end_s", j, move.t_end_s), ("pos_m", j + 1, move.end.pos_m),
+            ("heading_rad", j + 1, move.end.heading_rad), ("active", j + 1, move.end.active)]
+        for name, at, value in done:
+            out[name][:m, at, uavs] = value
+    if objective_below is not None:
+        final = State(out["pos_m"][:, -1], out["heading_rad"][:, -1], out["active"][:, -1])
+        keep = delays(geom, final) @ geom.weight < objective_below
+        if not keep.any():
+            return None
+        rows, first = rows[keep], first[keep]
+        out = {name: value[keep] for name, value in out.items()}
+    cols = pair_columns(geom, uavs)
+    for j in range(int(first[0]), geom.steps):
+        m = int(np.searchsorted(first, j, side="right"))
+        out["step_min_m"][:m, j, cols] = pair_min_distances(geom, out["pos_m"][:m, j], out["vel_mps"][:m, j],
+                                                            out["t_end_s"][:m, j], out["active"][:m, j], j, cols)
+    return _Rollout(rows, **out)
+
+
+def _in_conflict(geom: Geometry, run: _Rollout) -> BoolArray:
+    """(n,) the UAVs of row 0 of ``run`` in a pair that loses separation (with a UAV or an intruder)."""
+    ia, ib = geom.pair_a, geom.pair_b
+    hit = (run.step_min_m[0] <= geom.separation_m).any(axis=0)  # (P,)
+    out = np.zeros(geom.n, dtype=bool)
+    out[ia[hit[:ia.size]]] = out[ib[hit[:ia.size]]] = True
+    out |= hit[ia.size:].reshape(geom.n, -1).any(axis=1)
+    return out
+
+
+def _replan_one(geom: Geometry, params: ResolverParams, best: _Best, base: _Rollout, repair: bool,
+                rng: np.random.Generator, out_of_time: Callable[[], bool]) -> _Best:
+    """The first improvement from re-planning one UAV by beam search against the others as they are.
+
+    Candidates: the UAVs in conflict (while there is one), else those with a delay, largest
+    weighted delay first.
+    """
+    d = delays(geom, base.final)[0] * geom.weight
+    candidates = _in_conflict(geom, base) if best.conflict else d > 0
+    for uav in np.flatnonzero(candidates)[np.argsort(-d[candidates], kind="stable")]:
+        if out_of_time():
+            break
+        choice = replan(geom, best.choice, int(uav), params.beam_width, rng)
+        if choice is not None:
+            cand, _, _ = _best_of(geom, params, simulate(geom, choice[None]), repair)
+            if cand.beats(best, repair):
+                return cand
     return best
 
 
@@ -316,27 +435,47 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
         return deadline_s is not None and now_s is not None and now_s() - t_start >= deadline_s
 
     best: _Best | None = None
+    repair = variant.repair_first
+    beam_rng = np.random.default_rng([seed, 1]) if variant.beam_search and params.beam_width else None
+    if beam_rng is not None:
+        warm = sequential_plan(geom, params.beam_width, beam_rng, out_of_time)
+        if warm is not None:
+            best, _, _ = _best_of(geom, params, simulate(geom, warm[None]), repair)
     history: list[float] = []
     stale, polished, reason = 0, False, "iterations"
+    stalled, mark = 0, np.inf  # iterations in conflict since the shortfall last fell by 1 %, and its value then
     for iteration in range(params.iterations):
         rollout = _construct(geom, params, variant, tau, batches, rng)
-        cand, order, score = _best_of(geom, params, rollout)
-        if cand.beats(best):
+        cand, order, score = _best_of(geom, params, rollout, repair)
+        if cand.beats(best, repair):
             best, stale, polished = cand, 0, False
         else:
             stale += 1
         assert best is not None
-        if variant.local_search and not polished and (stale >= params.polish_after
-                                                      or iteration == params.iterations - 1):
-            polished, better = True, _polish(geom, params, best, out_of_time)
-            if better is not best:
+        last = iteration == params.iterations - 1
+        if variant.local_search and not polished and (stale >= params.polish_after or last):
+            better = _polish(geom, params, best, out_of_time, repair, beam_rng)
+            polished = better is best  # a plan that improved may improve again once it stands
+            if not polished:
                 best, stale = better, 0
+        elif variant.local_search and best.conflict and stale and (stale % params.polish_after == 0 or last):
+            # stuck in conflict: polish this iteration's best instead (the colony explores elsewhere),
+            # and restart the colony when it has stood still for long
+            better = _polish(geom, params, cand, out_of_time, repair, beam_rng)
+            if better.beats(best, repair):
+                best, stale, polished = better, 0, False
+            elif stale % (3 * params.polish_after) == 0:
+                tau = np.full_like(tau, params.initial_pheromone)
         history.append(best.objective)
+        stalled = 0 if best.shortfall < _STALL_GAIN * mark else stalled + 1
+        mark = best.shortfall if stalled == 0 else mark
         tau = _tau_update(geom, params, variant, tau, rollout, order, score)
         if not best.conflict and best.objective <= 0.0:
             reason = "zero_delay"
         elif not best.conflict and params.patience and stale >= params.patience:
             reason = "converged"
+        elif best.conflict and params.patience and stalled >= params.patience:
+            reason = "stalled"
         elif out_of_time():
             reason = "deadline"
         else:

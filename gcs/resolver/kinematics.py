@@ -18,7 +18,7 @@ larger numpy operations than (..., 2) arrays.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -78,6 +78,12 @@ class Geometry:
             pair_a=pair_a,
             pair_b=pair_b,
         )
+
+    def subset(self, uavs: IntArray) -> Geometry:
+        """The same problem with only the UAVs ``uavs`` (and every intruder)."""
+        pair_a, pair_b = np.triu_indices(uavs.size, 1)
+        return replace(self, start_m=self.start_m[uavs], goal_m=self.goal_m[uavs], heading0_rad=self.heading0_rad[uavs],
+                       weight=self.weight[uavs], pair_a=pair_a, pair_b=pair_b)
 
     @property
     def n(self) -> int:

@@ -59,6 +59,7 @@ class ResolverParams:
     local_search_rounds: int = 30  # improved+: at most this many local-search moves per polish
     local_search_window: int = 5  # improved+: longest span (steps) of a two-step move on a conflict-free plan
     polish_after: int = 10  # improved+: polish the best plan once it has stood this many iterations
+    beam_width: int = 200  # improved+: beam of the prioritised warm start (0 = none)
 
     def __post_init__(self) -> None:
         checks: dict[str, tuple[bool, str]] = {
@@ -83,6 +84,7 @@ class ResolverParams:
             "local_search_rounds": (self.local_search_rounds >= 0, "must be >= 0"),
             "local_search_window": (self.local_search_window >= 1, "must be >= 1"),
             "polish_after": (self.polish_after >= 0, "must be >= 0"),
+            "beam_width": (self.beam_width >= 0, "must be >= 0"),
         }
         for f in fields(self):
             value = getattr(self, f.name)

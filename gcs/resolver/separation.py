@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from gcs.resolver.kinematics import Geometry, Move, to_complex
-from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, Plan, Problem
+from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Plan, Problem
 
 
 def segment_min_distance(rel_pos_m: ComplexArray, rel_vel_mps: ComplexArray, t_end_s: FloatArray) -> FloatArray:
@@ -30,25 +30,45 @@ def segment_min_distance(rel_pos_m: ComplexArray, rel_vel_mps: ComplexArray, t_e
 
 
 def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArray, t_end_s: FloatArray,
-                       present: BoolArray, step: int) -> FloatArray:
+                       present: BoolArray, step: int, columns: IntArray | None = None) -> FloatArray:
     """Minimum distance of every pair during step ``step``, (R, P); ``inf`` for a pair not both present.
 
     ``pos_m``, ``vel_mps``, ``t_end_s`` and ``present`` (R, n) describe the UAVs' segments.
     Columns: the UAV pairs ``i < j`` in ``np.triu_indices`` order, then UAV ``i`` against
-    intruder ``j``, ``i`` major.
+    intruder ``j``, ``i`` major.  With ``columns`` (from :func:`pair_columns`) only those, (R, C).
     """
     ia, ib = geom.pair_a, geom.pair_b
+    q = geom.intruder_start_m.shape[0]
+    if columns is not None:
+        uu, ux = columns[columns < ia.size], columns[columns >= ia.size] - ia.size
+        ia, ib = ia[uu], ib[uu]
     d = segment_min_distance(pos_m[:, ia] - pos_m[:, ib], vel_mps[:, ia] - vel_mps[:, ib],
                              np.minimum(t_end_s[:, ia], t_end_s[:, ib]))
     d = np.where(present[:, ia] & present[:, ib], d, np.inf)
-    q = geom.intruder_start_m.shape[0]
     if q == 0:
         return d
     intr_pos = geom.intruder_start_m + geom.intruder_velocity_mps * (step * geom.step_s)  # (q,)
-    d_x = segment_min_distance(pos_m[:, :, None] - intr_pos, vel_mps[:, :, None] - geom.intruder_velocity_mps,
-                               t_end_s[:, :, None])
-    d_x = np.where(present[:, :, None], d_x, np.inf).reshape(pos_m.shape[0], -1)
+    if columns is None:
+        d_x = segment_min_distance(pos_m[:, :, None] - intr_pos, vel_mps[:, :, None] - geom.intruder_velocity_mps,
+                                   t_end_s[:, :, None])
+        d_x = np.where(present[:, :, None], d_x, np.inf).reshape(pos_m.shape[0], -1)
+    else:
+        i, j = ux // q, ux % q
+        d_x = segment_min_distance(pos_m[:, i] - intr_pos[j], vel_mps[:, i] - geom.intruder_velocity_mps[j],
+                                   t_end_s[:, i])
+        d_x = np.where(present[:, i], d_x, np.inf)
     return np.concatenate([d, d_x], axis=1)
+
+
+def pair_columns(geom: Geometry, uavs: IntArray) -> IntArray:
+    """The columns of :func:`pair_min_distances` of the pairs that involve any of ``uavs``, in order."""
+    ia, ib = geom.pair_a, geom.pair_b
+    q = geom.intruder_start_m.shape[0]
+    mine = np.zeros(geom.n, dtype=bool)
+    mine[uavs] = True
+    cols: IntArray = np.concatenate([np.flatnonzero(mine[ia] | mine[ib]),
+                                     ia.size + np.flatnonzero(np.repeat(mine, q))])
+    return cols
 
 
 def move_min_distances(geom: Geometry, move: Move, step: int) -> FloatArray:
