@@ -201,6 +201,40 @@ def harder(runs: int) -> list[str]:
     return rows
 
 
+def generated(per_kind: int) -> list[str]:
+    """improved+ on scenarios from sitl_fixtures.resolve_scenarios: certified (a witness exists) and uncertified."""
+    from sitl_fixtures.resolve_scenarios import KINDS, generate, unsolvable
+
+    rows = ["| kind | scenarios | UAVs | intruders | conflict-free | total delay m, mean (witness's mean) | "
+            "CPU s, median (max) | without the beam search (`beam_width = 0`): conflict-free | "
+            "uncertified: conflict-free | CPU s, median (max) |",
+            "| --- | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | --- |"]
+    totals = [0, 0, 0, 0, 0]
+    for kind in KINDS:
+        cert = [generate(seed, kind) for seed in range(per_kind)]
+        unc = [generate(seed, kind, certify=False) for seed in range(per_kind)]
+        problems = [parse_scenario(s.to_toml()) for s in cert]
+        res = [run_all(p, "improved+", 1)[0] for p in problems]
+        ablated = sum(run_all(p, "improved+", 1, replace(p.params, beam_width=0))[0].plan.feasible for p in problems)
+        res_u = [run_all(parse_scenario(s.to_toml()), "improved+", 1)[0] for s in unc]
+        for s, r in zip(unc, res_u, strict=True):
+            if not r.plan.feasible:  # say why, when it can be proven
+                print(f"{kind} seed {s.seed} (uncertified): no conflict-free plan; "
+                      f"{unsolvable(s.params, s.uavs, s.intruders) or 'not proven unsolvable'}", file=sys.stderr)
+        ok, ok_u = sum(r.plan.feasible for r in res), sum(r.plan.feasible for r in res_u)
+        totals = [totals[0] + ok, totals[1] + len(res), totals[2] + ok_u, totals[3] + len(res_u), totals[4] + ablated]
+        cpu, cpu_u = [r.cpu_s for r in res], [r.cpu_s for r in res_u]
+        n = [len(s.uavs) for s in cert]
+        rows.append(f"| {kind} | {len(cert)} | {min(n)}-{max(n)} | {sum(len(s.intruders) for s in cert)} | "
+                    f"{ok}/{len(res)} | {statistics.mean(r.plan.total_delay_m for r in res):.0f} "
+                    f"({statistics.mean(s.witness_delay_m for s in cert):.0f}) | "
+                    f"{statistics.median(cpu):.2f} ({max(cpu):.2f}) | {ablated}/{len(res)} | {ok_u}/{len(res_u)} | "
+                    f"{statistics.median(cpu_u):.2f} ({max(cpu_u):.2f}) |")
+    rows.append(f"| all | {totals[1]} | | | {totals[0]}/{totals[1]} | | | {totals[4]}/{totals[1]} | "
+                f"{totals[2]}/{totals[3]} | |")
+    return rows
+
+
 def plot_convergence(results: dict[str, list[Run]], title: str, out: Path, iterations: int) -> None:
     import matplotlib
 
@@ -230,11 +264,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--harder-runs", type=int, default=5)
+    parser.add_argument("--per-kind", type=int, default=20, help="generated scenarios per kind (and as many uncertified)")
     parser.add_argument("--write", action="store_true", help=f"update the '{SECTION}' section of {DOC} and the PNGs")
     args = parser.parse_args()
     load_before = load()
     lines = [SECTION, "",
-             f"`python bench/bench_resolver.py --runs {args.runs} --harder-runs {args.harder_runs}"
+             f"`python bench/bench_resolver.py --runs {args.runs} --harder-runs {args.harder_runs} "
+             f"--per-kind {args.per_kind}"
              f"{' --write' if args.write else ''}`, "
              f"{datetime.date.today().isoformat()}, {machine('numpy')}; seeds 0..{args.runs - 1} per algorithm, "
              "the scenario's parameters (the seed's: M = 80 ants, rho = 0.3, Q = 100, C_max = 200, 20 steps of 90 s, "
@@ -264,11 +300,23 @@ def main() -> None:
               "where the seed reports 58 %. It does not save time here. Per iteration both cost the same (the "
               "angle information is a few array operations). With early stopping, `improved` runs longer because "
               "it keeps finding better plans, where `basic` stalls. The seed's time saving is not reproduced.",
-              f"* `improved+` (ours: the progress heuristic and a local search, docs/resolver.md): {targets}",
+              "* `improved+` (ours: a prioritised beam-search warm start, the progress heuristic and a local search "
+              f"with single-UAV re-planning, docs/resolver.md): {targets} On Table 1 the warm start alone is a "
+              "zero-delay conflict-free plan, so the colony stops after its first iteration.",
               "* Every plan's minimum separation is re-checked by `plan_min_separation`, which re-derives the "
               "segments from the plan's points and speeds.", ""]
     lines += ["### Harder geometries (`improved+`, default parameters, "
               f"seeds 0..{args.harder_runs - 1})", "", *harder(args.harder_runs), ""]
+    lines += ["### Generated geometries (`improved+`, `gcs resolve`'s defaults: seed 0, no deadline)", "",
+              "`sitl_fixtures/resolve_scenarios.py`, seeds 0.."
+              f"{args.per_kind - 1} of every kind: each scenario draws its own `[resolver]` parameters (step 10-120 s, "
+              "separation 100-2000 m, 1-4 speeds, yaw 15-45 deg, 8-30 steps), and by chance headings away from the "
+              "goals, priorities, goals beyond reach and intruders up to 3x the top speed. *Certified*: kept only "
+              "when the generator's own prioritised beam search (independent code) finds a conflict-free witness, "
+              "so each is solvable. *Uncertified*: the first draw of the same seed that the generator cannot prove "
+              "unsolvable (first-step pair test, exhaustive escape from the intruders), no witness sought: these "
+              "may be unsolvable. Every plan's separation is re-checked by `plan_min_separation`.", "",
+              *generated(args.per_kind), ""]
     lines += [f"Load average {load_before} before, {load()} after (the machine is shared with other jobs: wall "
               "times are upper bounds; CPU time is the steadier figure and the one the relative time uses).", ""]
     text = "\n".join(lines)

@@ -13,7 +13,9 @@ Kinds (:data:`KINDS`):
 * ``in_trail``: columns flying the same way just over the separation apart, crossed by another column;
 * ``intruders``: a crossing plus 1-4 non-cooperative intruders aimed at it, up to ~3x the UAVs' top speed;
 * ``capture``: a crossing where about half the goals lie within one or two steps of the start;
-* ``mixed``: any of the above with every modifier switched on.
+* ``mixed``: a crossing with every modifier switched on;
+* ``box``: built differently, as an outsider might: 2-20 UAVs with random starts (1.5 separations
+  apart) and random goals in a 10-40 km square, half of them with the seed's Table 1 parameters.
 
 Every draw also varies the ``[resolver]`` parameters (``step_s`` 10-120 s, ``separation_m``
 100-2000 m, 1-4 speeds, ``yaw_deg`` 15-45, 8-30 steps), and by chance: starting headings
@@ -43,7 +45,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-KINDS = ("crossing", "circle", "converging", "parallel", "overtaking", "in_trail", "intruders", "capture", "mixed")
+KINDS = ("crossing", "circle", "converging", "parallel", "overtaking", "in_trail", "intruders", "capture", "mixed",
+         "box")
 _ATTEMPTS = 200
 _BEAM = 300
 _MARGIN = 1e-6  # the witness keeps separation_m * (1 + this): robustly conflict-free
@@ -65,6 +68,9 @@ class Params:
     @property
     def horizon_s(self) -> float:
         return self.steps * self.step_s
+
+
+TABLE1 = Params(20, 90.0, (5.0, 10.0, 15.0), 30.0, 1000.0)  # the seed's Table 1 (gcs resolve's defaults)
 
 
 @dataclass(frozen=True)
@@ -433,9 +439,20 @@ def _capture(d: _Draft, n: int) -> None:
             d.goals[i] = d.starts[i] + _polar(near, float(rng.uniform(0, 2 * math.pi)))
 
 
+def _box(d: _Draft, n: int) -> None:
+    rng, p = d.rng, d.p
+    side = float(rng.uniform(10_000.0, 40_000.0))
+    while len(d.starts) < n:
+        start = complex(*rng.uniform(0.0, side, 2))
+        if all(abs(start - s) > 1.5 * p.separation_m for s in d.starts):
+            d.add(start, complex(*rng.uniform(0.0, side, 2)), float(round(rng.uniform(5.0, 15.0), 1)))
+
+
 def _build(kind: str, d: _Draft) -> None:
     rng = d.rng
-    if kind in ("crossing", "intruders", "mixed"):
+    if kind == "box":
+        _box(d, int(rng.integers(2, 21)))
+    elif kind in ("crossing", "intruders", "mixed"):
         _crossing(d, int(rng.integers(2, 13)))
     elif kind == "circle":
         _circle(d, int(rng.integers(4, 13)))
@@ -540,22 +557,68 @@ def _escapes(p: Params, u: Uav, intruders: tuple[Traffic, ...], depth: int, cap:
     return True
 
 
+def _first_step_assignable(p: Params, uavs: tuple[Uav, ...], intruders: tuple[Traffic, ...],
+                           nodes: int) -> bool | None:
+    """Is there a joint first-step manoeuvre that keeps every pair apart during step 0?  None: ``nodes`` ran out.
+
+    A constraint problem: each UAV's K manoeuvres minus those that meet an intruder, pairwise
+    tables of the pairs that stay apart; backtracking with forward checking.
+    """
+    segs = [_first_step_segments(p, u) for u in uavs]
+    options = []
+    for s, v, t in segs:
+        ok = np.ones(v.size, dtype=bool)
+        for x in intruders:
+            xv = complex(*x.velocity_mps)
+            ok &= closest_approach(np.full(v.shape, s - complex(*x.start_m)), v - xv, t) > p.separation_m
+        options.append(ok)
+    n = len(uavs)
+    apart = {(i, j): closest_approach(np.full((segs[i][1].size, segs[j][1].size), segs[i][0] - segs[j][0]),
+                                      segs[i][1][:, None] - segs[j][1][None, :],
+                                      np.minimum(segs[i][2][:, None], segs[j][2][None, :])) > p.separation_m
+             for i in range(n) for j in range(n) if i != j}
+    changed = True
+    while changed:  # arc consistency first: drop every manoeuvre that some other UAV cannot live with
+        changed = False
+        for (i, j), table in apart.items():
+            kept = options[i] & (table & options[j][None, :]).any(axis=1)
+            if (kept != options[i]).any():
+                options[i], changed = kept, True
+        if not all(o.any() for o in options):
+            return False
+    budget = [nodes]
+
+    def search(open_: dict[int, npt.NDArray[np.bool_]]) -> bool | None:
+        if not open_:
+            return True
+        if budget[0] <= 0:
+            return None
+        i = min(open_, key=lambda w: int(open_[w].sum()))
+        unknown = False
+        for c in np.flatnonzero(open_[i]):
+            budget[0] -= 1
+            rest = {w: o & apart[i, w][c] for w, o in open_.items() if w != i}
+            if all(o.any() for o in rest.values()):
+                found = search(rest)
+                if found:
+                    return True
+                unknown |= found is None
+        return None if unknown else False
+
+    return search(dict(enumerate(options)))
+
+
 def unsolvable(p: Params, uavs: tuple[Uav, ...], intruders: tuple[Traffic, ...], depth: int = 5,
                cap: int = 200_000) -> str | None:
-    """Why no conflict-free plan can exist, proven exactly, or None when these two tests cannot tell.
+    """Why no conflict-free plan can exist, proven exactly, or None when these tests cannot tell.
 
-    1. Two UAVs with no pair of first-step manoeuvres that keeps them apart during step 0.
+    1. No joint first-step manoeuvre (of all the UAVs at once) keeps every pair apart during
+       step 0 (a constraint problem, solved exactly within ``cap`` expansions).
     2. A UAV that, with only the intruders about, cannot keep clear of them for ``depth``
        steps whatever it does (all ``K ** depth`` routes enumerated, unless over ``cap``).
     """
-    first = [_first_step_segments(p, u) for u in uavs]
-    for i, (sa, va, ta) in enumerate(first):
-        for j in range(i + 1, len(uavs)):
-            sb, vb, tb = first[j]
-            d = closest_approach(np.full((va.size, vb.size), sa - sb), va[:, None] - vb[None, :],
-                                 np.minimum(ta[:, None], tb[None, :]))
-            if d.max() <= p.separation_m:
-                return f"{uavs[i].id} and {uavs[j].id} cannot keep separation during the first step"
+    if _first_step_assignable(p, uavs, intruders, cap) is False:
+        return "no joint first-step manoeuvre keeps every pair apart during the first step"
     for u in uavs if intruders else ():
         if _escapes(p, u, intruders, depth, cap) is False:
             return f"{u.id} cannot keep clear of the intruders for {depth} steps"
@@ -585,7 +648,7 @@ def generate(seed: int, kind: str | None = None, beam: int = _BEAM, certify: boo
     elif kind not in KINDS:
         raise ValueError(f"unknown kind {kind!r} (known: {', '.join(KINDS)})")
     for attempt in range(1, _ATTEMPTS + 1):
-        p = _draw_params(rng)
+        p = TABLE1 if kind == "box" and rng.random() < 0.5 else _draw_params(rng)
         draft = _Draft(p, rng)
         _build(kind, draft)
         uavs, intruders = _uavs(draft, kind), tuple(draft.intruders)

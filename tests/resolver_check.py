@@ -194,7 +194,10 @@ def check_plan(scenario_text: str, plan: dict[str, Any], samples: int = 400) -> 
     for key, value in (("total_delay_m", verdict.total_delay_m), ("objective", verdict.objective)):
         if key in plan and abs(float(plan[key]) - value) > 1e-6 * max(1.0, value):
             verdict.problems.append(f"{key} {plan[key]} reported, {value} recomputed")
-    if plan.get("feasible") is not None and bool(plan["feasible"]) != (exact > verdict.separation_m):
+    # a resolver may keep a hair of margin (gcs: 1 um): "infeasible" just above separation_m is not wrong
+    claimed = plan.get("feasible")
+    if claimed is not None and ((claimed and exact <= verdict.separation_m)
+                                or (not claimed and exact > verdict.separation_m + 1e-3)):
         verdict.problems.append(f"feasible {plan['feasible']} but the minimum separation is {exact} "
                                 f"(needs > {verdict.separation_m})")
     return verdict

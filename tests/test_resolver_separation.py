@@ -99,3 +99,15 @@ def test_random_plans_exact_equals_brute_force(seed: int) -> None:
     assert exact == pytest.approx(plan.min_separation_m, abs=1e-6)  # the colony's own figure agrees
     assert exact <= sampled + 1e-6
     assert sampled - exact <= 50.0 * 0.1  # relative speed <= 15 + 15 + |v_intruder| < 50 m/s
+
+
+def test_a_pair_exactly_one_separation_apart_is_not_conflict_free() -> None:
+    # parallel lanes at 60 deg exactly 1000 m apart: rounding puts this pair 1e-13 m beyond 1000 m
+    theta = math.radians(60.0)
+    side = 1000.0 * complex(-math.sin(theta), math.cos(theta))
+    far = 50_000.0 * complex(math.cos(theta), math.sin(theta))
+    a = ((0.0, 0.0), (far.real, far.imag), 60.0)
+    b = ((side.real, side.imag), ((side + far).real, (side + far).imag), 60.0)
+    plan = _plan(_two(a, b, steps=3), np.full((3, 2), STRAIGHT_15))
+    assert plan.min_separation_m == pytest.approx(1000.0, abs=1e-9)
+    assert not plan.feasible

@@ -7,6 +7,7 @@ plans are refereed by ``tests/resolver_check.py``, which imports nothing from ``
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import subprocess
@@ -27,6 +28,11 @@ ROOT = Path(__file__).resolve().parent.parent
 CASES = [(1000 + i, KINDS[i % len(KINDS)]) for i in range(40)]
 
 
+@functools.cache
+def _scenario(seed: int, kind: str) -> ResolveScenario:
+    return generate(seed, kind)
+
+
 def _witness_plan(scn: ResolveScenario) -> dict[str, Any]:
     assert scn.witness is not None
     return {"uavs": [w.to_dict(u.id) for w, u in zip(scn.witness, scn.uavs, strict=True)]}
@@ -43,7 +49,7 @@ def _resolve_like_the_cli(text: str, seed: int = 0) -> dict[str, Any]:
 @pytest.mark.slow
 @pytest.mark.parametrize(("seed", "kind"), CASES, ids=[f"{k}-{s}" for s, k in CASES])
 def test_generated_scenario_is_resolved_conflict_free(seed: int, kind: str) -> None:
-    scn = generate(seed, kind)
+    scn = _scenario(seed, kind)
     text = scn.to_toml()
     witness = check_plan(text, _witness_plan(scn))
     assert not witness.problems and witness.conflict_free  # solvable, and the referee accepts a valid plan
@@ -88,14 +94,15 @@ def test_generator_is_seeded_and_its_cli_writes_the_file(tmp_path: Path) -> None
 
 
 def test_generator_covers_what_it_promises() -> None:
-    """Across a few draws per kind: the parameter ranges, and every feature the module's docstring lists."""
-    drawn = [generate(seed, kind) for kind in KINDS for seed in range(4)]
+    """Across the scenarios above: the parameter ranges, and every feature the module's docstring lists."""
+    drawn = [_scenario(seed, kind) for seed, kind in CASES]
     seen: dict[str, bool] = dict.fromkeys(
         ["turned away", "priority", "unreachable", "capture", "intruder", "fast intruder", "one speed", "12 UAVs"], False)
     for scn in drawn:
         p = scn.params
         assert 10 <= p.step_s <= 120 and 100 <= p.separation_m <= 2000 and 15 <= p.yaw_deg <= 45
-        assert 8 <= p.steps <= 30 and 1 <= len(p.speeds_mps) <= 4 and 2 <= len(scn.uavs) <= 12
+        assert 8 <= p.steps <= 30 and 1 <= len(p.speeds_mps) <= 4
+        assert 2 <= len(scn.uavs) <= (20 if scn.kind == "box" else 12)
         assert len(scn.intruders) <= 4
         reach = max(p.speeds_mps) * p.steps * p.step_s
         for u in scn.uavs:

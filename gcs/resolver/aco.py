@@ -52,8 +52,8 @@ from gcs.resolver.model import (
     ResolverParams,
     UavPlan,
 )
-from gcs.resolver.separation import move_min_distances, pair_columns, pair_min_distances
-from gcs.resolver.sequential import replan, sequential_plan
+from gcs.resolver.separation import move_min_distances, pair_columns, pair_min_distances, segment_min_distance
+from gcs.resolver.sequential import replan, sequential_plans
 
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
 _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
@@ -309,10 +309,12 @@ def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Ca
     """Local search: move to the best of :func:`_neighbours` while that improves.
 
     While the plan is not conflict-free only the UAVs of its conflicting pairs move (with
-    two-step moves of any span); once it is, every UAV may, with two-step moves spanning at
-    most ``local_search_window`` steps.  A neighbour is flown only from its first changed
-    step on (the prefix is the base plan's).  With ``rng`` (improved+), a plan that no
-    neighbour improves gets its UAVs re-planned one at a time (:func:`_replan_one`).
+    two-step moves of any span); once it is, only the UAVs with a delay, with two-step moves
+    spanning at most ``local_search_window`` steps.  With ``repair`` (improved+), plans in
+    conflict are ranked by shortfall first, and also get :func:`_pair_moves` and, when
+    nothing else improves, :func:`_clear_first_conflict`.  With ``rng`` (improved+'s beam
+    search), a plan that no neighbour improves gets its UAVs re-planned one at a time
+    (:func:`_replan_one`).
     """
     for _ in range(params.local_search_rounds):
         if (not best.conflict and best.objective <= 0.0) or out_of_time():
@@ -322,12 +324,14 @@ def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Ca
         movable &= (_in_conflict(geom, base) if best.conflict else delays(geom, base.final)[0] > 0)[None, :]
         window = geom.steps if best.conflict else params.local_search_window
         neigh, first, who = _neighbours(geom, best.choice, movable, window)
-        if best.conflict and rng is not None:
+        if best.conflict and repair:
             extra = _pair_moves(geom, best.choice, base)
             neigh, first, who = (np.concatenate([a, b]) for a, b in zip((neigh, first, who), extra, strict=True))
         cand = best
         groups, group = np.unique(who, axis=0, return_inverse=True)
         for g, uavs in enumerate(groups):
+            if out_of_time():
+                break
             mine = group.ravel() == g
             # a conflict-free plan improves only by a delay: moves that shorten none are not even checked
             below = None if cand.conflict else cand.objective - _IMPROVEMENT * max(1.0, cand.objective)
@@ -338,6 +342,12 @@ def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Ca
                     cand = group_best
         if cand is best and rng is not None:
             cand = _replan_one(geom, params, best, base, repair, rng, out_of_time)
+        if cand is best and repair and best.conflict:
+            cleared = _clear_first_conflict(geom, best.choice, base)
+            run = None if cleared is None else _rollout_from(geom, base, *cleared)
+            if run is not None:
+                group_best, _, _ = _best_of(geom, params, run, repair)
+                cand = group_best if group_best.beats(best, repair) else best
         if cand is best:
             break
         best = cand
@@ -381,6 +391,79 @@ def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArra
         out["step_min_m"][:m, j, cols] = pair_min_distances(geom, out["pos_m"][:m, j], out["vel_mps"][:m, j],
                                                             out["t_end_s"][:m, j], out["active"][:m, j], j, cols)
     return _Rollout(rows, **out)
+
+
+def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solutions: int = 64,
+                          nodes: int = 20_000) -> tuple[IntArray, IntArray, IntArray] | None:
+    """Joint plans that clear the first step in conflict, found exactly, as a constraint problem.
+
+    At the first step ``k`` that loses separation, the UAVs near the conflict (within the
+    separation plus two longest steps of a UAV in conflict) get new manoeuvres at step ``k``,
+    all at once: each must keep clear of the others (pairwise tables of K x K), of the UAVs
+    not near and of the intruders.  A backtracking search (fewest options first, the current
+    manoeuvre first) collects up to ``solutions`` assignments within ``nodes`` expansions.
+    Returns the joint plans, their first changed step and the UAVs they change, for
+    :func:`_rollout_from`, or None.
+    """
+    sep, kk = geom.separation_m, geom.k
+    ia, ib = geom.pair_a, geom.pair_b
+    hit = base.step_min_m[0] <= sep  # (steps, P)
+    k = int(np.flatnonzero(hit.any(axis=1))[0])
+    conflict = np.zeros(geom.n, dtype=bool)
+    conflict[ia[hit[k, :ia.size]]] = conflict[ib[hit[k, :ia.size]]] = True
+    conflict |= hit[k, ia.size:].reshape(geom.n, -1).any(axis=1)
+    pos, active = base.pos_m[0, k], base.active[0, k]
+    reach = sep + 2.0 * float(geom.speed_mps.max()) * geom.step_s
+    near = active & (np.abs(pos[:, None] - pos[None, conflict]) < reach).any(axis=1)
+    group = np.flatnonzero(near)
+    every = np.broadcast_to(np.arange(kk)[:, None], (kk, group.size))
+    state = State(np.broadcast_to(pos[group], (kk, group.size)).copy(),
+                  np.broadcast_to(base.heading_rad[0, k, group], (kk, group.size)).copy(),
+                  np.ones((kk, group.size), dtype=bool))
+    move = advance(geom.subset(group), state, np.ascontiguousarray(every))  # row c: manoeuvre c
+    p0, v, t = move.start.pos_m.T, move.vel_mps.T, move.t_end_s.T  # (s, K)
+    others = np.flatnonzero(active & ~near)
+    fixed_pos = np.concatenate([pos[others], geom.intruder_start_m + geom.intruder_velocity_mps * (k * geom.step_s)])
+    fixed_vel = np.concatenate([base.vel_mps[0, k, others], geom.intruder_velocity_mps])
+    fixed_t = np.concatenate([base.t_end_s[0, k, others], np.full(geom.intruder_start_m.shape, geom.step_s)])
+    unary: BoolArray = np.asarray((segment_min_distance(p0[..., None] - fixed_pos, v[..., None] - fixed_vel,
+                                                        np.minimum(t[..., None], fixed_t)) > sep).all(axis=-1),
+                                  dtype=bool)  # (s, K)
+    compat: BoolArray = np.asarray(segment_min_distance(
+        p0[:, None, :, None] - p0[None, :, None, :], v[:, None, :, None] - v[None, :, None, :],
+        np.minimum(t[:, None, :, None], t[None, :, None, :])) > sep, dtype=bool)  # (s, s, K, K)
+    for _ in range(group.size * kk):  # arc consistency: drop manoeuvres that another UAV cannot live with
+        supported: BoolArray = np.asarray((compat & unary[None, :, None, :]).any(axis=-1), dtype=bool)  # (s, s, K)
+        supported[np.arange(group.size), np.arange(group.size)] = True  # u's c has a partner among w's
+        kept = unary & supported.all(axis=1)
+        if (kept == unary).all():
+            break
+        unary = kept
+    if not unary.any(axis=1).all():
+        return None
+    found: list[IntArray] = []
+    budget = [nodes]
+
+    def search(assigned: dict[int, int], options: dict[int, BoolArray]) -> None:
+        if len(found) >= solutions or budget[0] <= 0:
+            return
+        if len(assigned) == group.size:
+            found.append(np.array([assigned[u] for u in range(group.size)]))
+            return
+        u = min(options, key=lambda w: int(options[w].sum()))
+        current = int(choice[k, group[u]])
+        for c in sorted(np.flatnonzero(options[u]), key=lambda c: c != current):
+            budget[0] -= 1
+            rest = {w: o & compat[u, w, c] for w, o in options.items() if w != u}
+            if all(o.any() for o in rest.values()):
+                search({**assigned, u: int(c)}, rest)
+
+    search({}, {u: unary[u] for u in range(group.size)})
+    if not found:
+        return None
+    rows = np.repeat(choice[None], len(found), axis=0)
+    rows[:, k, group] = np.stack(found)
+    return rows, np.full(len(found), k), group
 
 
 def _in_conflict(geom: Geometry, run: _Rollout) -> BoolArray:
@@ -427,7 +510,7 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
     params = problem.params
     geom = Geometry.from_problem(problem)
     rng = np.random.default_rng(seed)
-    batches = max(1, params.ants // geom.n)
+    batches = max(1, params.ants // geom.n, params.min_batches if variant.repair_first else 1)
     tau = np.full((geom.n, geom.steps, geom.k), params.initial_pheromone)
     t_start = now_s() if now_s is not None else 0.0
 
@@ -438,9 +521,9 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
     repair = variant.repair_first
     beam_rng = np.random.default_rng([seed, 1]) if variant.beam_search and params.beam_width else None
     if beam_rng is not None:
-        warm = sequential_plan(geom, params.beam_width, beam_rng, out_of_time)
-        if warm is not None:
-            best, _, _ = _best_of(geom, params, simulate(geom, warm[None]), repair)
+        warm = sequential_plans(geom, params.beam_width, beam_rng, out_of_time, params.warm_starts)
+        if warm:
+            best, _, _ = _best_of(geom, params, simulate(geom, np.stack(warm)), repair)
     history: list[float] = []
     stale, polished, reason = 0, False, "iterations"
     stalled, mark = 0, np.inf  # iterations in conflict since the shortfall last fell by 1 %, and its value then
@@ -453,18 +536,19 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
             stale += 1
         assert best is not None
         last = iteration == params.iterations - 1
-        if variant.local_search and not polished and (stale >= params.polish_after or last):
+        idle = stalled if best.conflict else stale  # in conflict, only a 1 % smaller shortfall is progress
+        if variant.local_search and not polished and (idle >= params.polish_after or last):
             better = _polish(geom, params, best, out_of_time, repair, beam_rng)
             polished = better is best  # a plan that improved may improve again once it stands
             if not polished:
                 best, stale = better, 0
-        elif variant.local_search and best.conflict and stale and (stale % params.polish_after == 0 or last):
+        elif variant.local_search and best.conflict and idle and (idle % params.polish_after == 0 or last):
             # stuck in conflict: polish this iteration's best instead (the colony explores elsewhere),
             # and restart the colony when it has stood still for long
             better = _polish(geom, params, cand, out_of_time, repair, beam_rng)
             if better.beats(best, repair):
                 best, stale, polished = better, 0, False
-            elif stale % (3 * params.polish_after) == 0:
+            elif idle % (3 * params.polish_after) == 0:
                 tau = np.full_like(tau, params.initial_pheromone)
         history.append(best.objective)
         stalled = 0 if best.shortfall < _STALL_GAIN * mark else stalled + 1

@@ -24,6 +24,8 @@ import numpy as np
 
 from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Problem
 
+SEPARATION_MARGIN_M = 1e-6  # against rounding: a plan must clear separation_m by 1 um to count as conflict-free
+
 
 def to_complex(points: object) -> ComplexArray:
     """(..., 2) x/y values (arrays or sequences of pairs) as complex ``x + 1j * y``, shape (...)."""
@@ -52,7 +54,7 @@ class Geometry:
     speed_mps: FloatArray  # (K,) speed of each manoeuvre
     steps: int
     step_s: float
-    separation_m: float
+    separation_m: float  # the problem's, plus SEPARATION_MARGIN_M: what every check must exceed
     pair_a: IntArray  # (n (n - 1) / 2,) the UAV pairs i < j, np.triu_indices order
     pair_b: IntArray
 
@@ -74,7 +76,7 @@ class Geometry:
             speed_mps=np.tile(speeds, 3),
             steps=p.steps,
             step_s=p.step_s,
-            separation_m=p.separation_m,
+            separation_m=p.separation_m + SEPARATION_MARGIN_M,
             pair_a=pair_a,
             pair_b=pair_b,
         )

@@ -59,7 +59,9 @@ class ResolverParams:
     local_search_rounds: int = 30  # improved+: at most this many local-search moves per polish
     local_search_window: int = 5  # improved+: longest span (steps) of a two-step move on a conflict-free plan
     polish_after: int = 10  # improved+: polish the best plan once it has stood this many iterations
-    beam_width: int = 200  # improved+: beam of the prioritised warm start (0 = none)
+    beam_width: int = 200  # improved+: beam of the prioritised warm start and re-planning (0 = neither)
+    warm_starts: int = 3  # improved+: prioritised warm starts from this many first orders (1 to 3), the best kept
+    min_batches: int = 24  # improved+: at least this many joint plans per iteration (grows M for big clusters)
 
     def __post_init__(self) -> None:
         checks: dict[str, tuple[bool, str]] = {
@@ -85,6 +87,8 @@ class ResolverParams:
             "local_search_window": (self.local_search_window >= 1, "must be >= 1"),
             "polish_after": (self.polish_after >= 0, "must be >= 0"),
             "beam_width": (self.beam_width >= 0, "must be >= 0"),
+            "warm_starts": (1 <= self.warm_starts <= 3, "must be 1, 2 or 3"),
+            "min_batches": (self.min_batches >= 1, "must be >= 1"),
         }
         for f in fields(self):
             value = getattr(self, f.name)
@@ -159,7 +163,8 @@ class Plan:
     """The resolver's answer.
 
     ``feasible`` means every pair (UAV-UAV and UAV-intruder) stays strictly more than
-    ``separation_m`` apart at every moment of the horizon; ``min_separation_m`` is that
+    ``separation_m`` apart at every moment of the horizon (by at least 1 um, so that another
+    computation's rounding cannot disagree); ``min_separation_m`` is that
     continuous minimum (``inf`` with nothing to separate).  ``total_delay_m`` is the plain
     sum of D_i; ``objective`` the priority-weighted one (Eq. 7 with Section 3.3's weights).
     ``best_history[c]`` is the objective of the best plan found after iteration ``c``

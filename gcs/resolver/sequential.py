@@ -135,12 +135,10 @@ def _backtrack(geom: Geometry, history: list[_Layer], end: int, delay: float) ->
     return _Route(choice, pos, vel, t_end, delay)
 
 
-def sequential_plan(geom: Geometry, beam: int, rng: np.random.Generator,
-                    out_of_time: Callable[[], bool]) -> IntArray | None:
-    """A joint choice (steps, n) by prioritised planning, or None (see the module's docstring)."""
-    n = geom.n
-    order = [int(i) for i in np.lexsort((np.arange(n), -geom.weight))]  # highest priority first
-    for _ in range(n + 2):
+def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Generator,
+                 out_of_time: Callable[[], bool]) -> IntArray | None:
+    """Plan the UAVs in ``order``; a UAV that finds no route moves to the front (at most ``n + 2`` orders)."""
+    for _ in range(geom.n + 2):
         routes: list[_Route] = []
         for i in order:
             if out_of_time():
@@ -151,11 +149,29 @@ def sequential_plan(geom: Geometry, beam: int, rng: np.random.Generator,
                 break
             routes.append(route)
         else:
-            choice = np.empty((geom.steps, n), dtype=np.int64)
+            choice = np.empty((geom.steps, geom.n), dtype=np.int64)
             for i, r in zip(order, routes, strict=True):
                 choice[:, i] = r.choice
             return choice
     return None
+
+
+def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of_time: Callable[[], bool],
+                     starts: int = 1) -> list[IntArray]:
+    """Joint choices (steps, n) by prioritised planning from up to ``starts`` first orders (see the module).
+
+    The orders are: highest priority first, and among equal priorities the given order,
+    then the shortest trip first, then the longest first.
+    """
+    trip = np.abs(geom.goal_m - geom.start_m)
+    keys = [np.arange(geom.n), trip, -trip]
+    found: list[IntArray] = []
+    for key in keys[:starts]:
+        order = [int(i) for i in np.lexsort((np.arange(geom.n), key, -geom.weight))]
+        choice = _prioritised(geom, order, beam, rng, out_of_time)
+        if choice is not None:
+            found.append(choice)
+    return found
 
 
 def routes_of(geom: Geometry, choice: IntArray) -> list[_Route]:
