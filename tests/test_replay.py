@@ -44,6 +44,16 @@ def strip_summary(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [e for e in events if e["event"] != "summary"]
 
 
+PLAN_GOLDEN_KEYS = ("event", "time", "cluster", "intruders", "trigger", "step_s", "algorithm", "feasible")
+
+
+def golden_form(e: dict[str, Any]) -> dict[str, Any]:
+    """What the golden file pins: every detection event whole; of a plan, when and for whom it was made
+    and that it was conflict-free.  The plan's manoeuvres belong to the resolver, whose own tests and
+    benchmark judge them; that a replay reproduces them exactly is checked by the determinism tests."""
+    return {k: e[k] for k in PLAN_GOLDEN_KEYS} if e["event"] == "plan" else e
+
+
 @pytest.mark.parametrize("name", ["seed4", "busy"])
 def test_canned_log_matches_truth_and_golden(name: str) -> None:
     events, _ = run_replay(LOGS / f"{name}.tlog", canned_config(name))
@@ -53,7 +63,7 @@ def test_canned_log_matches_truth_and_golden(name: str) -> None:
     assert s.reported == s.true_conflicts > 0
     assert any(e["event"] == "conflict" and e["confirmed"] for e in events)
     golden = LOGS / f"{name}.events.jsonl"
-    body = strip_summary(events)
+    body = [golden_form(e) for e in strip_summary(events)]
     if os.environ.get("GCS_UPDATE_GOLDEN"):
         golden.write_text("".join(json.dumps(e) + "\n" for e in body))
     expected = [json.loads(line) for line in golden.read_text().splitlines()]
