@@ -314,7 +314,7 @@ def main() -> None:
               "goals, priorities, goals beyond reach and intruders up to 3x the top speed. *Certified*: kept only "
               "when the generator's own prioritised beam search (independent code) finds a conflict-free witness, "
               "so each is solvable. *Uncertified*: the first draw of the same seed that the generator cannot prove "
-              "unsolvable (first-step pair test, exhaustive escape from the intruders), no witness sought: these "
+              "unsolvable (an exact joint first-step test, exhaustive escape from the intruders), no witness sought: these "
               "may be unsolvable. Every plan's separation is re-checked by `plan_min_separation`.", "",
               *generated(args.per_kind), ""]
     lines += [f"Load average {load_before} before, {load()} after (the machine is shared with other jobs: wall "

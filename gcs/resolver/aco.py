@@ -24,12 +24,18 @@ Variants (see docs/resolver.md):
 * ``improved+``: ours.  The heuristic is the candidate's progress towards the goal from
   the CURRENT node, ``eta = (1 + (d_now - d_next) / L) / 2`` with ``L`` the longest step
   (it rewards heading at the goal and flying fast; power ``progress_weight``), the
-  ranked deposit, and a local search (:func:`_polish`) on the best plan once it has
-  stood ``polish_after`` iterations (and at the last iteration).
+  ranked deposit, and on top of the colony: a prioritised beam-search warm start
+  (:mod:`gcs.resolver.sequential`); plans in conflict ranked by shortfall first; a local
+  search (:func:`_polish`) on the best plan once it has stood ``polish_after`` iterations
+  (and at the last iteration), with pair moves, single-UAV re-planning and an exact
+  clearing of the first conflicting step (:func:`_clear_first_conflict`); when stuck in
+  conflict, polishing the iteration's best and restarting the pheromone; at least
+  ``min_batches`` joint plans per iteration.
 
 Anytime: the best plan so far is always kept; the run stops at the iteration cap, when
 the budget ``deadline_s`` is spent, when a conflict-free plan has zero delay (it cannot
-be beaten), or after ``patience`` iterations without improvement of a conflict-free plan.
+be beaten), after ``patience`` iterations without improvement of a conflict-free plan,
+or, in conflict, after ``patience`` iterations without the shortfall falling by 1 %.
 """
 
 from __future__ import annotations
