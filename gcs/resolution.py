@@ -122,22 +122,34 @@ class ResolutionHandler:
                 _log.info("conflict cluster %s has no fleet vehicle: nothing to plan", ", ".join(members))
                 continue
             trigger = tuple((c.a, c.b) for c in active if c.confirmed and c.a in members and c.b in members)
-            events.append(self._plan(time_s, tuple(ours), trigger, snapshot, goals_m or {}))
+            ev = self._plan(time_s, tuple(ours), trigger, snapshot, goals_m or {})
+            if ev is None:
+                _log.info("conflict cluster %s: its fleet vehicles hold position with no target; nothing to plan",
+                          ", ".join(members))
+            else:
+                events.append(ev)
         return events
 
     def _plan(self, time_s: float, ours: tuple[str, ...], trigger: tuple[tuple[str, str], ...],
-              snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> PlanEvent:
+              snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> PlanEvent | None:
         params = self.config.resolver
         cluster = ours
         for _ in range(3):  # at most: alone, then with the fleet intruders that block a plan
-            others = self._within_reach(cluster, snapshot)
-            problem = Problem(uavs=tuple(self._uav(t, snapshot, goals_m) for t in cluster),
+            goals = {t: self._goal(t, snapshot, goals_m) for t in cluster}
+            # A fleet vehicle holding position with no target is not planned (the resolver does not
+            # hover): it stays where it is, a stationary obstacle the others keep clear of.
+            holding = [t for t in cluster if goals[t] is None]
+            cluster = tuple(t for t in cluster if goals[t] is not None)
+            others = sorted(set(self._within_reach(cluster, snapshot)) | set(holding)) if cluster else []
+            if not cluster:
+                return None
+            problem = Problem(uavs=tuple(self._uav(t, snapshot, g) for t, g in goals.items() if g is not None),
                               intruders=tuple(self._intruder(t, snapshot) for t in others), params=params)
             seed = (self.config.resolution.seed + zlib.crc32((",".join(cluster) + f"@{time_s:.3f}").encode())) \
                 % (2**31)
             deadline = self.config.resolution.deadline_s if self.now_s is not None else None
             plan = self.resolver.solve(problem, seed=seed, deadline_s=deadline, now_s=self.now_s)
-            blocking = tuple(t for t in others if t in self.fleet)
+            blocking = tuple(t for t in others if t in self.fleet and t not in holding)
             if plan.feasible or not blocking:
                 break
             _log.info("no conflict-free plan for %s with %s flying on: planning them jointly",
@@ -150,20 +162,28 @@ class ResolutionHandler:
                  plan.total_delay_m, plan.min_separation_m, plan.iterations_run)
         return PlanEvent(time_s, cluster, tuple(others), trigger, params.step_s, plan)
 
-    def _uav(self, track_id: str, snap: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> UavState:
+    def _goal(self, track_id: str, snap: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> Vec2 | None:
+        """Where a fleet vehicle is going; None when it holds position with no target elsewhere."""
+        k = snap.index(track_id)
+        x, y = (float(v) for v in snap.pos_m[k])
+        goal = goals_m.get(track_id)
+        if goal is not None and math.hypot(goal[0] - x, goal[1] - y) >= 1.0:
+            return (float(goal[0]), float(goal[1]))
+        ve, vn = (float(v) for v in snap.vel_mps[k])
+        if math.hypot(ve, vn) < 0.1:
+            return None
+        horizon = self.config.resolver.horizon_s
+        return (x + ve * horizon, y + vn * horizon)
+
+    @staticmethod
+    def _uav(track_id: str, snap: TrackSnapshot, goal: Vec2) -> UavState:
         k = snap.index(track_id)
         x, y = (float(v) for v in snap.pos_m[k])
         ve, vn = (float(v) for v in snap.vel_mps[k])
         speed = math.hypot(ve, vn)
-        goal = goals_m.get(track_id)
-        if goal is None or math.hypot(goal[0] - x, goal[1] - y) < 1.0:
-            horizon = self.config.resolver.horizon_s
-            goal = (x + ve * horizon, y + vn * horizon)
-            if speed < 0.1:  # hovering with no target: nowhere to go; hold the position as the goal
-                goal = (x + 1.0, y)
         # seed convention: counter-clockwise from +x (east)
         heading = math.atan2(vn, ve) if speed >= 0.1 else math.atan2(goal[1] - y, goal[0] - x)
-        return UavState(track_id, (x, y), (float(goal[0]), float(goal[1])), heading, speed)
+        return UavState(track_id, (x, y), goal, heading, speed)
 
     @staticmethod
     def _intruder(track_id: str, snap: TrackSnapshot) -> Intruder:

@@ -137,3 +137,17 @@ def test_plans_are_deterministic() -> None:
     a = ResolutionHandler(load_config(CONFIG)).on_confirmed(100.0, [c], [c], snapshot(HEADON), goals)
     b = ResolutionHandler(load_config(CONFIG)).on_confirmed(100.0, [c], [c], snapshot(HEADON), goals)
     assert [e.to_dict() for e in a] == [e.to_dict() for e in b]
+
+
+def test_a_hovering_fleet_vehicle_without_target_is_an_obstacle_not_a_plan() -> None:
+    """The resolver does not hover, so a fleet vehicle holding position with no target is not planned
+    (it must not be "captured" and vanish from the separation constraints): the others keep clear of it."""
+    snap = snapshot({"sys:1": ((-600.0, 0.0), (10.0, 0.0), 100.0), "sys:3": ((0.0, 0.0), (0.0, 0.0), 100.0)})
+    c = conflict("sys:1", "sys:3")
+    (ev,) = ResolutionHandler(load_config(CONFIG)).on_confirmed(100.0, [c], [c], snap, {"sys:1": (600.0, 0.0)})
+    assert ev.cluster == ("sys:1",) and "sys:3" in ev.intruders and ev.plan.feasible
+    problem = problem_of(ev, snap, {"sys:1": (600.0, 0.0)})
+    assert sampled_min_separation(problem, ev.plan, dt_s=0.05) > 120.0
+    # both hovering with no target: nothing to plan
+    still = snapshot({"sys:1": ((-50.0, 0.0), (0.0, 0.0), 100.0), "sys:3": ((0.0, 0.0), (0.0, 0.0), 100.0)})
+    assert ResolutionHandler(load_config(CONFIG)).on_confirmed(100.0, [c], [c], still, {}) == []
