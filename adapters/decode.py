@@ -32,15 +32,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 from adapters.mav import mavlink
+from adapters.modes import autopilot_of, mode_name
 from gcs.config import InputConfig
 from gcs.counters import Counters
 from gcs.errors import InputError
 from gcs.model import (
+    AckReport,
     AltitudeKind,
     HeartbeatReport,
+    LandedReport,
+    MissionCurrentReport,
+    ParamReport,
     PositionReport,
     Report,
     Source,
@@ -48,6 +53,7 @@ from gcs.model import (
     adsb_track_id,
     vehicle_track_id,
 )
+from gcs.vehicles import is_vehicle_heartbeat
 
 _INT32_MAX = 2**31 - 1
 _DEG_E7 = 1e-7
@@ -64,8 +70,6 @@ _ALT_KINDS = {
     mavlink.ADSB_ALTITUDE_TYPE_PRESSURE_QNH: AltitudeKind.PRESSURE,
     mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC: AltitudeKind.MSL,
 }
-_NOT_VEHICLE_TYPES = frozenset({mavlink.MAV_TYPE_GCS})
-_NOT_VEHICLE_AUTOPILOTS = frozenset({mavlink.MAV_AUTOPILOT_INVALID})
 _TARGET_NO_POSITION = mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
 _TARGET_NO_ALT = mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
 _MSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
@@ -92,9 +96,15 @@ class Translator:
         mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
         mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE,
         mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+        mavlink.MAVLINK_MSG_ID_PARAM_VALUE,
+        mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+        mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
     })
 
-    def __init__(self, input_cfg: InputConfig, counters: Counters) -> None:
+    def __init__(self, input_cfg: InputConfig, counters: Counters, gcs_sysid: int = 255) -> None:
+        self._gcs_sysid = gcs_sysid
+        self._link: str | None = None
         self._cfg = input_cfg
         self._max_speed2 = input_cfg.max_speed_mps ** 2
         self._counters = counters
@@ -103,9 +113,13 @@ class Translator:
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
             mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE: self._adsb,
             mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: self._position_target,
+            mavlink.MAVLINK_MSG_ID_PARAM_VALUE: self._param_value,
+            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._mission_current,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_COMMAND_ACK: self._command_ack,
         }
 
-    def translate(self, msg: Any, time_s: float) -> Report | None:
+    def translate(self, msg: Any, time_s: float, link: str | None = None) -> Report | None:
         """The report carried by ``msg``, received at ``time_s`` (UNIX s), or ``None``.
 
         ``None`` for a message type that is not translated (counted silently as
@@ -113,6 +127,7 @@ class Translator:
         silently as ``target_not_position``) and for bad input (counted and logged).
         """
         handler = self._handlers.get(msg.get_msgId())  # not msg.id: 0 on UNKNOWN/BAD_DATA
+        self._link = link
         if handler is not None:
             try:
                 return handler(msg, time_s)
@@ -229,12 +244,43 @@ class Translator:
     # -- HEARTBEAT --------------------------------------------------------------------------
 
     def _heartbeat(self, msg: Any, time_s: float) -> HeartbeatReport | None:
-        if msg.type in _NOT_VEHICLE_TYPES or msg.autopilot in _NOT_VEHICLE_AUTOPILOTS:
+        if not is_vehicle_heartbeat(msg.type, msg.autopilot, msg.get_srcComponent()):
             self._counters.count("heartbeat_not_vehicle")
             return None
         sysid = msg.get_srcSystem()
         return HeartbeatReport(vehicle_track_id(sysid), time_s, sysid, msg.get_srcComponent(), msg.type,
-                               msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status)
+                               msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status,
+                               mode_name(autopilot_of(msg.autopilot), msg.custom_mode),
+                               bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), self._link)
+
+    # -- vehicle state: parameters, mission, landed state, acknowledgements -----------------
+
+    def _param_value(self, msg: Any, time_s: float) -> ParamReport:
+        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else str(msg.param_id)
+        value = float(msg.param_value)
+        if not math.isfinite(value):
+            raise InputError("non_finite_field", f"PARAM_VALUE {name} from sys {msg.get_srcSystem()}: {value!r}")
+        return ParamReport(vehicle_track_id(msg.get_srcSystem()), time_s, name, value)
+
+    def _mission_current(self, msg: Any, time_s: float) -> MissionCurrentReport:
+        return MissionCurrentReport(vehicle_track_id(msg.get_srcSystem()), time_s, int(msg.seq))
+
+    _LANDED: ClassVar[dict[int, str]] = {mavlink.MAV_LANDED_STATE_ON_GROUND: "on_ground", mavlink.MAV_LANDED_STATE_IN_AIR: "in_air",
+               mavlink.MAV_LANDED_STATE_TAKEOFF: "takeoff", mavlink.MAV_LANDED_STATE_LANDING: "landing"}
+
+    def _extended_sys_state(self, msg: Any, time_s: float) -> LandedReport:
+        return LandedReport(vehicle_track_id(msg.get_srcSystem()), time_s,
+                            self._LANDED.get(msg.landed_state, "undefined"))
+
+    def _command_ack(self, msg: Any, time_s: float) -> AckReport | None:
+        if msg.target_system != self._gcs_sysid:  # an ACK to another ground station (or MAVSDK)
+            self._counters.count("ack_not_ours")
+            return None
+        cmd = mavlink.enums["MAV_CMD"].get(msg.command)
+        res = mavlink.enums["MAV_RESULT"].get(msg.result)
+        return AckReport(vehicle_track_id(msg.get_srcSystem()), time_s,
+                         cmd.name if cmd is not None else str(msg.command),
+                         res.name.removeprefix("MAV_RESULT_") if res is not None else str(msg.result))
 
     # -- plausibility -----------------------------------------------------------------------
 

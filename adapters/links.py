@@ -45,14 +45,13 @@ from adapters.mav import mavlink
 from gcs.clock import Clock
 from gcs.counters import Counters
 from gcs.errors import LinkError
+from gcs.vehicles import LIMIT_PARAMS, autopilot_family, is_vehicle_heartbeat
 
 _log = logging.getLogger("gcs.links")
 
 _V1, _V2 = 0xFE, 0xFD
 _MAGIC = re.compile(rb"[\xfd\xfe]")
 _READ_SIZE = 65536
-_NOT_VEHICLES = frozenset({mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB,
-                           mavlink.MAV_TYPE_ONBOARD_CONTROLLER})
 
 
 # --------------------------------------------------------------------------- URLs
@@ -444,8 +443,7 @@ class _Streams:
 
 
 def _is_autopilot(msg: Any) -> bool:
-    return bool(msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.type not in _NOT_VEHICLES
-                and msg.get_srcComponent() != mavlink.MAV_COMP_ID_GIMBAL)
+    return is_vehicle_heartbeat(msg.type, msg.autopilot, msg.get_srcComponent())
 
 
 class MavlinkLink:
@@ -462,7 +460,8 @@ class MavlinkLink:
                  reconnect_initial_s: float = 0.5, reconnect_max_s: float = 10.0,
                  on_sent: Callable[[float, bytes], None] | None = None,
                  heartbeat_period_s: float = 1.0, stream_retry_s: float = 3.0, stream_requests_max: int = 5,
-                 connect_timeout_s: float = 2.0, write_timeout_s: float = 2.0) -> None:
+                 connect_timeout_s: float = 2.0, write_timeout_s: float = 2.0,
+                 state_interval_s: float = 1.0, limits_for: frozenset[int] = frozenset()) -> None:
         self.url = url
         self.name = name or url
         self.address = parse_link_url(url, baud)
@@ -477,7 +476,10 @@ class MavlinkLink:
         stream_us, target_us = float(round(stream_interval_s * 1e6)), float(round(target_interval_s * 1e6))
         self._intervals_us = ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, stream_us),
                               (mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE, stream_us),
-                              (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, target_us))
+                              (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, target_us),
+                              (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, float(round(state_interval_s * 1e6))),
+                              (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, float(round(state_interval_s * 1e6))))
+        self._limits_for = limits_for  # fleet sysids whose limits (parameters) we read
         self._backoff = (reconnect_initial_s, reconnect_max_s)
         self._heartbeat_period_s = heartbeat_period_s
         self._stream_retry_s = stream_retry_s
@@ -668,6 +670,8 @@ class MavlinkLink:
             if streams is None or streams.compid != compid:
                 self._streams[sysid] = streams = _Streams(compid)
                 self._request_streams(sysid, streams, time.monotonic())
+                if sysid in self._limits_for:
+                    self._request_limits(sysid, compid, msg.autopilot)
         elif kind == "GLOBAL_POSITION_INT" and sysid in self._streams:
             streams = self._streams[sysid]
             streams.last_position_s = time.monotonic()
@@ -700,6 +704,11 @@ class MavlinkLink:
                 sysid, streams.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                 msgid, interval_us, 0, 0, 0, 0, 0))
 
+    def _request_limits(self, sysid: int, compid: int, autopilot: int) -> None:
+        """PARAM_REQUEST_READ of the parameters that bound what a fleet vehicle can fly."""
+        for name in LIMIT_PARAMS.get(autopilot_family(autopilot), ()):
+            self._send_quietly(self.mav.param_request_read_encode(sysid, compid, name.encode(), -1))
+
     def _send_quietly(self, msg: Any) -> None:
         """Send from the link's own thread: nobody to hear yet is not an error."""
         if not self._transport.can_send:
@@ -729,6 +738,14 @@ class LinkSet:
         if len(self._by_name) != len(self.links):
             raise LinkError("opening links", f"the same link given twice in {list(urls)}")
         self._last_link: dict[int, MavlinkLink] = {}
+        self._listeners: list[Callable[[LinkPacket], None]] = []
+
+    def add_listener(self, listener: Callable[[LinkPacket], None]) -> None:
+        """Also hand every packet to ``listener``, on the link's own thread (it must be quick)."""
+        self._listeners.append(listener)
+
+    def link_named(self, name: str) -> MavlinkLink | None:
+        return self._by_name.get(name)
 
     def start(self) -> LinkSet:
         try:
@@ -763,6 +780,11 @@ class LinkSet:
 
     def _deliver(self, packet: LinkPacket) -> None:  # on the link's own thread
         self._last_link[packet.msg.get_srcSystem()] = self._by_name[packet.link]
+        for listener in self._listeners:
+            try:
+                listener(packet)
+            except Exception:  # a bug in a listener must not kill the link
+                _log.exception("link %s: a packet listener failed", packet.link)
         try:
             self._queue.put_nowait(packet)
         except queue.Full:

@@ -20,6 +20,7 @@ and the simulator, so each fact lives here once.
 from __future__ import annotations
 
 from gcs.orders import Autopilot
+from gcs.vehicles import autopilot_family
 
 ARDUCOPTER_MODES: dict[int, str] = {
     0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 7: "CIRCLE",
@@ -70,4 +71,4 @@ def custom_mode(autopilot: Autopilot, name: str) -> int:
 
 def autopilot_of(mav_autopilot: int) -> Autopilot:
     """The family of a HEARTBEAT's MAV_AUTOPILOT value (3 = ArduPilotMega, 12 = PX4)."""
-    return {3: Autopilot.ARDUPILOT, 12: Autopilot.PX4}.get(mav_autopilot, Autopilot.OTHER)
+    return autopilot_family(mav_autopilot)

@@ -82,6 +82,14 @@ class FleetConfig:
     """
 
     sysids: tuple[int, ...] = _f((), lo=1, hi=255, kind="ints", doc="MAVLink system ids of our vehicles")
+    takeover_modes_ardupilot: tuple[str, ...] = _f(("AUTO", "GUIDED", "LOITER"), kind="strs",
+                                                   doc="ArduPilot modes gcs may take a vehicle over from")
+    takeover_modes_px4: tuple[str, ...] = _f(("MISSION", "HOLD", "OFFBOARD"), kind="strs",
+                                             doc="PX4 modes gcs may take a vehicle over from")
+    command_rate_hz: float = _f(4.0, lo=0.5, hi=50.0, doc="setpoint stream rate per vehicle under command")
+    px4_connections: tuple[str, ...] = _f((), kind="strs",
+                                          doc="MAVSDK connection URLs for PX4 fleet vehicles (e.g. udpin://0.0.0.0:14540)")
+    signing_key_file: str = _f("", doc="MAVLink 2 signing key file (32 bytes, or 64 hex); empty: unsigned")
 
 
 @dataclass(frozen=True)
@@ -97,6 +105,15 @@ class ResolutionConfig:
     algorithm: str = _f("improved+", choices=("basic", "improved", "improved+"), doc="ant colony variant")
     seed: int = _f(0, lo=0, doc="base seed; each plan's seed also depends on its cluster and time")
     deadline_s: float = _f(1.0, lo=0.0, lo_open=True, doc="live time budget per plan (replay: none, so it is exact)")
+    command: bool = _f(True, doc="fly the plans: command fleet vehicles (live only; replay sends nothing)")
+    lead_s: float = _f(1.0, lo=0.0, hi=60.0, doc="a plan starts this long (clock time) after the cycle that asks for it")
+    conformance_m: float = _f(15.0, lo=0.0, lo_open=True, doc="replan when a vehicle is this far off its plan ...")
+    conformance_cycles: int = _f(3, lo=1, hi=1000, doc="... for this many consecutive cycles")
+    on_infeasible: str = _f("best_effort", choices=("best_effort", "hold"),
+                            doc="no conflict-free plan: fly the best-effort plan, or hold position")
+    takeover_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, doc="a takeover not confirmed by then is refused")
+    release_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, doc="alarm when a hand-back is not confirmed by then")
+    link_timeout_s: float = _f(3.0, lo=0.0, lo_open=True, doc="a commanded vehicle not heard for this long is lost")
 
 
 def _daemon_resolver() -> ResolverParams:
@@ -126,7 +143,7 @@ def _kind(fld: dataclasses.Field[Any]) -> str:
 
 
 _WANT = {"bool": "true or false", "int": "an integer", "float": "a number", "str": "a string",
-         "ints": "a list of integers", "floats": "a list of numbers"}
+         "ints": "a list of integers", "floats": "a list of numbers", "strs": "a list of strings"}
 
 
 def _scalar(key: str, kind: str, value: Any, meta: Mapping[str, Any], source: str) -> Any:
@@ -176,11 +193,11 @@ def _coerce(key: str, fld: dataclasses.Field[Any], value: Any, source: str) -> A
             return None
         raise ConfigError(key, "must be set", source)
     kind = _kind(fld)
-    if kind not in ("ints", "floats"):
+    if kind not in ("ints", "floats", "strs"):
         return _scalar(key, kind, value, meta, source)
     if isinstance(value, str):  # "5,10,15" or "[5, 10, 15]" from the environment or --set
         text = value.strip().removeprefix("[").removesuffix("]")
-        value = [part for part in (p.strip() for p in text.split(",")) if part]
+        value = [part.strip('"\'') for part in (p.strip() for p in text.split(",")) if part]
     if not isinstance(value, list | tuple):
         raise ConfigError(key, f"expected {_WANT[kind]}, got {value!r}", source)
     item = kind[:-1]

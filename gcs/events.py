@@ -7,6 +7,7 @@ millimetre so that golden replay outputs are stable across platforms.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -58,6 +59,116 @@ class TrackEvent:
 
     def to_dict(self) -> dict[str, Any]:
         return {"event": self.kind, "time": _r(self.time_s), "track": self.track_id}
+
+
+@dataclass(frozen=True, slots=True)
+class CommandEvent:
+    """gcs acts on a fleet vehicle: ``takeover`` (to ``mode``), ``setpoint`` (a plan step starts) or ``hold``.
+
+    ``course_deg`` is a compass course (clockwise from north); ``at_s`` when the step
+    starts (absolute, UNIX s on the injected clock).
+    """
+
+    time_s: float
+    vehicle: str
+    action: str  # "takeover" | "setpoint" | "hold"
+    plan: str
+    mode: str | None = None  # takeover: the mode flown in; its restore mode in ``restore_mode``
+    restore_mode: str | None = None
+    step: int | None = None
+    course_deg: float | None = None
+    speed_mps: float | None = None
+    at_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"event": "command", "time": _r(self.time_s), "vehicle": self.vehicle,
+                               "action": self.action, "plan": self.plan}
+        for key in ("mode", "restore_mode", "step"):
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value
+        for key in ("course_deg", "speed_mps", "at_s"):
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = _r(value)
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class AckEvent:
+    """A vehicle's COMMAND_ACK to one of our commands."""
+
+    time_s: float
+    vehicle: str
+    command: str  # e.g. "MAV_CMD_DO_SET_MODE"
+    result: str  # e.g. "ACCEPTED"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"event": "ack", "time": _r(self.time_s), "vehicle": self.vehicle, "command": self.command,
+                "result": self.result}
+
+
+@dataclass(frozen=True, slots=True)
+class ReleaseEvent:
+    """A vehicle handed back, in ``mode`` (its mode before the takeover).
+
+    ``reason``: ``plan_done`` (its plan ended or it reached its goal), ``clear`` (flying
+    straight to its goal no longer conflicts within the look-ahead) or ``shutdown``.
+    """
+
+    time_s: float
+    vehicle: str
+    plan: str
+    mode: str
+    reason: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"event": "release", "time": _r(self.time_s), "vehicle": self.vehicle, "plan": self.plan,
+                "mode": self.mode, "reason": self.reason}
+
+
+@dataclass(frozen=True, slots=True)
+class AlarmEvent:
+    """Something an operator must see: gcs could not do what separation needs.
+
+    ``reason``: ``pilot_took_over``, ``not_commandable``, ``takeover_refused``,
+    ``non_conforming``, ``link_lost``, ``infeasible``, ``release_unconfirmed``.
+    """
+
+    time_s: float
+    vehicle: str | None
+    reason: str
+    detail: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"event": "alarm", "time": _r(self.time_s), "vehicle": self.vehicle, "reason": self.reason,
+                "detail": self.detail}
+
+
+@dataclass(frozen=True, slots=True)
+class SummaryEvent:
+    """The run's totals: the last event of every run (replay or live), in a view of its own.
+
+    ``last_s`` is the time of the last packet read (None when there was none); ``counters``
+    the input problem counts by kind, sorted by kind.
+    """
+
+    last_s: float | None
+    records: int  # packets read (tlog records, or packets received on the links)
+    reports: int  # position reports accepted by the track store
+    cycles: int
+    tracks: int  # tracks held at the end
+    active_conflicts: int
+    counters: tuple[tuple[str, int], ...] = ()
+
+    @property
+    def time_s(self) -> float:
+        return math.nan if self.last_s is None else self.last_s
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"event": "summary", "time": None if self.last_s is None else _r(self.last_s),
+                "records": self.records, "reports": self.reports, "cycles": self.cycles, "tracks": self.tracks,
+                "active_conflicts": self.active_conflicts, "counters": dict(self.counters)}
 
 
 class Event(Protocol):

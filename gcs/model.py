@@ -70,6 +70,9 @@ class HeartbeatReport:
     base_mode: int
     custom_mode: int
     system_status: int
+    mode: str = ""  # the flight mode's name ("AUTO", "GUIDED", "MISSION", "OFFBOARD", ...; adapters/modes.py)
+    armed: bool = False  # MAV_MODE_FLAG_SAFETY_ARMED
+    link: str | None = None  # the link it came in on (None in replay)
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,4 +92,43 @@ class TargetReport:
     alt_m: float | None  # above MSL; None: unknown
 
 
-Report = PositionReport | HeartbeatReport | TargetReport
+@dataclass(frozen=True, slots=True)
+class ParamReport:
+    """One parameter of a vehicle (PARAM_VALUE), in the autopilot's own units (WPNAV_SPEED is cm/s)."""
+
+    track_id: str
+    time_s: float
+    name: str
+    value: float
+
+
+@dataclass(frozen=True, slots=True)
+class MissionCurrentReport:
+    """The mission item a vehicle is flying to (MISSION_CURRENT)."""
+
+    track_id: str
+    time_s: float
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class LandedReport:
+    """Whether a vehicle is flying (EXTENDED_SYS_STATE landed_state)."""
+
+    track_id: str
+    time_s: float
+    landed_state: str  # "on_ground", "in_air", "takeoff", "landing" or "undefined"
+
+
+@dataclass(frozen=True, slots=True)
+class AckReport:
+    """A COMMAND_ACK addressed to this ground station."""
+
+    track_id: str
+    time_s: float
+    command: str  # MAV_CMD name, e.g. "MAV_CMD_DO_SET_MODE"
+    result: str  # MAV_RESULT name without the prefix, e.g. "ACCEPTED"
+
+
+Report = (PositionReport | HeartbeatReport | TargetReport | ParamReport | MissionCurrentReport | LandedReport
+          | AckReport)

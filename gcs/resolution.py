@@ -64,15 +64,35 @@ class PlanEvent:
     trigger: tuple[tuple[str, str], ...]  # the confirmed conflicts of the cluster
     step_s: float
     plan: Plan
+    plan_id: str = ""  # closed loop: the plan's id (cluster@time); "" when only advising
+    reason: str = ""  # closed loop: why it was planned (conflict, new_conflict, conformance, ...)
+    start_s: float | None = None  # closed loop: when step 0 starts (UNIX s); None: at time_s
+
+    @property
+    def t0_s(self) -> float:
+        return self.time_s if self.start_s is None else self.start_s
 
     def to_dict(self) -> dict[str, Any]:
         body = self.plan.to_dict(digits=3, history=False)
         for u in body["uavs"]:  # also the compass course (clockwise from north) that guidance flies
             u["course_deg"] = [round(float(c), 3) for c in np.atleast_1d(seed_to_compass_deg(
                 np.asarray(u["heading_deg"], dtype=np.float64)))]
-        return {"event": "plan", "time": _r(self.time_s), "cluster": list(self.cluster),
+        head: dict[str, Any] = {"event": "plan", "time": _r(self.time_s)}
+        if self.plan_id:
+            head.update(plan_id=self.plan_id, reason=self.reason, start=_r(self.t0_s))
+        return {**head, "cluster": list(self.cluster),
                 "intruders": list(self.intruders), "trigger": [list(t) for t in self.trigger],
                 "step_s": self.step_s, **body}
+
+
+def shifted(snap: TrackSnapshot, dt_s: float) -> TrackSnapshot:
+    """``snap`` extrapolated ``dt_s`` further at constant velocity (and climb rate)."""
+    if dt_s == 0.0:
+        return snap
+    pos, alt, age = snap.pos_m + snap.vel_mps * dt_s, snap.alt_m + snap.vs_mps * dt_s, snap.age_s + dt_s
+    for a in (pos, alt, age):
+        a.flags.writeable = False
+    return TrackSnapshot(snap.time_s + dt_s, snap.ids, pos, alt, snap.vel_mps, snap.vs_mps, age, snap.dropped)
 
 
 def clusters(conflicts: Sequence[ActiveConflict]) -> list[tuple[str, ...]]:
@@ -130,10 +150,28 @@ class ResolutionHandler:
                 events.append(ev)
         return events
 
+    def plan_cluster(self, time_s: float, members: Sequence[str], trigger: tuple[tuple[str, str], ...],
+                     snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *, start_s: float | None = None,
+                     plannable: Callable[[str], bool] | None = None,
+                     max_speed_mps: Mapping[str, float] | None = None) -> PlanEvent | None:
+        """Plan the fleet vehicles ``members`` (the closed loop's entry point).
+
+        ``start_s``: step 0 starts then (every track extrapolated to it); ``plannable``:
+        which fleet vehicles may be planned (others are kept clear of, as traffic);
+        ``max_speed_mps``: per-vehicle speed limits.
+        """
+        snap = snapshot if start_s is None else shifted(snapshot, start_s - snapshot.time_s)
+        ok = plannable or (lambda t: True)
+        return self._plan(time_s, tuple(m for m in members if ok(m)), trigger, snap, goals_m,
+                          plannable=ok, max_speed_mps=max_speed_mps or {})
+
     def _plan(self, time_s: float, ours: tuple[str, ...], trigger: tuple[tuple[str, str], ...],
-              snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> PlanEvent | None:
+              snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *,
+              plannable: Callable[[str], bool] = lambda t: True,
+              max_speed_mps: Mapping[str, float] | None = None) -> PlanEvent | None:
         params = self.config.resolver
         cluster = ours
+        caps = max_speed_mps or {}
         for _ in range(3):  # at most: alone, then with the fleet intruders that block a plan
             goals = {t: self._goal(t, snapshot, goals_m) for t in cluster}
             # A fleet vehicle holding position with no target is not planned (the resolver does not
@@ -143,13 +181,14 @@ class ResolutionHandler:
             others = sorted(set(self._within_reach(cluster, snapshot)) | set(holding)) if cluster else []
             if not cluster:
                 return None
-            problem = Problem(uavs=tuple(self._uav(t, snapshot, g) for t, g in goals.items() if g is not None),
+            problem = Problem(uavs=tuple(self._uav(t, snapshot, g, caps.get(t)) for t, g in goals.items()
+                                         if g is not None),
                               intruders=tuple(self._intruder(t, snapshot) for t in others), params=params)
             seed = (self.config.resolution.seed + zlib.crc32((",".join(cluster) + f"@{time_s:.3f}").encode())) \
                 % (2**31)
             deadline = self.config.resolution.deadline_s if self.now_s is not None else None
             plan = self.resolver.solve(problem, seed=seed, deadline_s=deadline, now_s=self.now_s)
-            blocking = tuple(t for t in others if t in self.fleet and t not in holding)
+            blocking = tuple(t for t in others if t in self.fleet and t not in holding and plannable(t))
             if plan.feasible or not blocking:
                 break
             _log.info("no conflict-free plan for %s with %s flying on: planning them jointly",
@@ -176,13 +215,15 @@ class ResolutionHandler:
         return (x + ve * horizon, y + vn * horizon)
 
     @staticmethod
-    def _uav(track_id: str, snap: TrackSnapshot, goal: Vec2) -> UavState:
+    def _uav(track_id: str, snap: TrackSnapshot, goal: Vec2, max_speed_mps: float | None = None) -> UavState:
         k = snap.index(track_id)
         x, y = (float(v) for v in snap.pos_m[k])
         ve, vn = (float(v) for v in snap.vel_mps[k])
         speed = math.hypot(ve, vn)
         # seed convention: counter-clockwise from +x (east)
         heading = math.atan2(vn, ve) if speed >= 0.1 else math.atan2(goal[1] - y, goal[0] - x)
+        if max_speed_mps is not None and "max_speed_mps" in UavState.__dataclass_fields__:
+            return UavState(track_id, (x, y), goal, heading, speed, max_speed_mps=max_speed_mps)  # type: ignore[call-arg,unused-ignore]
         return UavState(track_id, (x, y), goal, heading, speed)
 
     @staticmethod

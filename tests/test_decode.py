@@ -99,7 +99,7 @@ def rejected(tr: Translator, counters: Counters, caplog: pytest.LogCaptureFixtur
 # -- GLOBAL_POSITION_INT -------------------------------------------------------------------
 
 def test_wanted_ids() -> None:
-    assert {0, 33, 87, 246} == Translator.WANTED_IDS
+    assert {0, 33, 87, 246, 22, 42, 245, 77} == Translator.WANTED_IDS
 
 
 def test_global_position_int_fields(tr: Translator) -> None:
@@ -293,7 +293,8 @@ def test_position_target_bad_input(tr: Translator, counters: Counters, caplog: p
 def test_heartbeat_of_a_vehicle(tr: Translator) -> None:
     r = tr.translate(heartbeat(sysid=12, compid=1), T)
     assert r == HeartbeatReport("sys:12", T, 12, 1, mavlink.MAV_TYPE_QUADROTOR,
-                                mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 81, 4, mavlink.MAV_STATE_ACTIVE)
+                                mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 81, 4, mavlink.MAV_STATE_ACTIVE,
+                                mode="GUIDED", armed=False)
 
 
 @pytest.mark.parametrize(("mav_type", "autopilot"), [

@@ -1,0 +1,623 @@
+"""The closed loop: plans become commands, commands are watched, vehicles are handed back.
+
+:class:`ClosedLoop` runs once per detection cycle, in the core (pure, on the injected
+clock, so a replay of a recorded session makes the same decisions).  It
+
+1. **triggers plans**: a newly confirmed conflict whose cluster holds a fleet vehicle
+   that may be commanded is planned (through :class:`gcs.resolution.ResolutionHandler`),
+   unless an active plan already covers every track of it;
+2. **takes over** each planned vehicle not yet under command (it remembers the mode to
+   hand it back in, and freezes its goal in the registry);
+3. **watches** each vehicle under command: its mode (a pilot who takes it to any mode we
+   may not take over from has it: we let go at once and plan around it), its link (not
+   heard for ``link_timeout_s``: lost), its conformance (off its plan by more than
+   ``conformance_m`` for ``conformance_cycles`` cycles: replan; again after that replan:
+   non-cooperative), the plan's intruders (off their predicted course: replan);
+4. **releases** a vehicle when its plan is done (its horizon ends, or it reaches its goal),
+   or earlier, when flying straight to its goal from where it is no longer comes within
+   ``resolver.separation_m`` of anything within the look-ahead (checked exactly, in
+   continuous time, against the others' planned paths and the traffic's constant
+   velocity); a plan whose horizon ends while still in conflict is replanned instead;
+5. hands the uplink the complete :class:`~gcs.orders.Orders` for the cycle.
+
+Non-cooperative fleet vehicles (the pilot has them, they ignore commands or refused the
+takeover, or their link is lost) are never commanded again while so; they are planned
+around as traffic.  A pilot's vehicle becomes cooperative again once it is back in a mode
+we may take over from; a lost vehicle once it is heard again (it is then handed back,
+since we left it in our guided mode).  One that ignored us or refused stays
+non-cooperative for the session.
+
+Plans start ``resolution.lead_s`` after the cycle that asks for them (every track is
+extrapolated to then), so that the solve and the uplink's latency do not eat into step 0;
+until then a vehicle is asked to keep its present velocity ("bridge" setpoint).
+
+Frames: positions are the station's ENU metres; plan headings are the seed's
+(counter-clockwise from east); setpoint courses are compass (clockwise from north).  The
+station's north is taken as each vehicle's north (the meridian convergence within tens of
+kilometres is below 0.1 degrees).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gcs.config import Config
+from gcs.events import AckEvent, AlarmEvent, CommandEvent, Event, ReleaseEvent
+from gcs.lifecycle import ActiveConflict
+from gcs.model import AckReport, vehicle_track_id
+from gcs.orders import Autopilot, OrderKind, Orders, Setpoint, VehicleOrder
+from gcs.resolution import PlanEvent, ResolutionHandler, clusters
+from gcs.tracks import TrackSnapshot
+from gcs.vehicles import Vehicle, VehicleRegistry
+
+_log = logging.getLogger("gcs.closed_loop")
+
+Vec2 = tuple[float, float]
+GUIDED_MODE = {Autopilot.ARDUPILOT: "GUIDED", Autopilot.PX4: "OFFBOARD"}
+_STILL_MPS = 0.5
+
+
+class Phase:
+    TAKING_OVER = "taking_over"
+    ACTIVE = "active"
+    RELEASING = "releasing"
+
+
+@dataclass
+class _Commanded:
+    """A fleet vehicle under command (mutable bookkeeping of the loop)."""
+
+    track_id: str
+    sysid: int
+    compid: int
+    autopilot: Autopilot
+    plan_id: str
+    restore_mode: str
+    guided_mode: str
+    phase: str
+    since_s: float
+    cruise_mps: float
+    link: str | None
+    off_cycles: int = 0
+    conformance_replans: int = 0
+    conforming_since_s: float | None = None
+    last_step: int = -2  # -1: the bridge
+    release_alarmed: bool = False
+
+
+@dataclass
+class _Plan:
+    """An active (or past) plan and what the loop derived from it."""
+
+    event: PlanEvent
+    status: str  # "active", "superseded", "aborted" or "done"
+    request_s: float  # the cycle that asked for it
+    t0_s: float  # when step 0 starts
+    step_s: float
+    steps: int
+    paths: dict[str, np.ndarray]  # member -> (steps + 1, 2) east/north
+    bridge: dict[str, tuple[Vec2, Vec2]]  # member -> (position at request_s, velocity)
+    setpoints: dict[str, tuple[Setpoint, ...]]
+    arrive_s: dict[str, float | None]
+    intruders: dict[str, tuple[Vec2, Vec2]]  # intruder -> (position at request_s, velocity)
+    horizon_replanned: bool = False
+    intruder_off: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def id(self) -> str:
+        return self.event.plan_id
+
+    @property
+    def members(self) -> tuple[str, ...]:
+        return self.event.cluster
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + self.steps * self.step_s
+
+    def step_at(self, t_s: float) -> int:
+        """-1 before step 0 (the bridge), then the step index (``steps`` once over)."""
+        if t_s < self.t0_s:
+            return -1
+        return min(int((t_s - self.t0_s) // self.step_s), self.steps)
+
+    def expected_m(self, member: str, t_s: float) -> Vec2:
+        """Where ``member`` should be at ``t_s`` (linear within each step; the bridge before t0)."""
+        if t_s < self.t0_s:
+            (x, y), (vx, vy) = self.bridge[member]
+            dt = t_s - self.request_s
+            return (x + vx * dt, y + vy * dt)
+        path = self.paths[member]
+        f = (t_s - self.t0_s) / self.step_s
+        k = int(f)
+        if k >= self.steps:
+            return (float(path[-1, 0]), float(path[-1, 1]))
+        a, b = path[k], path[k + 1]
+        u = f - k
+        return (float(a[0] + (b[0] - a[0]) * u), float(a[1] + (b[1] - a[1]) * u))
+
+
+def _setpoints(plan: PlanEvent, request_s: float, bridge_vel: Mapping[str, Vec2]) -> dict[str, tuple[Setpoint, ...]]:
+    """Time-indexed setpoints of every member: the bridge, then one per plan step until arrival."""
+    out: dict[str, tuple[Setpoint, ...]] = {}
+    t0 = plan.t0_s
+    step = plan.step_s
+    for u in plan.plan.uavs:
+        sps: list[Setpoint] = []
+        ve, vn = bridge_vel[u.id]
+        if t0 > request_s:
+            sps.append(Setpoint(request_s, t0, vn, ve, _course_deg(ve, vn), math.hypot(ve, vn), -1))
+        last = len(u.speed_mps) if u.arrived_step is None else u.arrived_step
+        for k in range(last):
+            v = float(u.speed_mps[k])
+            h = math.radians(float(u.heading_deg[k]))  # seed convention: counter-clockwise from east
+            east, north = v * math.cos(h), v * math.sin(h)
+            sps.append(Setpoint(t0 + k * step, t0 + (k + 1) * step, north, east, _course_deg(east, north), v, k))
+        out[u.id] = tuple(sps)
+    return out
+
+
+def _course_deg(east: float, north: float) -> float:
+    """Compass course (clockwise from north) of a velocity; 0 when still."""
+    if math.hypot(east, north) < 1e-9:
+        return 0.0
+    return math.degrees(math.atan2(east, north)) % 360.0
+
+
+def _min_distance(own: np.ndarray, others: np.ndarray) -> float:
+    """Exact minimum distance between ``own`` (m + 1, 2) and each of ``others`` (q, m + 1, 2),
+    all moving linearly between common sample times."""
+    if others.size == 0:
+        return math.inf
+    r0 = others[:, :-1, :] - own[None, :-1, :]
+    r1 = others[:, 1:, :] - own[None, 1:, :]
+    d = r1 - r0
+    dd = np.sum(d * d, axis=-1)
+    u = np.where(dd > 0, np.clip(-np.sum(r0 * d, axis=-1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0), 0.0)
+    closest = r0 + u[..., None] * d
+    return float(np.sqrt(np.min(np.sum(closest * closest, axis=-1))))
+
+
+class ClosedLoop:
+    """The per-cycle controller (see the module docstring)."""
+
+    def __init__(self, config: Config, registry: VehicleRegistry, planner: ResolutionHandler) -> None:
+        self.config = config
+        self.registry = registry
+        self.planner = planner
+        self.fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
+        self.res = config.resolution
+        self.commanded: dict[str, _Commanded] = {}
+        self.noncoop: dict[str, str] = {}  # track id -> why
+        self.plans: dict[str, _Plan] = {}
+        self._alarmed: set[tuple[str, str]] = set()  # (vehicle, reason) alarms standing
+        self._restore_after_loss: dict[str, str] = {}  # lost while commanded: the mode to hand back in
+        self.plans_made = 0
+
+    # ------------------------------------------------------------------ queries
+
+    def takeover_modes(self, v: Vehicle) -> tuple[str, ...]:
+        if v.autopilot is Autopilot.ARDUPILOT:
+            return self.config.fleet.takeover_modes_ardupilot
+        if v.autopilot is Autopilot.PX4:
+            return self.config.fleet.takeover_modes_px4
+        return ()
+
+    def why_not_commandable(self, track_id: str, time_s: float) -> str | None:
+        """None if gcs may take ``track_id`` over now, else the reason in words."""
+        if track_id not in self.fleet:
+            return "not in the fleet"
+        if track_id in self.noncoop:
+            return f"non-cooperative ({self.noncoop[track_id]})"
+        v = self.registry.get(track_id)
+        if v is None:
+            return "no HEARTBEAT heard"
+        if v.autopilot is Autopilot.OTHER:
+            return "not an ArduPilot or PX4 autopilot"
+        if time_s - v.last_heard_s > self.res.link_timeout_s:
+            return f"not heard for {time_s - v.last_heard_s:.1f} s"
+        if not v.armed:
+            return "disarmed"
+        if not v.airborne:
+            return "not airborne"
+        if v.mode not in self.takeover_modes(v):
+            return f"in {v.mode}, a mode gcs does not take over from (the pilot has it)"
+        return None
+
+    def active_plans(self) -> list[_Plan]:
+        return [p for p in self.plans.values() if p.status == "active"]
+
+    # ------------------------------------------------------------------ the cycle
+
+    def on_cycle(self, time_s: float, newly_confirmed: Sequence[ActiveConflict], active: Sequence[ActiveConflict],
+                 snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2],
+                 acks: Sequence[AckReport] = ()) -> tuple[list[Event], Orders]:
+        events: list[Event] = []
+        for ack in acks:
+            if ack.track_id in self.fleet:
+                events.append(AckEvent(time_s, ack.track_id, ack.command, ack.result))
+        replan: dict[str, str] = {}  # plan id -> reason
+        self._recover(time_s, events)
+        self._supervise(time_s, snapshot, active, goals_m, events, replan)
+        requests = self._triggers(time_s, newly_confirmed, active, replan)
+        for members, trigger, reason in requests:
+            self._plan(time_s, members, trigger, reason, snapshot, goals_m, events)
+        self._retire_plans()
+        return events, self._orders(time_s)
+
+    def shutdown(self, time_s: float) -> tuple[list[Event], Orders]:
+        """Hand back every vehicle under command (SIGINT/SIGTERM, end of run)."""
+        events: list[Event] = []
+        for c in list(self.commanded.values()):
+            if c.phase != Phase.RELEASING:
+                self._release(c, time_s, "shutdown", events)
+        return events, self._orders(time_s)
+
+    # ------------------------------------------------------------------ supervision
+
+    def _recover(self, time_s: float, events: list[Event]) -> None:
+        """Non-cooperative vehicles that are cooperative again."""
+        for t, why in list(self.noncoop.items()):
+            v = self.registry.get(t)
+            if v is None:
+                continue
+            if why == "link_lost" and time_s - v.last_heard_s <= self.res.link_timeout_s:
+                del self.noncoop[t]
+                self._alarmed.discard((t, "link_lost"))
+                guided = GUIDED_MODE.get(v.autopilot)
+                restore = self._restore_after_loss.pop(t, None)
+                if v.mode == guided and restore is not None:
+                    # we left it in our guided mode: hand it back now that it hears us again
+                    c = _Commanded(t, v.sysid, v.compid, v.autopilot, "", restore, guided, Phase.RELEASING,
+                                   time_s, 0.0, v.link)
+                    self.commanded[t] = c
+                    events.append(ReleaseEvent(time_s, t, "", restore, "link_restored"))
+                _log.info("%s heard again after its link was lost", t)
+            elif why == "pilot_took_over" and v.mode in self.takeover_modes(v) and v.mode != GUIDED_MODE.get(v.autopilot):
+                del self.noncoop[t]
+                self._alarmed.discard((t, "pilot_took_over"))
+                _log.info("%s is back in %s: cooperative again", t, v.mode)
+
+    def _supervise(self, time_s: float, snap: TrackSnapshot, active: Sequence[ActiveConflict],
+                   goals_m: Mapping[str, Vec2], events: list[Event], replan: dict[str, str]) -> None:
+        in_conflict = {x for c in active if c.confirmed for x in (c.a, c.b)}
+        for c in list(self.commanded.values()):
+            v = self.registry.get(c.track_id)
+            plan = self.plans.get(c.plan_id)
+            if v is None or time_s - v.last_heard_s > self.res.link_timeout_s:
+                heard = "never" if v is None else f"{time_s - v.last_heard_s:.1f} s ago"
+                if c.phase == Phase.RELEASING:
+                    self.commanded.pop(c.track_id)
+                    self._alarm(events, time_s, c.track_id, "link_lost",
+                                f"link lost while being handed back to {c.restore_mode} (last heard {heard})")
+                    continue
+                self._let_go(c, time_s, "link_lost", f"last heard {heard}; planning around it", events, replan)
+                self._restore_after_loss[c.track_id] = c.restore_mode
+                continue
+            if c.phase == Phase.RELEASING:
+                if v.mode == c.restore_mode:
+                    self.commanded.pop(c.track_id)
+                    self.registry.free_goal(c.track_id)
+                    _log.info("%s handed back: in %s", c.track_id, v.mode)
+                elif v.mode != c.guided_mode:
+                    self.commanded.pop(c.track_id)  # someone else chose its mode: not ours any more
+                    self.registry.free_goal(c.track_id)
+                elif time_s - c.since_s > self.res.release_timeout_s and not c.release_alarmed:
+                    c.release_alarmed = True
+                    self._alarm(events, time_s, c.track_id, "release_unconfirmed",
+                                f"still in {v.mode} {time_s - c.since_s:.1f} s after the hand-back to {c.restore_mode}")
+                continue
+            if c.phase == Phase.TAKING_OVER:
+                if v.mode == c.guided_mode:
+                    c.phase, c.since_s = Phase.ACTIVE, time_s
+                elif v.mode not in self.takeover_modes(v):
+                    self._let_go(c, time_s, "pilot_took_over", f"switched to {v.mode} during the takeover",
+                                 events, replan)
+                    continue
+                elif time_s - c.since_s > self.res.takeover_timeout_s:
+                    self._let_go(c, time_s, "takeover_refused",
+                                 f"still in {v.mode} {time_s - c.since_s:.1f} s after asking for {c.guided_mode}",
+                                 events, replan)
+                    continue
+            elif v.mode != c.guided_mode:
+                self._let_go(c, time_s, "pilot_took_over", f"switched to {v.mode} while under command", events, replan)
+                continue
+            if plan is None:
+                continue
+            self._step_events(c, plan, time_s, events)
+            if c.phase == Phase.ACTIVE:
+                self._conformance(c, plan, time_s, snap, events, replan)
+            if c.track_id not in self.commanded or c.phase == Phase.RELEASING:
+                continue
+            done_s = plan.arrive_s.get(c.track_id)
+            if time_s >= plan.end_s or (done_s is not None and time_s >= done_s):
+                if c.track_id in in_conflict and not plan.horizon_replanned and done_s is None:
+                    plan.horizon_replanned = True
+                    replan.setdefault(plan.id, "horizon")
+                else:
+                    self._release(c, time_s, "plan_done", events)
+            elif (c.phase == Phase.ACTIVE and time_s >= plan.t0_s + plan.step_s
+                  and self._straight_is_clear(c, time_s, snap, goals_m)):
+                self._release(c, time_s, "clear", events)
+        for plan in self.active_plans():
+            self._watch_intruders(plan, time_s, snap, replan)
+
+    def _step_events(self, c: _Commanded, plan: _Plan, time_s: float, events: list[Event]) -> None:
+        k = plan.step_at(time_s)
+        if k == c.last_step or k >= plan.steps:
+            return
+        c.last_step = k
+        sp = next((s for s in plan.setpoints.get(c.track_id, ()) if s.step == k), None)
+        if sp is not None and k >= 0:
+            events.append(CommandEvent(time_s, c.track_id, "setpoint", plan.id, step=k, course_deg=sp.course_deg,
+                                       speed_mps=sp.speed_mps, at_s=sp.t_start_s))
+
+    def _conformance(self, c: _Commanded, plan: _Plan, time_s: float, snap: TrackSnapshot,
+                     events: list[Event], replan: dict[str, str]) -> None:
+        if c.track_id not in snap.ids:
+            return
+        k = snap.index(c.track_id)
+        ex, ey = plan.expected_m(c.track_id, time_s)
+        err = math.hypot(float(snap.pos_m[k, 0]) - ex, float(snap.pos_m[k, 1]) - ey)
+        if err <= self.res.conformance_m:
+            c.off_cycles = 0
+            if c.conforming_since_s is None:
+                c.conforming_since_s = time_s
+            elif c.conformance_replans and time_s - c.conforming_since_s >= plan.step_s:
+                c.conformance_replans = 0  # it follows the new plan: forgive the earlier miss
+            return
+        c.conforming_since_s = None
+        c.off_cycles += 1
+        if c.off_cycles < self.res.conformance_cycles:
+            return
+        c.off_cycles = 0
+        if c.conformance_replans == 0:
+            c.conformance_replans = 1
+            _log.warning("%s is %.0f m off plan %s: replanning", c.track_id, err, plan.id)
+            replan.setdefault(plan.id, "conformance")
+        else:
+            self._let_go(c, time_s, "non_conforming",
+                         f"{err:.0f} m off its plan again after a replan: ignoring commands? planning around it",
+                         events, replan)
+
+    def _watch_intruders(self, plan: _Plan, time_s: float, snap: TrackSnapshot, replan: dict[str, str]) -> None:
+        for t, ((x, y), (vx, vy)) in plan.intruders.items():
+            if t not in snap.ids:
+                continue
+            k = snap.index(t)
+            dt = time_s - plan.request_s
+            err = math.hypot(float(snap.pos_m[k, 0]) - (x + vx * dt), float(snap.pos_m[k, 1]) - (y + vy * dt))
+            if err > self.res.conformance_m:
+                plan.intruder_off[t] = plan.intruder_off.get(t, 0) + 1
+                if plan.intruder_off[t] >= self.res.conformance_cycles:
+                    plan.intruder_off[t] = 0
+                    _log.info("%s is %.0f m off the course plan %s assumed: replanning", t, err, plan.id)
+                    replan.setdefault(plan.id, "intruder_deviation")
+            else:
+                plan.intruder_off[t] = 0
+
+    def _straight_is_clear(self, c: _Commanded, time_s: float, snap: TrackSnapshot,
+                           goals_m: Mapping[str, Vec2]) -> bool:
+        """Would flying straight to its goal from here keep ``c`` clear of everything within the look-ahead?"""
+        goal = goals_m.get(c.track_id)
+        if goal is None or c.track_id not in snap.ids:
+            return False
+        k = snap.index(c.track_id)
+        p = snap.pos_m[k]
+        v = self.registry.get(c.track_id)
+        cap = v.limits.max_speed_mps if v is not None else None
+        speed = c.cruise_mps if c.cruise_mps >= _STILL_MPS else float(np.median(self.config.resolver.speeds_mps))
+        if cap is not None:
+            speed = min(speed, cap)
+        horizon = self.config.detection.lookahead_s
+        dist = math.hypot(goal[0] - p[0], goal[1] - p[1])
+        arrive = dist / speed
+        breaks = {0.0, horizon, min(arrive, horizon)}
+        plans = self.active_plans()
+        for pl in plans:
+            for j in range(pl.steps + 1):
+                dt = pl.t0_s + j * pl.step_s - time_s
+                if 0.0 < dt < horizon:
+                    breaks.add(dt)
+            if 0.0 < pl.t0_s - time_s < horizon:
+                breaks.add(pl.t0_s - time_s)
+        ts = np.array(sorted(breaks))
+        f = np.minimum(ts / arrive, 1.0) if arrive > 0 else np.ones_like(ts)
+        own = np.column_stack((p[0] + (goal[0] - p[0]) * f, p[1] + (goal[1] - p[1]) * f))
+        planned = {m: pl for pl in plans for m in pl.members if m in self.commanded
+                   and self.commanded[m].phase != Phase.RELEASING and m != c.track_id}
+        d_ver = self.config.detection.vertical_separation_m
+        others: list[np.ndarray] = []
+        for j, t in enumerate(snap.ids):
+            if t == c.track_id:
+                continue
+            if abs(float(snap.alt_m[j] - snap.alt_m[k])) - horizon * abs(float(snap.vs_mps[j] - snap.vs_mps[k])) >= d_ver:
+                continue
+            other_plan = planned.get(t)
+            if other_plan is not None:
+                others.append(np.array([other_plan.expected_m(t, time_s + s) for s in ts]))
+            else:
+                others.append(np.column_stack((snap.pos_m[j, 0] + snap.vel_mps[j, 0] * ts,
+                                               snap.pos_m[j, 1] + snap.vel_mps[j, 1] * ts)))
+        if not others:
+            return True
+        return _min_distance(own, np.asarray(others, dtype=float)) > self.config.resolver.separation_m
+
+    # ------------------------------------------------------------------ decisions
+
+    def _alarm(self, events: list[Event], time_s: float, vehicle: str | None, reason: str, detail: str) -> None:
+        _log.warning("ALARM %s %s: %s", vehicle or "-", reason, detail)
+        events.append(AlarmEvent(time_s, vehicle, reason, detail))
+
+    def _let_go(self, c: _Commanded, time_s: float, reason: str, detail: str, events: list[Event],
+                replan: dict[str, str]) -> None:
+        self.commanded.pop(c.track_id, None)
+        self.noncoop[c.track_id] = reason
+        self._alarmed.add((c.track_id, reason))
+        self._alarm(events, time_s, c.track_id, reason, detail + "; gcs stops commanding it")
+        plan = self.plans.get(c.plan_id)
+        if plan is not None and plan.status == "active" and any(m in self.commanded for m in plan.members):
+            replan[plan.id] = "non_cooperative"
+
+    def _release(self, c: _Commanded, time_s: float, reason: str, events: list[Event]) -> None:
+        c.phase, c.since_s = Phase.RELEASING, time_s
+        events.append(ReleaseEvent(time_s, c.track_id, c.plan_id, c.restore_mode, reason))
+        _log.info("releasing %s to %s (%s)", c.track_id, c.restore_mode, reason)
+
+    def _triggers(self, time_s: float, newly: Sequence[ActiveConflict], active: Sequence[ActiveConflict],
+                  replan: Mapping[str, str]) -> list[tuple[tuple[str, ...], tuple[tuple[str, str], ...], str]]:
+        """What to plan: (fleet members, the cluster's confirmed pairs, reason)."""
+        requests: list[tuple[set[str], set[tuple[str, str]], str]] = []
+        for pid, reason in replan.items():
+            plan = self.plans[pid]
+            members = {m for m in plan.members if m in self.commanded and self.commanded[m].phase != Phase.RELEASING}
+            if members:
+                requests.append((members, set(plan.event.trigger), reason))
+        fresh = {x for c in newly for x in (c.a, c.b)}
+        for group in clusters(active):
+            if not fresh.intersection(group):
+                continue
+            fleet = {m for m in group if m in self.fleet}
+            if not fleet:
+                continue
+            pairs = {(c.a, c.b) for c in active if c.confirmed and c.a in group and c.b in group}
+            touching = {self.commanded[m].plan_id for m in group if m in self.commanded
+                        and self.commanded[m].phase != Phase.RELEASING}
+            covered = set()
+            for pid in touching:
+                pl = self.plans.get(pid)
+                if pl is not None:
+                    covered |= set(pl.members) | set(pl.intruders)
+            new_pairs = {(c.a, c.b) for c in newly if c.a in group and c.b in group}
+            if touching and all(a in covered and b in covered for a, b in new_pairs):
+                continue  # the plans in flight already keep these apart
+            members = set(fleet)
+            for pid in touching:
+                pl = self.plans.get(pid)
+                if pl is not None:
+                    members |= {m for m in pl.members if m in self.commanded}
+            requests.append((members, pairs, "new_conflict" if touching else "conflict"))
+        merged: list[tuple[set[str], set[tuple[str, str]], str]] = []
+        for members, pairs, reason in requests:
+            for m in merged:
+                if m[0] & members:
+                    m[0].update(members)
+                    m[1].update(pairs)
+                    break
+            else:
+                merged.append((set(members), set(pairs), reason))
+        return [(tuple(sorted(m)), tuple(sorted(p)), r) for m, p, r in merged]
+
+    def _plan(self, time_s: float, members: tuple[str, ...], trigger: tuple[tuple[str, str], ...], reason: str,
+              snap: TrackSnapshot, goals_m: Mapping[str, Vec2], events: list[Event]) -> None:
+        def plannable(t: str) -> bool:
+            if t in self.commanded:
+                return self.commanded[t].phase != Phase.RELEASING
+            return self.why_not_commandable(t, time_s) is None
+
+        for t in members:
+            why = None if plannable(t) else self.why_not_commandable(t, time_s)
+            if why is not None and t not in self.noncoop and (t, "not_commandable") not in self._alarmed:
+                self._alarmed.add((t, "not_commandable"))
+                self._alarm(events, time_s, t, "not_commandable", f"in conflict but {why}: planning around it")
+        if not any(plannable(t) for t in members if t in snap.ids):
+            return
+        caps = {}
+        for t in members:
+            v = self.registry.get(t)
+            if v is not None and v.limits.max_speed_mps is not None:
+                caps[t] = v.limits.max_speed_mps
+        start_s = time_s + self.res.lead_s
+        self.plans_made += 1
+        ev = self.planner.plan_cluster(time_s, members, trigger, snap, goals_m, start_s=start_s,
+                                       plannable=plannable, max_speed_mps=caps)
+        if ev is None:
+            return
+        plan_id = f"{'+'.join(ev.cluster)}@{time_s:.3f}"
+        ev = PlanEvent(ev.time_s, ev.cluster, ev.intruders, ev.trigger, ev.step_s, ev.plan, plan_id, reason, start_s)
+        if not ev.plan.feasible:
+            self._alarm(events, time_s, None, "infeasible",
+                        f"no conflict-free plan for {', '.join(ev.cluster)} within the deadline (min separation "
+                        f"{ev.plan.min_separation_m:.0f} m); "
+                        + ("holding position" if self.res.on_infeasible == "hold" else "flying the best-effort plan"))
+        bridge_vel: dict[str, Vec2] = {}
+        bridge: dict[str, tuple[Vec2, Vec2]] = {}
+        for t in ev.cluster:
+            k = snap.index(t)
+            vel = (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1]))
+            bridge_vel[t] = vel
+            bridge[t] = ((float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1])), vel)
+        setpoints = _setpoints(ev, time_s, bridge_vel)
+        if not ev.plan.feasible and self.res.on_infeasible == "hold":
+            setpoints = {t: (Setpoint(time_s, start_s + ev.plan.uavs[0].path_m.shape[0] * ev.step_s, 0.0, 0.0,
+                                      _course_deg(*bridge_vel[t]), 0.0, 0),) for t in ev.cluster}
+        steps = len(ev.plan.uavs[0].speed_mps) if ev.plan.uavs else 0
+        arrive = {u.id: (None if u.arrived_step is None else start_s + u.arrived_step * ev.step_s)
+                  for u in ev.plan.uavs}
+        intruders = {}
+        for t in ev.intruders:
+            if t in snap.ids:
+                k = snap.index(t)
+                intruders[t] = ((float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1])),
+                                (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1])))
+        plan = _Plan(ev, "active", time_s, start_s, ev.step_s, steps,
+                     {u.id: np.asarray(u.path_m, dtype=float) for u in ev.plan.uavs}, bridge, setpoints, arrive,
+                     intruders)
+        for old in self.active_plans():
+            if set(old.members) & set(ev.cluster):
+                old.status = "superseded"
+        self.plans[plan_id] = plan
+        events.append(ev)
+        for t in ev.cluster:
+            c = self.commanded.get(t)
+            if c is None:
+                v = self.registry.get(t)
+                assert v is not None
+                k = snap.index(t)
+                guided = GUIDED_MODE[v.autopilot]
+                c = _Commanded(t, v.sysid, v.compid, v.autopilot, plan_id, v.mode, guided,
+                               Phase.ACTIVE if v.mode == guided else Phase.TAKING_OVER, time_s,
+                               float(np.hypot(*snap.vel_mps[k])), v.link)
+                self.commanded[t] = c
+                self.registry.hold_goal(t)
+                events.append(CommandEvent(time_s, t, "takeover", plan_id, mode=guided, restore_mode=v.mode))
+            else:
+                c.plan_id, c.off_cycles, c.last_step = plan_id, 0, -2
+            if not ev.plan.feasible and self.res.on_infeasible == "hold":
+                events.append(CommandEvent(time_s, t, "hold", plan_id))
+
+    def _retire_plans(self) -> None:
+        for plan in self.active_plans():
+            if not any(m in self.commanded and self.commanded[m].plan_id == plan.id
+                       and self.commanded[m].phase != Phase.RELEASING for m in plan.members):
+                plan.status = "done"
+        if len(self.plans) > 64:  # keep the recent history only
+            for pid in [p for p, pl in self.plans.items() if pl.status != "active"][:-16]:
+                del self.plans[pid]
+
+    # ------------------------------------------------------------------ orders
+
+    def _orders(self, time_s: float) -> Orders:
+        out: dict[int, VehicleOrder] = {}
+        for c in self.commanded.values():
+            if c.track_id not in self.fleet:  # never: the fleet is the only source of commanded vehicles
+                continue
+            plan = self.plans.get(c.plan_id)
+            if c.phase == Phase.RELEASING:
+                out[c.sysid] = VehicleOrder(c.sysid, c.compid, c.autopilot, OrderKind.RELEASE, c.plan_id,
+                                            c.restore_mode, c.guided_mode, (), c.link)
+            else:
+                sps = plan.setpoints.get(c.track_id, ()) if plan is not None else ()
+                out[c.sysid] = VehicleOrder(c.sysid, c.compid, c.autopilot, OrderKind.COMMAND, c.plan_id,
+                                            c.restore_mode, c.guided_mode, sps, c.link)
+        for t in self.noncoop:
+            v = self.registry.get(t)
+            if v is not None and t in self.fleet and v.sysid not in out:
+                out[v.sysid] = VehicleOrder(v.sysid, v.compid, v.autopilot, OrderKind.LET_GO, "", v.mode,
+                                            GUIDED_MODE.get(v.autopilot, ""), (), v.link)
+        return Orders(time_s, out)
