@@ -1,0 +1,193 @@
+"""The closed loop's decisions, in the pure core: takeover, conformance, release, letting go.
+
+A hand-made world: two fleet copters head-on (sys:1, sys:2), a snapshot built directly,
+the registry fed with the reports the translator would give.  No I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs.closed_loop import ClosedLoop, _min_distance
+from gcs.config import load_config
+from gcs.lifecycle import ActiveConflict, Prediction
+from gcs.model import HeartbeatReport, ParamReport
+from gcs.orders import Autopilot, OrderKind
+from gcs.resolution import ResolutionHandler
+from gcs.tracks import TrackSnapshot
+from gcs.vehicles import VehicleRegistry, is_vehicle_heartbeat
+
+T0 = 1_700_000_000.0
+CONFIG = load_config("""
+[detection]
+horizontal_separation_m = 30.0
+lookahead_s = 40.0
+[fleet]
+sysids = [1, 2]
+[resolver]
+step_s = 6.0
+steps = 20
+speeds_mps = [2.5, 5.0, 7.5]
+separation_m = 36.0
+iterations = 60
+[resolution]
+lead_s = 2.0
+conformance_m = 8.0
+conformance_cycles = 2
+""")
+
+
+def heartbeat(sysid: int, t: float, mode: str, armed: bool = True, autopilot: int = 3) -> HeartbeatReport:
+    return HeartbeatReport(f"sys:{sysid}", t, sysid, 1, 2, autopilot, 217 if armed else 89, 0, 4, mode=mode,
+                           armed=armed)
+
+
+def snapshot(t: float, pos: dict[str, tuple[float, float]], vel: dict[str, tuple[float, float]]) -> TrackSnapshot:
+    ids = tuple(pos)
+    p = np.array([pos[i] for i in ids], dtype=float)
+    v = np.array([vel[i] for i in ids], dtype=float)
+    n = len(ids)
+    arrays = [p, np.full(n, 100.0), v, np.zeros(n), np.zeros(n)]
+    for a in arrays:
+        a.flags.writeable = False
+    return TrackSnapshot(t, ids, arrays[0], arrays[1], arrays[2], arrays[3], arrays[4], ())
+
+
+def conflict(t: float) -> ActiveConflict:
+    pred = Prediction(5.0, 20.0, 12.0, 0.0)
+    return ActiveConflict("sys:1", "sys:2", t - 2, 3, True, pred, t, t + 5.0, 0.0)
+
+
+GOALS = {"sys:1": (150.0, 0.0), "sys:2": (-150.0, 0.0)}
+
+
+@pytest.fixture
+def world() -> tuple[ClosedLoop, VehicleRegistry]:
+    reg = VehicleRegistry()
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, T0, "AUTO"))
+        reg.ingest(ParamReport(f"sys:{s}", T0, "WPNAV_SPEED", 600.0))
+    return ClosedLoop(CONFIG, reg, ResolutionHandler(CONFIG)), reg
+
+
+def head_on(t: float) -> TrackSnapshot:
+    return snapshot(t, {"sys:1": (-60.0, 0.0), "sys:2": (60.0, 0.0)}, {"sys:1": (5.0, 0.0), "sys:2": (-5.0, 0.0)})
+
+
+def test_vehicle_rule_and_limits(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    _, reg = world
+    assert is_vehicle_heartbeat(2, 3, 1) and not is_vehicle_heartbeat(6, 8, 190) and not is_vehicle_heartbeat(2, 3, 154)
+    v = reg.get("sys:1")
+    assert v is not None and v.limits.max_speed_mps == pytest.approx(6.0) and v.autopilot is Autopilot.ARDUPILOT
+    assert not reg.ingest(heartbeat(1, T0 - 1, "LOITER"))  # older than the one held
+
+
+def test_confirmed_conflict_takes_over_with_speed_limits_and_a_lead(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    loop, reg = world
+    c = conflict(T0)
+    events, orders = loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    kinds = [e.to_dict()["event"] for e in events]
+    assert kinds.count("plan") == 1 and kinds.count("command") == 2
+    plan = next(e.to_dict() for e in events if e.to_dict()["event"] == "plan")
+    assert plan["reason"] == "conflict" and plan["start"] == pytest.approx(T0 + 2.0)
+    assert plan["feasible"]
+    for u in plan["uavs"]:
+        assert max(u["speed_mps"]) <= 6.0 + 1e-9  # WPNAV_SPEED 600 cm/s: never the 7.5 m/s option
+    assert set(orders.vehicles) == {1, 2}
+    for o in orders.vehicles.values():
+        assert o.kind is OrderKind.COMMAND and o.restore_mode == "AUTO" and o.guided_mode == "GUIDED"
+        assert o.setpoints[0].step == -1 and o.setpoints[0].t_end_s == pytest.approx(T0 + 2.0)  # the bridge
+    v = reg.get("sys:1")
+    assert v is not None and v.goal_held
+
+
+def test_never_commands_outside_the_fleet_or_a_pilots_vehicle(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    loop, reg = world
+    reg.ingest(heartbeat(2, T0 + 0.5, "STABILIZE"))  # the pilot has sys:2
+    c = conflict(T0 + 1)
+    events, orders = loop.on_cycle(T0 + 1, [c], [c], head_on(T0 + 1), GOALS)
+    assert set(orders.vehicles) == {1}
+    alarms = [e.to_dict() for e in events if e.to_dict()["event"] == "alarm"]
+    assert alarms and alarms[0]["vehicle"] == "sys:2" and alarms[0]["reason"] == "not_commandable"
+    plan = next(e.to_dict() for e in events if e.to_dict()["event"] == "plan")
+    assert plan["cluster"] == ["sys:1"] and "sys:2" in plan["intruders"]
+
+
+def test_pilot_taking_over_mid_plan_is_let_go_and_planned_around(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    loop, reg = world
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, T0 + 1, "GUIDED"))
+    loop.on_cycle(T0 + 1, [], [c], head_on(T0 + 1), GOALS)
+    reg.ingest(heartbeat(2, T0 + 2, "STABILIZE"))
+    events, orders = loop.on_cycle(T0 + 2, [], [c], head_on(T0 + 2), GOALS)
+    d = [e.to_dict() for e in events]
+    assert any(e["event"] == "alarm" and e["reason"] == "pilot_took_over" and e["vehicle"] == "sys:2" for e in d)
+    assert orders.vehicles[2].kind is OrderKind.LET_GO  # never sent a mode change: the pilot has it
+    replans = [e for e in d if e["event"] == "plan"]
+    assert replans and replans[0]["reason"] == "non_cooperative" and replans[0]["cluster"] == ["sys:1"]
+    assert "sys:2" in replans[0]["intruders"]
+
+
+def test_a_vehicle_that_does_not_follow_is_replanned_then_dropped(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    loop, reg = world
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    reasons = []
+    t = T0
+    for _ in range(12):  # sys:1 keeps flying straight at 5 m/s whatever it is told; 10 m off after 2 s ...
+        t += 1.0
+        for s in (1, 2):
+            reg.ingest(heartbeat(s, t, "GUIDED"))
+        dt = t - T0
+        snap = snapshot(t, {"sys:1": (-60.0 + 5 * dt, 40.0 * dt), "sys:2": (60.0 - 5 * dt, 0.0)},
+                        {"sys:1": (5.0, 40.0), "sys:2": (-5.0, 0.0)})
+        events, orders = loop.on_cycle(t, [], [c], snap, GOALS)
+        reasons += [e.to_dict().get("reason") for e in events if e.to_dict()["event"] in ("plan", "alarm")]
+    assert reasons[0] == "conformance"
+    assert "non_conforming" in reasons
+    assert orders.vehicles[1].kind is OrderKind.LET_GO
+
+
+def test_release_when_the_straight_line_to_the_goal_is_clear(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    loop, reg = world
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    t = T0 + 20.0  # well past each other, following their plans is not checked here
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, t, "GUIDED"))
+    loop.commanded["sys:1"].conformance_replans = 0
+    snap = snapshot(t, {"sys:1": (100.0, 5.0), "sys:2": (-100.0, -5.0)}, {"sys:1": (5.0, 0.0), "sys:2": (-5.0, 0.0)})
+    for plan in loop.plans.values():  # as if both flew their plans exactly: no conformance trouble
+        plan.paths = {m: np.tile(snap.pos_m[snap.index(m)], (plan.steps + 1, 1)) for m in plan.members}
+    events, orders = loop.on_cycle(t, [], [], snap, GOALS)
+    released = [e.to_dict() for e in events if e.to_dict()["event"] == "release"]
+    assert {r["vehicle"] for r in released} == {"sys:1", "sys:2"} and all(r["reason"] == "clear" for r in released)
+    assert all(o.kind is OrderKind.RELEASE and o.restore_mode == "AUTO" for o in orders.vehicles.values())
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, t + 1, "AUTO"))
+    _, orders = loop.on_cycle(t + 1, [], [], snap, GOALS)
+    assert not orders.vehicles and not loop.commanded
+    v = reg.get("sys:1")
+    assert v is not None and not v.goal_held
+
+
+def test_shutdown_releases_everything(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    loop, _ = world
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    events, orders = loop.shutdown(T0 + 1)
+    assert {e.to_dict()["reason"] for e in events} == {"shutdown"}
+    assert all(o.kind is OrderKind.RELEASE for o in orders.vehicles.values()) and len(orders.vehicles) == 2
+
+
+def test_min_distance_is_exact_between_samples() -> None:
+    own = np.array([[-10.0, 0.0], [10.0, 0.0]])  # crosses the origin at mid-interval
+    other = np.array([[[0.0, -10.0], [0.0, 10.0]]])
+    assert _min_distance(own, other) == pytest.approx(0.0, abs=1e-12)
+    other = np.array([[[0.0, -7.0], [0.0, 13.0]]])  # closest at t = 0.6: 3 * sqrt(2) / ... exact value
+    t = np.linspace(0, 1, 100001)
+    d = np.hypot(-10 + 20 * t - 0.0, 0.0 - (-7 + 20 * t)).min()
+    assert _min_distance(own, other) == pytest.approx(d, abs=1e-6)
