@@ -9,6 +9,9 @@ model from scratch:
   scenario's ``heading_deg``, default towards the goal) by exactly 0 or +-``yaw_deg``;
   except the capture leg, which flies straight onto the goal, and is taken exactly when
   the goal lies within that step's length.  After arrival the points stay on the goal.
+* speed limits: a UAV with ``max_speed_mps`` never flies faster, on any step (the capture
+  leg too); its speeds are those of ``speeds_mps`` at or below the limit, or the limit
+  itself when none is;
 * delays: ``delay_m`` is the distance left after the last step (0 once arrived), and
   ``total_delay_m`` / ``objective`` their plain and priority-weighted sums;
 * separation, continuously, two ways: the exact closest approach of each pair's linear
@@ -69,6 +72,9 @@ def _uav_segments(scn: dict[str, Any], u: dict[str, Any], plan_u: dict[str, Any]
     r = scn["resolver"]
     steps, step_s, yaw = r["steps"], r["step_s"], r["yaw_deg"]
     speeds = [float(v) for v in r["speeds_mps"]]
+    limit = u.get("max_speed_mps")
+    if limit is not None:
+        speeds = [v for v in speeds if v <= limit] or [float(limit)]
     start, goal = complex(*u["start_m"]), complex(*u["goal_m"])
     path = [complex(*pt) for pt in plan_u["path_m"]]
     speed, heading = plan_u["speed_mps"], plan_u["heading_deg"]
@@ -95,6 +101,8 @@ def _uav_segments(scn: dict[str, Any], u: dict[str, Any], plan_u: dict[str, Any]
             continue
         if not any(v == s for s in speeds):
             bad(f"{name} step {k}: speed {v} is not one of {speeds}")
+        if limit is not None and v > limit:
+            bad(f"{name} step {k}: speed {v} is above its limit max_speed_mps = {limit}")
         reach, to_goal = v * step_s, abs(goal - p0)
         if to_goal <= reach + scale:  # the capture leg: straight onto the goal, then gone
             if abs(p1 - goal) > scale:

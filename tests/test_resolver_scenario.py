@@ -31,6 +31,7 @@ id = "U2"
 start_m = [9000.0, 0.0]
 goal_m = [9000.0, 18000.0]
 speed_mps = 12
+max_speed_mps = 11.0
 
 [[intruder]]
 id = "X1"
@@ -48,6 +49,8 @@ def test_good_scenario() -> None:
     assert u1.heading_rad == pytest.approx(math.radians(10.0))
     assert u2.heading_rad == pytest.approx(math.pi / 2)  # default: towards the goal, counter-clockwise from east
     assert u2.priority == 1.0
+    assert u1.max_speed_mps is None and u2.max_speed_mps == 11.0  # the limit is optional; none by default
+    assert u2.speed_options(problem.params.speeds_mps) == (6.0,)
     assert problem.intruders[0].velocity_mps == (12.0, 6.0)
 
 
@@ -73,6 +76,11 @@ def test_shipped_scenarios() -> None:
     (("speed_mps = 12\n", "speed_mps = '12'\n"), r"uav 'U2'\.speed_mps: expected a finite number"),
     (("speed_mps = 12\n", "speed_mps = -1\n"), r"uav 'U2'\.speed_mps: must be > 0"),
     (("goal_m = [9000.0, 18000.0]", "goal_m = [9000.0, 0.0]"), r"uav 'U2'\.goal_m: equals start_m"),
+    (("max_speed_mps = 11.0", "max_speed_mps = 0"), r"uav 'U2'\.max_speed_mps: must be > 0, got 0"),
+    (("max_speed_mps = 11.0", "max_speed_mps = -3.0"), r"uav 'U2'\.max_speed_mps: must be > 0"),
+    (("max_speed_mps = 11.0", "max_speed_mps = '11'"), r"uav 'U2'\.max_speed_mps: expected a finite number"),
+    (("max_speed_mps = 11.0", "max_speed_mps = true"), r"uav 'U2'\.max_speed_mps: expected a finite number"),
+    (("max_speed_mps = 11.0", "max_speed_mps = inf"), r"uav 'U2'\.max_speed_mps: expected a finite number"),
     (("start_m = [9000.0, 0.0]", "start_m = [9000.0]"), r"uav 'U2'\.start_m: expected \[x, y\]"),
     (("velocity_mps = [12.0, 6.0]\n", ""), r"intruder 'X1'\.velocity_mps: missing"),
     (('id = "X1"', 'id = "U2"'), r"id 'U2': used twice"),

@@ -40,12 +40,14 @@ def _table1() -> Problem:
 def _check_plan(problem: Problem, plan: Plan) -> None:
     """Structural invariants, and conflict-free by an independent fine-sampled check."""
     p = problem.params
-    speeds = set(p.speeds_mps)
     for u, state in zip(plan.uavs, problem.uavs, strict=True):
+        limit = state.max_speed_mps
+        speeds = set(p.speeds_mps) if limit is None else ({v for v in p.speeds_mps if v <= limit} or {limit})
         assert u.path_m.shape == (p.steps + 1, 2) and u.speed_mps.shape == u.heading_deg.shape == (p.steps,)
         assert tuple(u.path_m[0]) == state.start_m
         flown = p.steps if u.arrived_step is None else u.arrived_step + 1
         assert set(u.speed_mps[:flown]) <= speeds and not u.speed_mps[flown:].any()
+        assert limit is None or u.speed_mps.max() <= limit
         if u.arrived_step is not None:
             assert np.allclose(u.path_m[u.arrived_step + 1:], state.goal_m) and u.delay_m == 0.0
         # each step turns by -yaw, 0 or +yaw from the previous heading (but the capture leg heads at the goal)

@@ -140,9 +140,9 @@ def _heuristic(geom: Geometry, params: ResolverParams, state: State, variant: Va
     if variant.heuristic == "angle":  # Fig. 4: the angle at the start between candidate node and goal
         alpha = np.angle((cand - geom.start_m[:, None]) / (geom.goal_m - geom.start_m)[:, None])
         eta, weight = 1.0 - np.abs(alpha) / np.pi, params.angle_weight
-    else:  # progress: how much closer to the goal the candidate is, per longest step
+    else:  # progress: how much closer to the goal the candidate is, per the UAV's longest step
         gain = np.abs(geom.goal_m - state.pos_m)[..., None] - np.abs(geom.goal_m[:, None] - cand)
-        eta, weight = (1.0 + gain / (geom.speed_mps.max() * geom.step_s)) / 2.0, params.progress_weight
+        eta, weight = (1.0 + gain / (geom.top_speed_mps[:, None] * geom.step_s)) / 2.0, params.progress_weight
     return np.maximum(eta, 1e-3) ** weight
 
 
@@ -419,7 +419,7 @@ def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solu
     conflict[ia[hit[k, :ia.size]]] = conflict[ib[hit[k, :ia.size]]] = True
     conflict |= hit[k, ia.size:].reshape(geom.n, -1).any(axis=1)
     pos, active = base.pos_m[0, k], base.active[0, k]
-    reach = sep + 2.0 * float(geom.speed_mps.max()) * geom.step_s
+    reach = sep + 2.0 * float(geom.top_speed_mps.max()) * geom.step_s
     near = active & (np.abs(pos[:, None] - pos[None, conflict]) < reach).any(axis=1)
     group = np.flatnonzero(near)
     every = np.broadcast_to(np.arange(kk)[:, None], (kk, group.size))
@@ -581,7 +581,7 @@ def build_plan(problem: Problem, geom: Geometry, algorithm: str, seed: int, choi
     run = simulate(geom, choice[None])
     flying = run.active[0, :-1]  # (steps, n)
     path, heading = to_xy(run.pos_m[0]), np.rad2deg(run.heading_rad[0, 1:])
-    speed = np.where(flying, geom.speed_mps[choice], 0.0)
+    speed = np.where(flying, geom.speeds(choice), 0.0)
     d = delays(geom, run.final)[0]
     uavs = []
     for i, u in enumerate(problem.uavs):

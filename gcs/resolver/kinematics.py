@@ -7,6 +7,13 @@ A_{k+1} = [x + v t cos theta', y + v t sin theta', theta', v]).  Manoeuvre index
 2 = +yaw (counter-clockwise, left) and ``s`` the index into ``speeds_mps``.
 Headings are in the seed convention (counter-clockwise from +x/east).
 
+Speeds are per UAV: :attr:`Geometry.speed_mps` is an (n, K) table.  A UAV with a speed
+limit (``UavState.max_speed_mps``) has every option above it replaced by its fastest
+allowed one (:meth:`~gcs.resolver.model.UavState.speed_options`; the limit itself when no
+configured speed is at or below it).  The replaced options are duplicates, so every
+manoeuvre index stays valid for every UAV and no code path can pick a speed above a
+limit.  Without limits every row is ``speeds_mps`` (the seed's shared set).
+
 Capture: a UAV whose goal lies within the chosen speed's step length flies straight
 onto it at that speed, arrives at ``t_end = distance / speed`` into the step and leaves
 the airspace (it is inactive from then on, and no longer separated from anything).
@@ -51,7 +58,9 @@ class Geometry:
     intruder_start_m: ComplexArray  # (q,)
     intruder_velocity_mps: ComplexArray  # (q,)
     turn_rad: FloatArray  # (K,) heading change of each manoeuvre
-    speed_mps: FloatArray  # (K,) speed of each manoeuvre
+    speed_mps: FloatArray  # (n, K) speed of each manoeuvre, per UAV (within its limit)
+    top_speed_mps: FloatArray  # (n,) each UAV's fastest option
+    uniform_speed_mps: FloatArray | None  # (K,) the row every UAV shares, or None when the rows differ
     steps: int
     step_s: float
     separation_m: float  # the problem's, plus SEPARATION_MARGIN_M: what every check must exceed
@@ -65,6 +74,10 @@ class Geometry:
         yaw = np.deg2rad(p.yaw_deg)
         turns = np.array([-yaw, 0.0, yaw])
         pair_a, pair_b = np.triu_indices(len(problem.uavs), 1)
+        rows = [speeds if u.max_speed_mps is None
+                else np.where(speeds <= u.max_speed_mps, speeds, max(u.speed_options(p.speeds_mps)))
+                for u in problem.uavs]
+        table = np.tile(np.array(rows, dtype=float).reshape(len(rows), speeds.size), 3)  # (n, K)
         return cls(
             start_m=to_complex([u.start_m for u in problem.uavs]),
             goal_m=to_complex([u.goal_m for u in problem.uavs]),
@@ -73,7 +86,9 @@ class Geometry:
             intruder_start_m=to_complex([x.start_m for x in problem.intruders]),
             intruder_velocity_mps=to_complex([x.velocity_mps for x in problem.intruders]),
             turn_rad=np.repeat(turns, len(speeds)),
-            speed_mps=np.tile(speeds, 3),
+            speed_mps=table,
+            top_speed_mps=table.max(axis=1, initial=0.0),
+            uniform_speed_mps=_uniform(table) if rows else np.tile(speeds, 3),
             steps=p.steps,
             step_s=p.step_s,
             separation_m=p.separation_m + SEPARATION_MARGIN_M,
@@ -84,8 +99,11 @@ class Geometry:
     def subset(self, uavs: IntArray) -> Geometry:
         """The same problem with only the UAVs ``uavs`` (and every intruder)."""
         pair_a, pair_b = np.triu_indices(uavs.size, 1)
+        table = self.speed_mps[uavs]
+        uniform = self.uniform_speed_mps if self.uniform_speed_mps is not None or not uavs.size else _uniform(table)
         return replace(self, start_m=self.start_m[uavs], goal_m=self.goal_m[uavs], heading0_rad=self.heading0_rad[uavs],
-                       weight=self.weight[uavs], pair_a=pair_a, pair_b=pair_b)
+                       weight=self.weight[uavs], speed_mps=table, top_speed_mps=self.top_speed_mps[uavs],
+                       uniform_speed_mps=uniform, pair_a=pair_a, pair_b=pair_b)
 
     @property
     def n(self) -> int:
@@ -93,7 +111,23 @@ class Geometry:
 
     @property
     def k(self) -> int:
-        return int(self.speed_mps.shape[0])
+        return int(self.turn_rad.shape[0])
+
+    @property
+    def speed_table_mps(self) -> FloatArray:
+        """The speed of each manoeuvre, broadcastable to (n, K): the shared (K,) row when there is one."""
+        return self.speed_mps if self.uniform_speed_mps is None else self.uniform_speed_mps
+
+    def speeds(self, choice: IntArray) -> FloatArray:
+        """The speed of manoeuvre ``choice`` (..., n) of each UAV, (..., n)."""
+        if self.uniform_speed_mps is not None:  # no limit tells the UAVs apart: one (K,) lookup, as fast as ever
+            return np.asarray(self.uniform_speed_mps[choice], dtype=float)
+        return np.asarray(self.speed_mps[np.arange(self.n), choice], dtype=float)
+
+
+def _uniform(table: FloatArray) -> FloatArray | None:
+    """The row of an (n >= 1, K) speed table when every UAV has the same one, else None."""
+    return table[0] if bool((table == table[0]).all()) else None
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +167,7 @@ class Move:
 def advance(geom: Geometry, state: State, choice: IntArray) -> Move:
     """Fly one step with manoeuvre ``choice`` (R, n) per UAV (Eq. 6 plus capture)."""
     active = state.active
-    speed = np.where(active, geom.speed_mps[choice], 0.0)
+    speed = np.where(active, geom.speeds(choice), 0.0)
     to_goal = geom.goal_m - state.pos_m
     dist = np.abs(to_goal)
     capture = active & (dist <= speed * geom.step_s)
@@ -146,7 +180,7 @@ def advance(geom: Geometry, state: State, choice: IntArray) -> Move:
 
 def candidate_positions(geom: Geometry, state: State) -> ComplexArray:
     """Where each of the K manoeuvres would take each UAV, (R, n, K) (capture included)."""
-    reach = geom.speed_mps * geom.step_s  # (K,)
+    reach = geom.speed_table_mps * geom.step_s  # (n, K), or (K,) when shared
     nxt = state.pos_m[..., None] + reach * np.exp(1j * (state.heading_rad[..., None] + geom.turn_rad))
     capture = np.abs(geom.goal_m - state.pos_m)[..., None] <= reach
     return np.where(capture, geom.goal_m[:, None], nxt)

@@ -13,6 +13,7 @@ Frame and conventions, everywhere in :mod:`gcs.resolver`:
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any, Protocol
@@ -105,11 +106,13 @@ class ResolverParams:
 
 @dataclass(frozen=True)
 class UavState:
-    """A cooperative UAV to plan: where it is, where it goes.
+    """A cooperative UAV to plan: where it is, where it goes, how fast it may fly.
 
     ``heading_rad`` is in the seed convention (counter-clockwise from +x/east).
-    ``speed_mps`` is its current speed (used for the do-nothing baseline; the plan picks
-    its speeds from ``ResolverParams.speeds_mps``).  ``priority`` is w_i of Section 3.3.
+    ``speed_mps`` is its current speed (used for the do-nothing baseline only; the plan
+    picks its speeds from :meth:`speed_options`).  ``priority`` is w_i of Section 3.3.
+    ``max_speed_mps`` is the vehicle's own speed limit (e.g. ArduPilot's WPNAV_SPEED);
+    None means no limit.  A plan never gives the UAV a speed above it.
     """
 
     id: str
@@ -118,6 +121,24 @@ class UavState:
     heading_rad: float
     speed_mps: float
     priority: float = 1.0
+    max_speed_mps: float | None = None
+
+    def __post_init__(self) -> None:
+        limit = self.max_speed_mps
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, numbers.Real)
+                                  or not math.isfinite(limit) or limit <= 0):
+            raise ValueError(f"UAV {self.id!r}: max_speed_mps must be None or a finite speed > 0, got {limit!r}")
+
+    def speed_options(self, speeds_mps: tuple[float, ...]) -> tuple[float, ...]:
+        """The configured ``speeds_mps`` this UAV may fly: those at or below its limit, in their order.
+
+        Without a limit, all of them; when none is at or below the limit, the limit alone.
+        """
+        limit = self.max_speed_mps
+        if limit is None:
+            return tuple(speeds_mps)
+        allowed = tuple(v for v in speeds_mps if v <= limit)
+        return allowed or (float(limit),)
 
 
 @dataclass(frozen=True)

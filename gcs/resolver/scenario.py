@@ -14,6 +14,8 @@ counter-clockwise from +x/east)::
     speed_mps = 10.0
     heading_deg = 0.0       # optional, default: towards the goal
     priority = 1.0          # optional, w_i of Section 3.3
+    max_speed_mps = 10.0    # optional, the vehicle's speed limit (default: none): it flies only the
+                            # speeds_mps at or below it, or the limit alone when none is
 
     [[intruder]]            # optional, non-cooperative, constant velocity
     id = "X1"
@@ -37,7 +39,8 @@ from typing import Any
 from gcs.errors import ConfigError, ScenarioError
 from gcs.resolver.model import Intruder, Problem, ResolverParams, UavState, Vec2
 
-_UAV_KEYS = {"id": True, "start_m": True, "goal_m": True, "speed_mps": True, "heading_deg": False, "priority": False}
+_UAV_KEYS = {"id": True, "start_m": True, "goal_m": True, "speed_mps": True, "heading_deg": False, "priority": False,
+             "max_speed_mps": False}
 _INTRUDER_KEYS = {"id": True, "start_m": True, "velocity_mps": True}
 
 
@@ -120,7 +123,10 @@ def _uav(source: str, index: int, table: Any) -> UavState:
     priority = r.number("priority", 1.0)
     if priority <= 0:
         r.fail("priority", f"must be > 0, got {priority!r}")
-    return UavState(uid, start, goal, math.radians(r.number("heading_deg", towards)), speed, priority)
+    limit = r.number("max_speed_mps") if "max_speed_mps" in r.table else None
+    if limit is not None and limit <= 0:
+        r.fail("max_speed_mps", f"must be > 0, got {limit!r}")
+    return UavState(uid, start, goal, math.radians(r.number("heading_deg", towards)), speed, priority, limit)
 
 
 def _intruder(source: str, index: int, table: Any) -> Intruder:

@@ -6,7 +6,7 @@ plan are ignored.  One UAV's plan is a beam search over the same step model as t
 colony (:mod:`gcs.resolver.kinematics`): every state of the beam tries all K
 manoeuvres, keeps those that stay strictly more than ``separation_m`` from every
 obstacle during the step (exact closest approach), and the beam keeps one state per
-cell (half the shortest step) and heading.  It keeps the ``beam`` states nearest the
+cell (half the UAV's shortest step) and heading.  It keeps the ``beam`` states nearest the
 goal, half of them, and a random half of the rest.  The first manoeuvre that captures
 the goal ends the search (the UAV arrives, delay 0, and leaves the airspace).  Without
 an arrival, the state nearest the goal after the last step wins.
@@ -77,10 +77,11 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
     """
     obs_pos, obs_vel, obs_t = _obstacles(geom, routes)
     goal, k_count = geom.goal_m[uav], geom.k
-    reach = geom.speed_mps * geom.step_s  # (K,)
+    speed = geom.speed_mps[uav]  # (K,) this UAV's options, within its limit
+    reach = speed * geom.step_s
     s_count = k_count // 3
     turn_step = np.repeat([-1, 0, 1], s_count)
-    cell = float(geom.speed_mps.min()) * geom.step_s / 2.0
+    cell = float(speed.min()) * geom.step_s / 2.0
     pos, hdg, turns = np.array([geom.start_m[uav]]), np.array([geom.heading0_rad[uav]]), np.array([0])
     history: list[_Layer] = []
     arrived = False
@@ -89,8 +90,8 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
         dist = np.abs(to_goal)
         capture = dist <= reach  # (B, K)
         heading = np.where(capture, np.angle(to_goal), hdg[:, None] + geom.turn_rad)
-        vel: ComplexArray = np.asarray(geom.speed_mps * np.exp(1j * heading), dtype=complex)
-        t_end = np.where(capture, dist / geom.speed_mps, geom.step_s)
+        vel: ComplexArray = np.asarray(speed * np.exp(1j * heading), dtype=complex)
+        t_end = np.where(capture, dist / speed, geom.step_s)
         live = obs_t[k] > 0
         d = segment_min_distance(pos[:, None, None] - obs_pos[k, live], vel[..., None] - obs_vel[k, live],
                                  np.minimum(t_end[..., None], obs_t[k, live]))
