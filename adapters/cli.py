@@ -16,23 +16,16 @@ import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gcs.config import Config, describe, load_config
 from gcs.counters import Counters
 from gcs.errors import ConfigError, GcsError
 
+if TYPE_CHECKING:
+    from adapters.output import EventConsumer
+
 _log = logging.getLogger("gcs")
-
-DEMO_LOG = ("logs", "seed4.tlog")
-DEMO_CONFIG = ("scenarios", "seed4.gcs.toml")
-
-
-def _fixture(parts: tuple[str, ...]) -> Path:
-    import sitl_fixtures
-
-    return Path(sitl_fixtures.__file__).parent.joinpath(*parts)
-
 
 def _speed(text: str) -> float | None:
     if text == "max":
@@ -84,8 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
 
     p = sub.add_parser("demo", help="replay the bundled tlog of the seed's 4-UAV scenario and show its alerts",
-                       description="Replay sitl_fixtures/logs/seed4.tlog (Table 1 of the seed paper) with its "
-                       "bundled configuration (D_hor 1000 m, look-ahead 300 s) and show the alerts.")
+                       description="Replay the bundled seed4.tlog (Table 1 of the seed paper, package data in "
+                       "adapters/demo/) with its bundled configuration (D_hor 1000 m, look-ahead 300 s) and show "
+                       "the alerts and plans.")
+    p.add_argument("--replay", action="store_true",
+                   help="replay the bundled tlog (today also the default)")
     p.add_argument("--speed", type=_speed, default=None, metavar="N|max",
                    help="replay speed (default max); try --speed 60 on a terminal for the live table")
     _common(p, config=False)
@@ -112,12 +108,12 @@ def resolve_config(args: argparse.Namespace, base_text: str | None = None) -> Co
     return load_config(text, os.environ, getattr(args, "set", []), source=source)
 
 
-def _sink(args: argparse.Namespace) -> Any:
+def _consumers(args: argparse.Namespace) -> list[EventConsumer]:
     from adapters.output import HumanSink, JsonLinesSink
 
     if args.json:
-        return JsonLinesSink(sys.stdout)
-    return HumanSink(sys.stdout, quiet_tracks=args.quiet_tracks)
+        return [JsonLinesSink(sys.stdout)]
+    return [HumanSink(sys.stdout, quiet_tracks=args.quiet_tracks)]
 
 
 def _stop_on_signals() -> threading.Event:
@@ -139,9 +135,11 @@ def _run(args: argparse.Namespace) -> int:
         from adapters.resolve_cli import run_resolve
 
         return run_resolve(args)
-    if args.command == "demo":
-        config = load_config(_fixture(DEMO_CONFIG).read_text(), {}, [], source="bundled demo config")
-        log_path: str | Path = _fixture(DEMO_LOG)
+    if args.command == "demo":  # --replay or not: the replay demo
+        from adapters.demo import SEED4_CONFIG, SEED4_TLOG
+
+        config = load_config(SEED4_CONFIG.read_text(), {}, [], source="bundled demo config")
+        log_path: str | Path = SEED4_TLOG
     else:
         config = resolve_config(args)
         if args.print_config:
@@ -149,14 +147,14 @@ def _run(args: argparse.Namespace) -> int:
             return 0
     counters = Counters()
     stop = _stop_on_signals()
-    sink = _sink(args)
+    consumers = _consumers(args)
     if args.command in ("replay", "demo"):
         if args.command == "replay":
             log_path = args.log
-        runner.replay(log_path, config, counters, sink, speed=args.speed,
+        runner.replay(log_path, config, counters, consumers, speed=args.speed,
                       record=getattr(args, "record", None), stop=stop)
     else:
-        runner.run_live(args.connect, config, counters, sink, record=args.record,
+        runner.run_live(args.connect, config, counters, consumers, record=args.record,
                         duration_s=args.duration_s, stop=stop)
     if counters.total():
         _log.info("input counters: %s", ", ".join(f"{k}={v}" for k, v in counters.as_dict().items()))

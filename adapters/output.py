@@ -1,4 +1,12 @@
-"""Where events go: JSON lines on stdout, or a table a person reads."""
+"""Where events go: consumers of the cycle views, JSON lines on stdout, or a table a person reads.
+
+Every consumer implements :class:`EventConsumer`: one event method, ``on_cycle(view)``,
+called with each cycle's read-only :class:`~gcs.view.CycleView` (never the monitor), and
+the start/stop lifecycle of a context manager, so that :class:`adapters.runner.Pipeline`
+can hold them all in one :class:`contextlib.ExitStack`.  The run's summary arrives as a
+:class:`~gcs.events.SummaryEvent` in the run's last view.  :class:`Consumer` supplies the
+lifecycle boilerplate (start and stop do nothing).
+"""
 
 from __future__ import annotations
 
@@ -6,33 +14,63 @@ import json
 import math
 import sys
 import time
-from typing import Any, Protocol, TextIO
+from abc import ABC, abstractmethod
+from types import TracebackType
+from typing import Any, Protocol, Self, TextIO
 
-from gcs.geodesy import LocalFrame
-from gcs.monitor import CycleResult, Monitor
-
-
-class EventSink(Protocol):
-    def cycle(self, result: CycleResult, monitor: Monitor) -> None: ...
-
-    def close(self, summary: dict[str, Any], monitor: Monitor) -> None: ...
+from gcs.events import SummaryEvent
+from gcs.view import CycleView
 
 
-class JsonLinesSink:
+class EventConsumer(Protocol):
+    """Receives every cycle's view; started before the first, stopped after the last (the summary)."""
+
+    def on_cycle(self, view: CycleView) -> None: ...
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None: ...
+
+
+class Consumer(ABC):
+    """Base of a consumer: ``with consumer:`` starts and stops it; override what it needs."""
+
+    def start(self) -> None:
+        """Acquire what the consumer needs (a socket, a thread); the default does nothing."""
+        return None
+
+    def stop(self) -> None:
+        """Release it; called once, also when the run fails.  The default does nothing."""
+        return None
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.stop()
+
+    @abstractmethod
+    def on_cycle(self, view: CycleView) -> None: ...
+
+
+class JsonLinesSink(Consumer):
     """One JSON object per line, flushed per cycle so a consumer sees alerts at once."""
 
     def __init__(self, out: TextIO | None = None) -> None:
         self.out = out or sys.stdout
 
-    def cycle(self, result: CycleResult, monitor: Monitor) -> None:
-        if not result.events:
+    def on_cycle(self, view: CycleView) -> None:
+        if not view.events:
             return
-        for ev in result.events:
+        for ev in view.events:
             self.out.write(json.dumps(ev.to_dict(), separators=(", ", ": ")) + "\n")
-        self.out.flush()
-
-    def close(self, summary: dict[str, Any], monitor: Monitor) -> None:
-        self.out.write(json.dumps({"event": "summary", **summary}) + "\n")
         self.out.flush()
 
 
@@ -64,7 +102,7 @@ def _describe(ev: dict[str, Any]) -> str:
     return f"{when}  {kind} " + json.dumps({k: v for k, v in ev.items() if k not in ('event', 'time')})
 
 
-class HumanSink:
+class HumanSink(Consumer):
     """Event lines as they happen; on a terminal, also a live table redrawn once a second.
 
     ``quiet_tracks`` hides track appear/lose lines (a busy airspace has hundreds).
@@ -79,9 +117,17 @@ class HumanSink:
         self._last_draw = -math.inf
         self._recent: list[str] = []
 
-    def cycle(self, result: CycleResult, monitor: Monitor) -> None:
-        lines = [_describe(ev.to_dict()) for ev in result.events
-                 if not (self.quiet_tracks and ev.to_dict()["event"].startswith("track_"))]
+    def on_cycle(self, view: CycleView) -> None:
+        summary = view.summary
+        events = [ev for ev in view.events if not isinstance(ev, SummaryEvent)]
+        if events or summary is None:
+            self._lines(view, events)
+        if summary is not None:
+            self._summary(summary)
+
+    def _lines(self, view: CycleView, events: list[Any]) -> None:
+        lines = [_describe(d) for d in (ev.to_dict() for ev in events)
+                 if not (self.quiet_tracks and d["event"].startswith("track_"))]
         if not self.live:
             for line in lines:
                 self.out.write(line + "\n")
@@ -92,24 +138,23 @@ class HumanSink:
         now = time.monotonic()
         if now - self._last_draw >= self.redraw_s:
             self._last_draw = now
-            self.out.write("\x1b[H\x1b[2J" + self.table(result, monitor) + "\n\nRecent events:\n"
+            self.out.write("\x1b[H\x1b[2J" + self.table(view) + "\n\nRecent events:\n"
                            + "\n".join(self._recent) + "\n")
             self.out.flush()
 
-    def table(self, result: CycleResult, monitor: Monitor, max_rows: int = 25) -> str:
-        snap = result.snapshot
-        frame: LocalFrame | None = monitor.store.frame
-        rows = [f"gcs  {_fmt_time(result.time_s)}  tracks {len(snap.ids)}  conflicts {len(result.active)} "
-                f"(confirmed {sum(c.confirmed for c in result.active)})", "",
+    def table(self, view: CycleView, max_rows: int = 25) -> str:
+        snap = view.snapshot
+        rows = [f"gcs  {_fmt_time(view.time_s)}  tracks {len(snap.ids)}  conflicts {len(view.active)} "
+                f"(confirmed {sum(c.confirmed for c in view.active)})", "",
                 f"{'track':<14}{'callsign':<10}{'east km':>9}{'north km':>10}{'alt m':>8}"
                 f"{'gs m/s':>8}{'crs deg':>8}{'vs m/s':>7}{'age s':>6}"]
-        in_conflict = {x for c in result.active for x in (c.a, c.b)}
+        in_conflict = {x for c in view.active for x in (c.a, c.b)}
         order = sorted(range(len(snap.ids)), key=lambda k: (snap.ids[k] not in in_conflict, snap.ids[k]))
         for k in order[:max_rows]:
             tid = snap.ids[k]
             ve, vn = snap.vel_mps[k]
             crs = math.degrees(math.atan2(ve, vn)) % 360.0  # course, clockwise from north
-            info = monitor.store.info(tid)
+            info = view.tracks[tid]
             mark = "*" if tid in in_conflict else " "
             rows.append(f"{mark}{tid:<13}{(info.callsign or ''):<10}{snap.pos_m[k, 0] / 1e3:9.2f}"
                         f"{snap.pos_m[k, 1] / 1e3:10.2f}{snap.alt_m[k]:8.0f}{math.hypot(ve, vn):8.1f}"
@@ -117,18 +162,20 @@ class HumanSink:
         if len(order) > max_rows:
             rows.append(f"  ... {len(order) - max_rows} more")
         rows += ["", f"{'conflict':<30}{'state':<11}{'t_in s':>8}{'t_out s':>8}{'t_cpa s':>8}{'d_cpa m':>9}"]
-        for c in result.active:
+        for c in view.active:
             p = c.last
             rows.append(f"{c.a + ' / ' + c.b:<30}{'CONFIRMED' if c.confirmed else 'new':<11}"
                         f"{p.t_in_s:8.1f}{p.t_out_s:8.1f}{p.t_cpa_s:8.1f}{p.d_cpa_m:9.1f}")
+        frame = view.origin
         if frame is not None:
             rows.append(f"\norigin {frame.lat_deg:.6f}, {frame.lon_deg:.6f}, {frame.alt_m:.1f} m")
         return "\n".join(rows)
 
-    def close(self, summary: dict[str, Any], monitor: Monitor) -> None:
+    def _summary(self, summary: SummaryEvent) -> None:
+        fields = {k: v for k, v in summary.to_dict().items() if k != "event"}
         self.out.write("\n" + ("-" * 60) + "\nsummary: " + ", ".join(
-            f"{k} {v}" for k, v in summary.items() if not isinstance(v, dict)) + "\n")
-        counters = summary.get("counters", {})
+            f"{k} {v}" for k, v in fields.items() if not isinstance(v, dict)) + "\n")
+        counters = fields.get("counters", {})
         if counters:
             self.out.write("input counters: " + ", ".join(f"{k} {v}" for k, v in counters.items()) + "\n")
         self.out.flush()

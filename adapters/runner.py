@@ -1,8 +1,9 @@
 """Drivers: replay a tlog on its own clock, or run live on MAVLink links on the wall clock.
 
-Both feed the same pure core (:class:`gcs.monitor.Monitor` behind a
-:class:`gcs.scheduler.Scheduler`) with the same typed reports; only the clock and the
-source differ.  In replay the log clock drives everything, so a replay at any
+Both run the same :class:`Pipeline` with the same loop body, :meth:`Pipeline.step`: the
+pure core (:class:`gcs.monitor.Monitor` behind a :class:`gcs.scheduler.Scheduler`) gets
+the same typed reports, and the consumers the same read-only views; only the clock and
+the packet source differ.  In replay the log clock drives everything, so a replay at any
 ``speed`` yields exactly the same events.
 """
 
@@ -15,77 +16,149 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from types import TracebackType
+from typing import Any, Protocol, Self
 
 from adapters.clock import WallClock
 from adapters.decode import Translator
 from adapters.links import LinkSet
-from adapters.output import EventSink
+from adapters.output import EventConsumer
 from adapters.tlog import TlogReader, TlogWriter
 from gcs.clock import ManualClock
 from gcs.config import Config
 from gcs.counters import Counters
-from gcs.monitor import ConfirmedConflictHandler, Monitor
+from gcs.events import SummaryEvent
+from gcs.monitor import ConfirmedConflictHandler, CycleResult, Monitor
 from gcs.resolution import ResolutionHandler
 from gcs.scheduler import Scheduler
+from gcs.view import CycleView
 
 _log = logging.getLogger("gcs.runner")
 
 
+class Received(Protocol):
+    """A packet from the source: a tlog record (replay) or a link packet (live)."""
+
+    @property
+    def time_s(self) -> float: ...  # its time on the run's clock, UNIX s
+
+    @property
+    def msg(self) -> Any: ...  # the decoded pymavlink message, or None (a tlog record not decoded)
+
+    @property
+    def packet(self) -> bytes: ...  # the raw packet, for recording
+
+
 @dataclass
 class RunStats:
-    records: int = 0
-    reports: int = 0
-    cycles: int = 0
-    first_s: float | None = None
-    last_s: float | None = None
-
-    def as_dict(self, monitor: Monitor, counters: Counters) -> dict[str, Any]:
-        return {"time": None if self.last_s is None else round(self.last_s, 3), "records": self.records,
-                "reports": monitor.reports, "cycles": monitor.cycles, "tracks": len(monitor.store),
-                "active_conflicts": len(monitor.lifecycle.active), "counters": counters.as_dict()}
+    records: int = 0  # packets taken from the source
+    last_s: float | None = None  # the latest packet time
 
 
 class Pipeline:
-    """Translator → monitor → scheduler → sink, shared by replay and live.
+    """Translator → monitor → scheduler → consumers, shared by replay and live.
 
-    ``handler`` is the resolution seam; by default a :class:`ResolutionHandler`, with a
-    deadline measured by ``solve_clock`` (live) or none (replay: exact and reproducible).
+    ``consumers`` get every cycle's :class:`~gcs.view.CycleView`, then a last view with the
+    run's :class:`~gcs.events.SummaryEvent` (:meth:`finish`).  The pipeline is a context
+    manager: entering it starts every consumer, in order, in one
+    :class:`contextlib.ExitStack` (if one fails to start, those already started are
+    stopped); leaving it stops them in reverse order.  ``handler`` is the resolution seam;
+    by default a :class:`ResolutionHandler`, with a deadline measured by ``solve_clock``
+    (live) or none (replay: exact and reproducible).  ``recorder(time_s, packet)``, if
+    given, is called with every packet taken.
     """
 
-    def __init__(self, config: Config, counters: Counters, sink: EventSink,
+    def __init__(self, config: Config, counters: Counters, consumers: Sequence[EventConsumer],
                  handler: ConfirmedConflictHandler | None = None,
-                 solve_clock: Callable[[], float] | None = None) -> None:
+                 solve_clock: Callable[[], float] | None = None, *,
+                 recorder: Callable[[float, bytes], None] | None = None) -> None:
         self.counters = counters
         if handler is None:
             handler = ResolutionHandler(config, now_s=solve_clock)
         self.translator = Translator(config.input, counters)
         self.monitor = Monitor(config, counters, handler)
         self.scheduler = Scheduler(self.monitor, config.detection.cycle_s)
-        self.sink = sink
+        self.consumers = tuple(consumers)
+        self.recorder = recorder
         self.stats = RunStats()
+        self._last: CycleResult | None = None
+        self._stack: contextlib.ExitStack | None = None
 
-    def advance(self, now_s: float, inclusive: bool = False) -> None:
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start every consumer, in order; if one fails, stop those already started and re-raise."""
+        if self._stack is not None:
+            raise RuntimeError("pipeline already started")
+        with contextlib.ExitStack() as stack:
+            for consumer in self.consumers:
+                stack.enter_context(consumer)
+            self._stack = stack.pop_all()
+
+    def stop(self) -> None:
+        """Stop every consumer, in reverse order (idempotent)."""
+        self.__exit__(None, None, None)
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        stack, self._stack = self._stack, None
+        if stack is not None:
+            stack.__exit__(exc_type, exc, tb)
+
+    # -- the loop body ---------------------------------------------------------------------
+    def step(self, now_s: float, received: Received | None = None) -> None:
+        """One turn of the loop, the same in replay and live.
+
+        Runs the cycles due strictly before the packet's time (a cycle at T sees every report
+        stamped <= T), records and ingests the packet, then runs the cycles due before
+        ``now_s`` (the run's clock).  ``received`` None: only time passes.
+        """
+        if received is not None:
+            t_s = received.time_s
+            self._advance(t_s)
+            self.stats.records += 1
+            last = self.stats.last_s
+            self.stats.last_s = t_s if last is None or t_s > last else last
+            if self.recorder is not None:
+                self.recorder(t_s, received.packet)
+            if received.msg is not None:
+                report = self.translator.translate(received.msg, t_s)
+                if report is not None:
+                    self.monitor.ingest(report)
+        self._advance(now_s)
+
+    def finish(self, end_s: float | None = None) -> dict[str, Any]:
+        """The source has ended: run the cycle due at ``end_s`` if given (replay: the log's
+        last time), then publish the summary in a last view.  Returns the summary (its JSON
+        form without the ``event`` key)."""
+        if end_s is not None:
+            self._advance(end_s, inclusive=True)
+        summary = SummaryEvent(self.stats.last_s, self.stats.records, self.monitor.reports, self.monitor.cycles,
+                               len(self.monitor.store), len(self.monitor.lifecycle.active),
+                               tuple(self.counters.as_dict().items()))
+        self._publish(self.monitor.view(self._last, events=(summary,), time_s=summary.time_s))
+        out = summary.to_dict()
+        del out["event"]
+        return out
+
+    def _advance(self, now_s: float, inclusive: bool = False) -> None:
         for res in self.scheduler.advance(now_s, inclusive):
-            self.sink.cycle(res, self.monitor)
+            self._last = res
+            self._publish(self.monitor.view(res))
 
-    def feed(self, msg: Any, time_s: float) -> None:
-        report = self.translator.translate(msg, time_s)
-        if report is not None:
-            self.monitor.ingest(report)
-
-    def close(self) -> dict[str, Any]:
-        summary = self.stats.as_dict(self.monitor, self.counters)
-        self.sink.close(summary, self.monitor)
-        return summary
+    def _publish(self, view: CycleView) -> None:
+        for consumer in self.consumers:
+            consumer.on_cycle(view)
 
 
-def replay(path: str | Path, config: Config, counters: Counters, sink: EventSink, *,
+def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequence[EventConsumer], *,
            speed: float | None = None, record: str | Path | None = None,
            handler: ConfirmedConflictHandler | None = None,
            stop: threading.Event | None = None) -> dict[str, Any]:
     """Replay a tlog; ``speed`` None = as fast as possible, else x``speed`` real time."""
-    pipe = Pipeline(config, counters, sink, handler)
     clock = ManualClock(float("-inf"))
     want = None if record is not None else Translator.WANTED_IDS
     wall0: float | None = None
@@ -93,6 +166,8 @@ def replay(path: str | Path, config: Config, counters: Counters, sink: EventSink
     with contextlib.ExitStack() as stack:
         reader = stack.enter_context(TlogReader(path, counters, want_ids=want))
         writer = stack.enter_context(TlogWriter(record)) if record is not None else None
+        pipe = stack.enter_context(Pipeline(config, counters, consumers, handler,
+                                            recorder=None if writer is None else writer.write))
         for rec in reader:
             if stop is not None and stop.is_set():
                 break
@@ -104,24 +179,15 @@ def replay(path: str | Path, config: Config, counters: Counters, sink: EventSink
                 delay = wall0 + (now - log0) / speed - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            pipe.advance(now)
-            pipe.stats.records += 1
-            if writer is not None:
-                writer.write(rec.time_s, rec.packet)
-            if rec.msg is not None:
-                pipe.feed(rec.msg, rec.time_s)
-        if pipe.stats.records:
-            pipe.stats.last_s = clock.now_s()
-            pipe.advance(clock.now_s(), inclusive=True)
-    return pipe.close()
+            pipe.step(now, rec)
+        return pipe.finish(clock.now_s() if pipe.stats.records else None)
 
 
-def run_live(urls: Sequence[str], config: Config, counters: Counters, sink: EventSink, *,
+def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers: Sequence[EventConsumer], *,
              record: str | Path | None = None, duration_s: float | None = None,
              handler: ConfirmedConflictHandler | None = None,
              stop: threading.Event | None = None, link_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run on live links until ``stop`` is set (or ``duration_s`` of wall time has passed)."""
-    pipe = Pipeline(config, counters, sink, handler, solve_clock=time.perf_counter)
     clock = WallClock()
     stop = stop or threading.Event()
     end_s = None if duration_s is None else clock.now_s() + duration_s
@@ -129,13 +195,16 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, sink: Even
         writer = stack.enter_context(TlogWriter(record)) if record is not None else None
         lock = threading.Lock()
 
-        def on_sent(t_s: float, packet: bytes) -> None:
+        def on_sent(t_s: float, packet: bytes) -> None:  # link threads (sent) and the loop (received)
             if writer is not None:
                 with lock:
                     writer.write(t_s, packet)
 
         links = stack.enter_context(LinkSet(list(urls), clock, counters, on_sent=on_sent,
                                             **(link_kwargs or {})))
+        # Entered after the links, so consumers stop while the links are still open.
+        pipe = stack.enter_context(Pipeline(config, counters, consumers, handler, solve_clock=time.perf_counter,
+                                            recorder=on_sent if writer is not None else None))
         _log.info("listening on %s", ", ".join(urls))
         while not stop.is_set():
             now = clock.now_s()
@@ -143,14 +212,5 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, sink: Even
                 break
             nxt = pipe.scheduler.next_cycle_s
             wait = 0.5 if nxt is None else min(0.5, max(0.0, nxt - now))
-            pkt = links.get(wait)
-            if pkt is not None:
-                pipe.advance(pkt.time_s)
-                pipe.stats.records += 1
-                pipe.stats.last_s = pkt.time_s
-                if writer is not None:
-                    with lock:
-                        writer.write(pkt.time_s, pkt.packet)
-                pipe.feed(pkt.msg, pkt.time_s)
-            pipe.advance(clock.now_s())
-    return pipe.close()
+            pipe.step(clock.now_s(), links.get(wait))
+        return pipe.finish()

@@ -13,7 +13,6 @@ import argparse
 import datetime
 import io
 import time
-from pathlib import Path
 
 from benchdoc import emit, load, machine
 
@@ -21,18 +20,19 @@ from adapters.output import JsonLinesSink
 from adapters.runner import replay
 from gcs.config import load_config
 from gcs.counters import Counters
+from sitl_fixtures.make_logs import CANNED
 
 SECTION = "## Replay"
-FIX = Path(__file__).resolve().parent.parent / "sitl_fixtures"
+LOG = {c.name: c for c in CANNED}
 
 
 def run(name: str, repeat: int) -> tuple[float, float, dict[str, int]]:
-    cfg = load_config((FIX / "scenarios" / f"{name}.gcs.toml").read_text())
+    cfg = load_config(LOG[name].config_path.read_text())
     best_cpu, best_wall, summary = float("inf"), float("inf"), {}
     for _ in range(repeat):
         out = io.StringIO()
         c0, w0 = time.process_time(), time.perf_counter()
-        summary = replay(FIX / "logs" / f"{name}.tlog", cfg, Counters(), JsonLinesSink(out))
+        summary = replay(LOG[name].tlog_path, cfg, Counters(), [JsonLinesSink(out)])
         best_cpu = min(best_cpu, time.process_time() - c0)
         best_wall = min(best_wall, time.perf_counter() - w0)
         summary["events"] = out.getvalue().count("\n")

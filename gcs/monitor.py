@@ -3,13 +3,18 @@
 :class:`Monitor` is the pure heart of the daemon.  Adapters feed it typed reports
 (:meth:`Monitor.ingest`) and a scheduler calls :meth:`Monitor.cycle` every ``cycle_s``
 on the injected clock.  A confirmed conflict is handed to the resolution seam
-(:class:`ConfirmedConflictHandler`), which the resolver plugs into.
+(:class:`ConfirmedConflictHandler`), which the resolver plugs into.  Consumers never see
+the monitor: :meth:`Monitor.view` turns a cycle into a read-only
+:class:`~gcs.view.CycleView`.
 """
 
 from __future__ import annotations
 
+import copy
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Protocol
 
 from gcs.config import Config
@@ -19,6 +24,7 @@ from gcs.events import Event, TrackEvent
 from gcs.lifecycle import ActiveConflict, ConflictLifecycle, PairKey, Prediction
 from gcs.model import HeartbeatReport, PositionReport, Report, TargetReport
 from gcs.tracks import TrackSnapshot, TrackStore
+from gcs.view import CycleView, TrackInfos, empty_snapshot
 
 
 class ConfirmedConflictHandler(Protocol):
@@ -94,3 +100,24 @@ class Monitor:
             events.extend(self.handler.on_confirmed(now_s, upd.newly_confirmed, active, snap, goals))
         self.cycles += 1
         return CycleResult(now_s, tuple(events), snap, found, active)
+
+    def view(self, result: CycleResult | None, events: Sequence[Event] | None = None,
+             time_s: float | None = None) -> CycleView:
+        """The read-only view of ``result`` for consumers: the one place a view is built.
+
+        ``result`` None: before the first cycle (an empty snapshot, no conflicts).  ``events``
+        and ``time_s`` replace the cycle's own (the run's last view: the summary alone, at
+        the time of the last packet).
+        """
+        active: tuple[ActiveConflict, ...] = ()
+        own: tuple[Event, ...] = ()
+        if result is None:
+            snap = empty_snapshot(math.nan if time_s is None else time_s)
+        else:
+            # The lifecycle updates its ActiveConflicts in place: the view keeps copies.
+            snap, active, own = result.snapshot, tuple(copy.copy(c) for c in result.active), result.events
+        return CycleView(time_s=snap.time_s if time_s is None else time_s,
+                         events=own if events is None else tuple(events),
+                         snapshot=snap, active=active, tracks=TrackInfos(snap, self.store.info),
+                         origin=self.store.frame, counters=MappingProxyType(self.counters.as_dict()),
+                         cycles=self.cycles, reports=self.reports)

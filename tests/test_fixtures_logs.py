@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from adapters.decode import Translator
+from adapters.demo import SEED4_TLOG
 from adapters.mav import mavlink, mavutil
 from adapters.tlog import TlogReader
 from gcs.config import InputConfig, load_config
@@ -34,9 +35,9 @@ MAX_LOG_BYTES = 3_000_000
 def test_canned_logs_regenerate_byte_identically(tmp_path: Path) -> None:
     for log in CANNED:
         make(log, tmp_path, tmp_path)
-        for made, shipped in ((tmp_path / f"{log.name}.tlog", LOGS_DIR / f"{log.name}.tlog"),
-                              (tmp_path / f"{log.name}.truth.json", LOGS_DIR / f"{log.name}.truth.json"),
-                              (tmp_path / f"{log.name}.gcs.toml", SCENARIOS_DIR / f"{log.name}.gcs.toml")):
+        for made, shipped in ((tmp_path / f"{log.name}.tlog", log.tlog_path),
+                              (tmp_path / f"{log.name}.truth.json", log.truth_path),
+                              (tmp_path / f"{log.name}.gcs.toml", log.config_path)):
             assert made.read_bytes() == shipped.read_bytes(), shipped.name
 
 
@@ -97,7 +98,7 @@ def _check_targets(s: Scenario, msgs: list[Any]) -> None:
 
 @pytest.mark.parametrize("log", CANNED, ids=[c.name for c in CANNED])
 def test_canned_log_is_what_a_gcs_would_have_recorded(log: CannedLog) -> None:
-    path = LOGS_DIR / f"{log.name}.tlog"
+    path = log.tlog_path
     assert path.stat().st_size <= MAX_LOG_BYTES
     s = load_scenario(SCENARIOS_DIR / log.scenario)
     msgs = _read(path)
@@ -124,8 +125,8 @@ def test_canned_log_is_what_a_gcs_would_have_recorded(log: CannedLog) -> None:
 
 @pytest.mark.parametrize("log", CANNED, ids=[c.name for c in CANNED])
 def test_canned_truth_and_config_agree(log: CannedLog) -> None:
-    truth = json.loads((LOGS_DIR / f"{log.name}.truth.json").read_text())
-    cfg = load_config((SCENARIOS_DIR / f"{log.name}.gcs.toml").read_text())
+    truth = json.loads(log.truth_path.read_text())
+    cfg = load_config(log.config_path.read_text())
     s = load_scenario(SCENARIOS_DIR / log.scenario)
     assert (cfg.detection.horizontal_separation_m, cfg.detection.vertical_separation_m) == (
         truth["horizontal_separation_m"], truth["vertical_separation_m"])
@@ -143,7 +144,7 @@ def test_seed4_carries_every_goal_to_a_target_report() -> None:
     counters = Counters()
     translate = Translator(InputConfig(), counters).translate
     reports: dict[str, list[TargetReport]] = defaultdict(list)
-    with TlogReader(LOGS_DIR / "seed4.tlog", counters, want_ids=Translator.WANTED_IDS) as reader:
+    with TlogReader(SEED4_TLOG, counters, want_ids=Translator.WANTED_IDS) as reader:
         for rec in reader:
             report = None if rec.msg is None else translate(rec.msg, rec.time_s)
             if isinstance(report, TargetReport):

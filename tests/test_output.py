@@ -4,21 +4,19 @@ from __future__ import annotations
 
 import io
 import json
-from pathlib import Path
 
+from adapters.demo import SEED4_CONFIG, SEED4_TLOG
 from adapters.output import HumanSink, JsonLinesSink
 from adapters.runner import replay
 from gcs.config import load_config
 from gcs.counters import Counters
 
-FIX = Path(__file__).resolve().parent.parent / "sitl_fixtures"
-
 
 def test_human_lines_and_live_table() -> None:
-    cfg = load_config((FIX / "scenarios" / "seed4.gcs.toml").read_text())
+    cfg = load_config(SEED4_CONFIG.read_text())
     out = io.StringIO()
     sink = HumanSink(out, live_table=True, redraw_s=0.0)
-    replay(FIX / "logs" / "seed4.tlog", cfg, Counters(), sink)
+    replay(SEED4_TLOG, cfg, Counters(), [sink])
     text = out.getvalue()
     frames = text.split("\x1b[H\x1b[2J")
     assert len(frames) > 100  # redrawn every cycle with redraw_s = 0
@@ -29,17 +27,17 @@ def test_human_lines_and_live_table() -> None:
 
 
 def test_quiet_tracks_hides_track_lines_only() -> None:
-    cfg = load_config((FIX / "scenarios" / "seed4.gcs.toml").read_text())
+    cfg = load_config(SEED4_CONFIG.read_text())
     out = io.StringIO()
-    replay(FIX / "logs" / "seed4.tlog", cfg, Counters(), HumanSink(out, live_table=False, quiet_tracks=True))
+    replay(SEED4_TLOG, cfg, Counters(), [HumanSink(out, live_table=False, quiet_tracks=True)])
     text = out.getvalue()
     assert "track new" not in text and "CONFIRMED" in text and "cleared" in text
 
 
 def test_json_lines_are_one_object_each() -> None:
-    cfg = load_config((FIX / "scenarios" / "seed4.gcs.toml").read_text())
+    cfg = load_config(SEED4_CONFIG.read_text())
     out = io.StringIO()
-    replay(FIX / "logs" / "seed4.tlog", cfg, Counters(), JsonLinesSink(out))
+    replay(SEED4_TLOG, cfg, Counters(), [JsonLinesSink(out)])
     lines = out.getvalue().splitlines()
     events = [json.loads(line) for line in lines]
     assert len(events) == len(lines) and events[-1]["event"] == "summary"

@@ -1,6 +1,7 @@
 """Replay of the canned tlogs and of fresh random encounters, judged against ground truth.
 
-The canned logs' events are also kept as golden outputs (``sitl_fixtures/logs/*.events.jsonl``);
+The canned logs' events are also kept as golden outputs (``<name>.events.jsonl`` next to each tlog:
+``adapters/demo/`` for seed4, the demo's bundled data, ``sitl_fixtures/logs/`` for the others);
 regenerate them with ``GCS_UPDATE_GOLDEN=1 python -m pytest tests/test_replay.py`` after an
 intended change, and review the diff.
 """
@@ -17,27 +18,27 @@ from typing import Any
 
 import pytest
 
+from adapters.demo import SEED4_CONFIG, SEED4_TLOG
 from adapters.mav import mavutil
 from adapters.output import JsonLinesSink
 from adapters.runner import replay
 from gcs.config import Config, load_config
 from gcs.counters import Counters
+from sitl_fixtures.make_logs import CANNED
 from sitl_fixtures.score import score
 
-FIX = Path(__file__).resolve().parent.parent / "sitl_fixtures"
-LOGS = FIX / "logs"
-SCEN = FIX / "scenarios"
+LOG = {c.name: c for c in CANNED}
 
 
 def run_replay(log: Path, config: Config, **kw: Any) -> tuple[list[dict[str, Any]], Counters]:
     out = io.StringIO()
     counters = Counters()
-    replay(log, config, counters, JsonLinesSink(out), **kw)
+    replay(log, config, counters, [JsonLinesSink(out)], **kw)
     return [json.loads(line) for line in out.getvalue().splitlines()], counters
 
 
 def canned_config(name: str) -> Config:
-    return load_config((SCEN / f"{name}.gcs.toml").read_text())
+    return load_config(LOG[name].config_path.read_text())
 
 
 def strip_summary(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -56,13 +57,13 @@ def golden_form(e: dict[str, Any]) -> dict[str, Any]:
 
 @pytest.mark.parametrize("name", ["seed4", "busy"])
 def test_canned_log_matches_truth_and_golden(name: str) -> None:
-    events, _ = run_replay(LOGS / f"{name}.tlog", canned_config(name))
-    truth = json.loads((LOGS / f"{name}.truth.json").read_text())
+    events, _ = run_replay(LOG[name].tlog_path, canned_config(name))
+    truth = json.loads(LOG[name].truth_path.read_text())
     s = score(events, truth)
     assert s.ok, s.summary()
     assert s.reported == s.true_conflicts > 0
     assert any(e["event"] == "conflict" and e["confirmed"] for e in events)
-    golden = LOGS / f"{name}.events.jsonl"
+    golden = LOG[name].events_path
     body = [golden_form(e) for e in strip_summary(events)]
     if os.environ.get("GCS_UPDATE_GOLDEN"):
         golden.write_text("".join(json.dumps(e) + "\n" for e in body))
@@ -71,7 +72,7 @@ def test_canned_log_matches_truth_and_golden(name: str) -> None:
 
 
 def test_seed_scenario_alerts_every_pair_of_table1() -> None:
-    events, _ = run_replay(LOGS / "seed4.tlog", canned_config("seed4"))
+    events, _ = run_replay(SEED4_TLOG, canned_config("seed4"))
     confirmed = {(e["a"], e["b"]) for e in events if e["event"] == "conflict" and e["confirmed"]}
     # Table 1: all four converge on the centre of the 18 km square; every pair comes within 1 km.
     assert confirmed == {(f"sys:{i}", f"sys:{j}") for i in range(1, 5) for j in range(i + 1, 5)}
@@ -93,18 +94,18 @@ def test_random_encounters_every_conflict_no_false_alarm(tmp_path: Path, seed: i
 
 def test_events_do_not_depend_on_replay_speed() -> None:
     cfg = canned_config("seed4")
-    fast, _ = run_replay(LOGS / "seed4.tlog", cfg)
-    paced, _ = run_replay(LOGS / "seed4.tlog", cfg, speed=3000.0)
+    fast, _ = run_replay(SEED4_TLOG, cfg)
+    paced, _ = run_replay(SEED4_TLOG, cfg, speed=3000.0)
     assert strip_summary(fast) == strip_summary(paced)
 
 
 def test_rerecorded_log_replays_identically_and_pymavlink_reads_it(tmp_path: Path) -> None:
     cfg = canned_config("seed4")
     out = tmp_path / "again.tlog"
-    first, _ = run_replay(LOGS / "seed4.tlog", cfg, record=out)
+    first, _ = run_replay(SEED4_TLOG, cfg, record=out)
     second, _ = run_replay(out, cfg)
     assert strip_summary(first) == strip_summary(second)
-    assert out.read_bytes() == (LOGS / "seed4.tlog").read_bytes()
+    assert out.read_bytes() == SEED4_TLOG.read_bytes()
     mlog = mavutil.mavlogfile(str(out))
     n = 0
     while (m := mlog.recv_msg()) is not None:
@@ -124,22 +125,30 @@ def test_demo_command_shows_alerts() -> None:
     res = gcs("demo", "--json")
     events = [json.loads(line) for line in res.stdout.splitlines()]
     assert {"conflict", "conflict_cleared", "track_new", "summary"} <= {e["event"] for e in events}
+    assert events == run_replay(SEED4_TLOG, canned_config("seed4"))[0]  # the bundled log and config
+
+
+def test_demo_replay_is_todays_demo() -> None:
+    """``gcs demo --replay`` is the replay demo (``gcs demo`` will become the closed loop)."""
+    res = gcs("demo", "--replay", "--json")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == gcs("demo", "--json").stdout
 
 
 def test_replay_cli_json_matches_in_process() -> None:
-    res = gcs("replay", str(LOGS / "seed4.tlog"), "--config", str(SCEN / "seed4.gcs.toml"), "--json")
+    res = gcs("replay", str(SEED4_TLOG), "--config", str(SEED4_CONFIG), "--json")
     assert res.returncode == 0, res.stderr
     cli = [json.loads(line) for line in res.stdout.splitlines()]
-    inproc, _ = run_replay(LOGS / "seed4.tlog", canned_config("seed4"))
+    inproc, _ = run_replay(SEED4_TLOG, canned_config("seed4"))
     assert strip_summary(cli) == strip_summary(inproc)
 
 
 @pytest.mark.parametrize(("args", "code", "needle"), [
     (["replay", "/nonexistent/dir/x.tlog"], 1, "/nonexistent/dir/x.tlog"),
-    (["replay", str(SCEN / "seed4.gcs.toml")], 1, "not a tlog"),
-    (["replay", str(LOGS / "seed4.tlog"), "--set", "detection.lookahed_s=3"], 2, "detection.lookahed_s"),
-    (["replay", str(LOGS / "seed4.tlog"), "--config", "/nonexistent.toml"], 2, "/nonexistent.toml"),
-    (["replay", str(LOGS / "seed4.tlog"), "--speed", "fast"], 2, "--speed"),
+    (["replay", str(SEED4_CONFIG)], 1, "not a tlog"),
+    (["replay", str(SEED4_TLOG), "--set", "detection.lookahed_s=3"], 2, "detection.lookahed_s"),
+    (["replay", str(SEED4_TLOG), "--config", "/nonexistent.toml"], 2, "/nonexistent.toml"),
+    (["replay", str(SEED4_TLOG), "--speed", "fast"], 2, "--speed"),
 ])
 def test_cli_errors_are_clear(args: list[str], code: int, needle: str) -> None:
     res = gcs(*args)
@@ -151,7 +160,7 @@ def test_cli_errors_are_clear(args: list[str], code: int, needle: str) -> None:
 def test_print_config_resolves_file_env_and_flags() -> None:
     env = {**os.environ, "GCS_DETECTION_CONFIRM_CYCLES": "5"}
     res = subprocess.run([sys.executable, "-m", "adapters.cli", "replay", "x.tlog", "--config",
-                          str(SCEN / "seed4.gcs.toml"), "--set", "detection.cycle_s=0.5", "--print-config"],
+                          str(SEED4_CONFIG), "--set", "detection.cycle_s=0.5", "--print-config"],
                          capture_output=True, text=True, env=env, timeout=60)
     assert res.returncode == 0, res.stderr
     cfg = load_config(res.stdout)
@@ -163,10 +172,10 @@ def test_print_config_resolves_file_env_and_flags() -> None:
 def test_corrupt_copy_of_a_log_loses_no_valid_data(tmp_path: Path) -> None:
     """Garbage between records, a record with a broken CRC and a cut-off last record: the events
     are those of the clean log, and each problem is counted."""
-    clean = (LOGS / "seed4.tlog").read_bytes()
+    clean = SEED4_TLOG.read_bytes()
     from adapters.tlog import TlogReader
 
-    with TlogReader(LOGS / "seed4.tlog", Counters()) as reader:
+    with TlogReader(SEED4_TLOG, Counters()) as reader:
         ends = []
         pos = 0
         for rec in reader:
@@ -181,7 +190,7 @@ def test_corrupt_copy_of_a_log_loses_no_valid_data(tmp_path: Path) -> None:
     path = tmp_path / "corrupt.tlog"
     path.write_bytes(corrupt)
     cfg = canned_config("seed4")
-    want, _ = run_replay(LOGS / "seed4.tlog", cfg)
+    want, _ = run_replay(SEED4_TLOG, cfg)
     got, counters = run_replay(path, cfg)
     assert strip_summary(got) == strip_summary(want)
     assert got[-1]["reports"] == want[-1]["reports"]
@@ -193,7 +202,7 @@ def test_corrupt_copy_of_a_log_loses_no_valid_data(tmp_path: Path) -> None:
 def test_seed_log_plans_every_confirmed_cluster_conflict_free() -> None:
     """The canned 4-UAV log with all four in the fleet: every cycle that confirms a conflict re-plans
     its cluster (a new confirmation is new information), and every plan is conflict-free."""
-    events, _ = run_replay(LOGS / "seed4.tlog", canned_config("seed4"))
+    events, _ = run_replay(SEED4_TLOG, canned_config("seed4"))
     plans = [e for e in events if e["event"] == "plan"]
     confirmations = sorted({e["time"] for e in events if e["event"] == "conflict" and e["confirmed"]})
     assert [p["time"] for p in plans] == confirmations
