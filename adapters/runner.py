@@ -10,6 +10,7 @@ the packet source differ.  In replay the log clock drives everything, so a repla
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import threading
 import time
@@ -19,12 +20,14 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol, Self
 
-from adapters.clock import WallClock
+from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
 from adapters.links import LinkSet
 from adapters.output import EventConsumer
 from adapters.tlog import TlogReader, TlogWriter
+from adapters.uplink import ArduPilotUplink
 from gcs.clock import ManualClock
+from gcs.closed_loop import ClosedLoop
 from gcs.config import Config
 from gcs.counters import Counters
 from gcs.events import SummaryEvent
@@ -77,6 +80,11 @@ class Pipeline:
             handler = ResolutionHandler(config, now_s=solve_clock)
         self.translator = Translator(config.input, counters)
         self.monitor = Monitor(config, counters, handler)
+        self.loop: ClosedLoop | None = None
+        if config.resolution.command and config.resolution.enabled and config.fleet.sysids:
+            planner = handler if isinstance(handler, ResolutionHandler) else ResolutionHandler(config, now_s=solve_clock)
+            self.loop = ClosedLoop(config, self.monitor.vehicles, planner)
+            self.monitor.controller = self.loop
         self.scheduler = Scheduler(self.monitor, config.detection.cycle_s)
         self.consumers = tuple(consumers)
         self.recorder = recorder
@@ -125,7 +133,7 @@ class Pipeline:
             if self.recorder is not None:
                 self.recorder(t_s, received.packet)
             if received.msg is not None:
-                report = self.translator.translate(received.msg, t_s)
+                report = self.translator.translate(received.msg, t_s, getattr(received, "link", None))
                 if report is not None:
                     self.monitor.ingest(report)
         self._advance(now_s)
@@ -136,6 +144,12 @@ class Pipeline:
         form without the ``event`` key)."""
         if end_s is not None:
             self._advance(end_s, inclusive=True)
+        if self.loop is not None and self.loop.commanded:
+            t_s = self._last.time_s if self._last is not None else (self.stats.last_s or 0.0)
+            events, orders = self.loop.shutdown(t_s)
+            if self._last is not None:  # hand every vehicle back: the uplinks act on these orders
+                self._last = dataclasses.replace(self._last, events=tuple(events), orders=orders)
+                self._publish(self.monitor.view(self._last))
         summary = SummaryEvent(self.stats.last_s, self.stats.records, self.monitor.reports, self.monitor.cycles,
                                len(self.monitor.store), len(self.monitor.lifecycle.active),
                                tuple(self.counters.as_dict().items()))
@@ -186,9 +200,17 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
 def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers: Sequence[EventConsumer], *,
              record: str | Path | None = None, duration_s: float | None = None,
              handler: ConfirmedConflictHandler | None = None,
-             stop: threading.Event | None = None, link_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run on live links until ``stop`` is set (or ``duration_s`` of wall time has passed)."""
-    clock = WallClock()
+             stop: threading.Event | None = None, link_kwargs: dict[str, Any] | None = None,
+             time_scale: float = 1.0) -> dict[str, Any]:
+    """Run on live links until ``stop`` is set (or ``duration_s`` of wall time has passed).
+
+    ``time_scale``: the daemon's clock runs that many times faster than the wall (to follow
+    a simulator run at N x real time).  With ``resolution.command`` and a fleet, the
+    command uplinks (ArduPilot on these links; PX4 through MAVSDK on
+    ``fleet.px4_connections``) are consumers of the pipeline, so they get every cycle's
+    orders and hand the vehicles back when it stops.
+    """
+    clock: WallClock | ScaledClock = WallClock() if time_scale == 1.0 else ScaledClock(time_scale)
     stop = stop or threading.Event()
     end_s = None if duration_s is None else clock.now_s() + duration_s
     with contextlib.ExitStack() as stack:
@@ -200,10 +222,12 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
                 with lock:
                     writer.write(t_s, packet)
 
-        links = stack.enter_context(LinkSet(list(urls), clock, counters, on_sent=on_sent,
-                                            **(link_kwargs or {})))
+        kwargs = {"limits_for": frozenset(config.fleet.sysids), **(link_kwargs or {})}
+        links = stack.enter_context(LinkSet(list(urls), clock, counters, on_sent=on_sent, **kwargs))
+        uplinks = list(_uplinks(config, links, clock, counters))
         # Entered after the links, so consumers stop while the links are still open.
-        pipe = stack.enter_context(Pipeline(config, counters, consumers, handler, solve_clock=time.perf_counter,
+        pipe = stack.enter_context(Pipeline(config, counters, [*consumers, *uplinks], handler,
+                                            solve_clock=time.perf_counter,
                                             recorder=on_sent if writer is not None else None))
         _log.info("listening on %s", ", ".join(urls))
         while not stop.is_set():
@@ -214,3 +238,42 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             wait = 0.5 if nxt is None else min(0.5, max(0.0, nxt - now))
             pipe.step(clock.now_s(), links.get(wait))
         return pipe.finish()
+
+
+class UplinkConsumer:
+    """A command uplink as a pipeline consumer: each cycle's orders go to it; stopping it hands back."""
+
+    def __init__(self, uplink: Any) -> None:
+        self.uplink = uplink
+
+    def start(self) -> None:
+        self.uplink.start()
+
+    def stop(self) -> None:
+        self.uplink.stop()
+
+    def __enter__(self) -> UplinkConsumer:
+        self.start()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.stop()
+
+    def on_cycle(self, view: CycleView) -> None:
+        if view.orders is not None:
+            self.uplink.apply(view.orders)
+
+
+def _uplinks(config: Config, links: LinkSet, clock: Any, counters: Counters) -> list[UplinkConsumer]:
+    if not (config.resolution.command and config.resolution.enabled and config.fleet.sysids):
+        return []
+    out = [UplinkConsumer(ArduPilotUplink(links, config.fleet.sysids, clock, counters,
+                                          rate_hz=config.fleet.command_rate_hz))]
+    if config.fleet.px4_connections:
+        from adapters.uplink_px4 import Px4Uplink
+
+        out.append(UplinkConsumer(Px4Uplink(config.fleet.sysids, list(config.fleet.px4_connections), clock,
+                                            command_rate_hz=config.fleet.command_rate_hz, counters=counters,
+                                            takeover_modes=config.fleet.takeover_modes_px4)))
+    return out

@@ -17,13 +17,17 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Protocol
 
+import numpy as np
+
 from gcs.config import Config
 from gcs.counters import Counters
 from gcs.detection import Conflicts, DetectionParams, detect
 from gcs.events import Event, TrackEvent
 from gcs.lifecycle import ActiveConflict, ConflictLifecycle, PairKey, Prediction
-from gcs.model import HeartbeatReport, PositionReport, Report, TargetReport
+from gcs.model import AckReport, HeartbeatReport, PositionReport, Report, TargetReport, vehicle_track_id
+from gcs.orders import Orders
 from gcs.tracks import TrackSnapshot, TrackStore
+from gcs.vehicles import VehicleRegistry
 from gcs.view import CycleView, TrackInfos, empty_snapshot
 
 
@@ -41,6 +45,14 @@ class ConfirmedConflictHandler(Protocol):
                      goals_m: Mapping[str, tuple[float, float]] | None = None) -> Sequence[Event]: ...
 
 
+class CycleController(Protocol):
+    """The closed loop's seam: called every cycle; returns its events and the uplink's orders."""
+
+    def on_cycle(self, time_s: float, newly_confirmed: Sequence[ActiveConflict], active: Sequence[ActiveConflict],
+                 snapshot: TrackSnapshot, goals_m: Mapping[str, tuple[float, float]],
+                 acks: Sequence[AckReport] = ()) -> tuple[list[Event], Orders]: ...
+
+
 @dataclass(frozen=True)
 class CycleResult:
     time_s: float
@@ -48,6 +60,8 @@ class CycleResult:
     snapshot: TrackSnapshot
     conflicts: Conflicts
     active: tuple[ActiveConflict, ...]
+    orders: Orders | None = None
+    goals_m: Mapping[str, tuple[float, float]] | None = None
 
 
 class Monitor:
@@ -61,6 +75,10 @@ class Monitor:
         self.lifecycle = ConflictLifecycle(det.confirm_cycles, det.update_time_change_s,
                                            det.update_distance_change_m)
         self.handler = handler
+        self.vehicles = VehicleRegistry()
+        self.controller: CycleController | None = None  # the closed loop, when gcs commands its fleet
+        self._acks: list[AckReport] = []
+        self._fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
         self._known: set[str] = set()
         self.cycles = 0
         self.reports = 0
@@ -71,8 +89,30 @@ class Monitor:
                 self.reports += 1
         elif isinstance(report, HeartbeatReport):
             self.store.ingest_heartbeat(report)
+            self.vehicles.ingest(report)
         elif isinstance(report, TargetReport):
             self.store.ingest_target(report)
+            self.vehicles.ingest(report)
+        elif isinstance(report, AckReport):
+            self._acks.append(report)
+        else:
+            self.vehicles.ingest(report)
+
+    def fleet_goals_m(self) -> dict[str, tuple[float, float]]:
+        """East/north of the goals the registry holds for the fleet (frozen while under command)."""
+        frame = self.store.frame
+        out: dict[str, tuple[float, float]] = {}
+        if frame is None:
+            return out
+        for t in self._fleet:
+            v = self.vehicles.get(t)
+            if v is None or v.goal is None:
+                continue
+            g = v.goal
+            h = self.config.station.alt_m if g.alt_m is None else g.alt_m
+            e, n, _ = frame.to_enu(np.array([g.lat_deg]), np.array([g.lon_deg]), np.array([h]))
+            out[t] = (float(e[0]), float(n[0]))
+        return out
 
     def cycle(self, now_s: float) -> CycleResult:
         snap = self.store.snapshot(now_s)
@@ -95,11 +135,18 @@ class Monitor:
         upd = self.lifecycle.update(now_s, detected, snap.dropped)
         events.extend(upd.events)
         active = tuple(self.lifecycle.active[k] for k in sorted(self.lifecycle.active))
-        if upd.newly_confirmed and self.handler is not None:
+        orders: Orders | None = None
+        goals_m: Mapping[str, tuple[float, float]] | None = None
+        if self.controller is not None:
+            goals_m = self.fleet_goals_m()
+            acks, self._acks = self._acks, []
+            loop_events, orders = self.controller.on_cycle(now_s, upd.newly_confirmed, active, snap, goals_m, acks)
+            events.extend(loop_events)
+        elif upd.newly_confirmed and self.handler is not None:
             goals = self.store.goals_m({x for c in active for x in (c.a, c.b)})
             events.extend(self.handler.on_confirmed(now_s, upd.newly_confirmed, active, snap, goals))
         self.cycles += 1
-        return CycleResult(now_s, tuple(events), snap, found, active)
+        return CycleResult(now_s, tuple(events), snap, found, active, orders, goals_m)
 
     def view(self, result: CycleResult | None, events: Sequence[Event] | None = None,
              time_s: float | None = None) -> CycleView:
@@ -120,4 +167,8 @@ class Monitor:
                          events=own if events is None else tuple(events),
                          snapshot=snap, active=active, tracks=TrackInfos(snap, self.store.info),
                          origin=self.store.frame, counters=MappingProxyType(self.counters.as_dict()),
-                         cycles=self.cycles, reports=self.reports)
+                         cycles=self.cycles, reports=self.reports,
+                         orders=None if result is None else result.orders,
+                         goals_m=MappingProxyType(dict(result.goals_m or {})) if result is not None
+                         else MappingProxyType({}),
+                         vehicles=MappingProxyType(self.vehicles.view()))

@@ -11,7 +11,7 @@ handling the view.  The run's last view carries a single
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
@@ -19,7 +19,9 @@ import numpy as np
 from gcs.events import Event, SummaryEvent
 from gcs.geodesy import LocalFrame
 from gcs.lifecycle import ActiveConflict
+from gcs.orders import OrderKind, Orders
 from gcs.tracks import TrackInfo, TrackSnapshot
+from gcs.vehicles import Vehicle
 
 NO_COUNTERS: Mapping[str, int] = MappingProxyType({})
 
@@ -97,6 +99,16 @@ class CycleView:
     counters: Mapping[str, int]
     cycles: int
     reports: int
+    orders: Orders | None = None  # the closed loop's orders for the uplink (None: gcs is not commanding)
+    goals_m: Mapping[str, tuple[float, float]] = field(default_factory=dict)  # fleet goals, station east/north
+    vehicles: Mapping[str, Vehicle] = field(default_factory=dict)  # the registry, as of this cycle
+
+    @property
+    def commanded(self) -> frozenset[str]:
+        """Track ids of the fleet vehicles under command (ordered to fly or being handed back)."""
+        if self.orders is None:
+            return frozenset()
+        return frozenset(f"sys:{s}" for s, o in self.orders.vehicles.items() if o.kind != OrderKind.LET_GO)
 
     @property
     def summary(self) -> SummaryEvent | None:

@@ -74,7 +74,9 @@ CANNED = (
         "max_horizontal_speed_mps": 15.0, "max_vertical_speed_mps": 5.0, "cycle_s": 1.0, "confirm_cycles": 3,
         "track_timeout_s": 10.0},
         # All four are ours: a confirmed conflict is planned with the seed's resolver parameters.
-        sections={"fleet": {"sysids": (1, 2, 3, 4)}, "resolver": {"step_s": 90.0, "separation_m": 1000.0}},
+        # The recorded vehicles flew on regardless: plan (advise) only, never command (resolution.command).
+        sections={"fleet": {"sysids": (1, 2, 3, 4)}, "resolution": {"command": False},
+                  "resolver": {"step_s": 90.0, "separation_m": 1000.0}},
         logs_dir=DEMO_DIR, config_dir=DEMO_DIR),  # the demo's bundled data
     CannedLog("busy", "busy.toml", None, {
         "horizontal_separation_m": 1000.0, "vertical_separation_m": 100.0, "lookahead_s": 120.0,

@@ -131,7 +131,9 @@ def gcs_config_toml(station: Station, detection: Mapping[str, float | int], comm
     lines += [f"{key} = {value!r}" for key, value in detection.items()]
     for name, table in (sections or {}).items():
         lines += ["", f"[{name}]"]
-        lines += [f"{key} = {list(value) if isinstance(value, tuple) else value!r}" for key, value in table.items()]
+        lines += [f"{key} = " + (("true" if value else "false") if isinstance(value, bool) else
+                                 repr(list(value)) if isinstance(value, tuple) else repr(value))
+                  for key, value in table.items()]
     text = "\n".join(lines) + "\n"
     load_config(text, source="generated gcs config")  # raises ConfigError on an unknown key
     return text
