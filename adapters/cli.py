@@ -39,6 +39,13 @@ def _speed(text: str) -> float | None:
     return value
 
 
+def _time_scale(text: str) -> float:
+    value = _speed(text)
+    if value is None:
+        raise argparse.ArgumentTypeError("--time-scale: expected a number > 0")
+    return value
+
+
 def _common(p: argparse.ArgumentParser, config: bool = True) -> None:
     if config:
         p.add_argument("--config", metavar="FILE", help="TOML configuration file")
@@ -74,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "on its own thread)")
     p.add_argument("--record", metavar="OUT.tlog", help="record every packet received and sent to OUT.tlog")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--time-scale", type=_time_scale, default=1.0, metavar="N",
+                   help="the daemon's clock runs N times real time, to follow a simulator run at N x "
+                   "(ArduPilot SITL --speedup N); default 1")
     _common(p)
 
     p = sub.add_parser("demo", help="replay the bundled tlog of the seed's 4-UAV scenario and show its alerts",
@@ -155,7 +165,7 @@ def _run(args: argparse.Namespace) -> int:
                       record=getattr(args, "record", None), stop=stop)
     else:
         runner.run_live(args.connect, config, counters, consumers, record=args.record,
-                        duration_s=args.duration_s, stop=stop)
+                        duration_s=args.duration_s, stop=stop, time_scale=args.time_scale)
     if counters.total():
         _log.info("input counters: %s", ", ".join(f"{k}={v}" for k, v in counters.as_dict().items()))
     return 0
