@@ -395,6 +395,7 @@ class Px4Uplink:
         self._vehicles = {s: _Vehicle(s) for s in self._fleet}
         self._orders: Orders | None = None
         self._orders_lock = threading.Lock()
+        self._refused = 0
         self._results: queue.SimpleQueue[tuple[str, int, int, str]] = queue.SimpleQueue()
         self._new_system = threading.Event()
         self._stopping = threading.Event()
@@ -445,12 +446,17 @@ class Px4Uplink:
         self.stop()
 
     def apply(self, orders: Orders) -> None:
-        """Swap in the desired state (never blocks).  Orders for systems outside the fleet are refused."""
+        """Swap in the desired state (never blocks).  Only PX4 orders are this uplink's; one for a
+        system outside the fleet is refused (logged as an error, counted under ``uplink_refused_sysid``)."""
         for sysid, order in orders.vehicles.items():
+            if order.autopilot is not Autopilot.PX4:
+                continue  # another uplink's vehicle
             if sysid not in self._fleet or order.sysid != sysid:
+                self._refused += 1
                 msg = f"PX4 uplink: refusing an order for system {order.sysid}, which is not in the fleet"
-                _log.error(msg)
-                self.counters.problem("uplink_refused_sysid", msg)
+                if self._refused <= 5 or self._refused % 1000 == 0:
+                    _log.error(msg)
+                self.counters.count("uplink_refused_sysid")
         with self._orders_lock:
             self._orders = orders
 
