@@ -5,10 +5,9 @@ are east / north / up in m/s.  Time is simulation seconds (0 = scenario start).
 A :class:`Motion` is a list of constant-velocity :class:`Leg` s; the state at any time
 is computed analytically from the leg in force, never accumulated, so it is exact.
 
-The seam for guided control (next issue): :meth:`Motion.set_velocity` replaces
-everything after ``t_s`` by one new leg from the state at ``t_s``.  A guided
-setpoint, ArduPilot's brake 3 s after the last setpoint (GUID_TIMEOUT) and its
-WPNAV_SPEED cap are policies built on it.
+This is the *analytic* model of scenario files (canned logs, :mod:`sitl_fixtures.truth`).
+The live simulator flies the same lines with acceleration limits and flight modes: see
+:mod:`sitl_fixtures.vehicle` (its physics reuses :class:`Leg` and :class:`State`).
 """
 
 from __future__ import annotations
@@ -79,6 +78,22 @@ def fly_to_goal(start_m: tuple[float, float], alt_m: float, goal_m: tuple[float,
     arrive_s = dist / speed_mps
     first = Leg(0.0, start_m[0], start_m[1], alt_m, de / dist * speed_mps, dn / dist * speed_mps, climb_mps)
     return first, Leg(arrive_s, goal_m[0], goal_m[1], alt_m + climb_mps * arrive_s, 0.0, 0.0, 0.0)
+
+
+def fly_waypoints(start_m: tuple[float, float], alt_m: float, waypoints_m: Sequence[tuple[float, float]],
+                  speed_mps: float, climb_mps: float = 0.0) -> tuple[Leg, ...]:
+    """Straight from waypoint to waypoint at ``speed_mps`` (turning instantly), then hold at the last."""
+    legs: list[Leg] = []
+    t, (e, n), z = 0.0, start_m, alt_m
+    for we, wn in waypoints_m:
+        dist = math.hypot(we - e, wn - n)
+        if dist == 0.0:
+            continue
+        legs.append(Leg(t, e, n, z, (we - e) / dist * speed_mps, (wn - n) / dist * speed_mps, climb_mps))
+        t += dist / speed_mps
+        e, n, z = we, wn, alt_m + climb_mps * t
+    legs.append(Leg(t, e, n, z, 0.0, 0.0, 0.0))
+    return tuple(legs)
 
 
 class Motion:

@@ -21,7 +21,18 @@
     heading_seed_deg = 0.0          # optional with goal_m: checked against it
     alt_m = 120.0                   # MSL at t = 0
     climb_mps = 0.0                 # optional
-    mode = "GUIDED"                 # or "AUTO"
+    mode = "GUIDED"                 # or "AUTO" (a mission to goal_m), "STABILIZE" (a pilot flying)
+
+    # optional, the live simulator only (python -m sitl_fixtures.sim):
+    autopilot = "ardupilot"         # the personality (ArduCopter); see sitl_fixtures/autopilot.py
+    mission_m = [[e, n], ...]       # instead of goal_m: AUTO through these waypoints, the last the goal
+    on_ground = false               # true: starts landed and disarmed at start_m (velocity_mps = [0, 0])
+    wpnav_speed_mps = 10.0          # WPNAV_SPEED (default max(10, speed)); wpnav_accel_mps2 = 2.5
+    ignore_commands = false         # true: ACKs mode changes, ignores setpoints (a broken autopilot)
+    link_down_s = [30.0, 60.0]      # no link in [t0, t1); [t0] alone: never back
+    pilot_takeover_s = 40.0         # a pilot switches to pilot_mode at that time ...
+    pilot_mode = "STABILIZE"        # ... (default) and flies pilot_velocity_mps (default: holds its own)
+    pilot_velocity_mps = [0.0, 3.0]
 
     [[traffic]]                     # an ADS-B target, relayed as ADSB_VEHICLE
     icao = "A1B2C3"
@@ -40,6 +51,11 @@ velocity), ``goal_m`` + ``speed_mps`` (fly to the goal, then hold) or
 ``heading_seed_deg`` + ``speed_mps`` (constant velocity along a heading measured
 counter-clockwise from east, as in the seed paper).  An unknown key, a missing key or a
 bad value raises :class:`~gcs.errors.ScenarioError` naming the key and the file.
+
+The analytic model (:meth:`MotionSpec.legs`: canned logs, :mod:`sitl_fixtures.truth`) flies
+straight lines at constant speed and stops dead at the goal; the live simulator flies the same
+lines with acceleration limits (:mod:`sitl_fixtures.vehicle`), so the two agree until a vehicle
+nears a waypoint or is commanded.  ``on_ground`` and the fault switches exist only live.
 """
 
 from __future__ import annotations
@@ -54,9 +70,15 @@ from typing import Any
 
 from gcs.errors import ScenarioError
 from gcs.model import adsb_track_id, vehicle_track_id
-from sitl_fixtures.motion import Leg, constant_velocity, fly_to_goal
+from sitl_fixtures.motion import Leg, constant_velocity, fly_to_goal, fly_waypoints
 
-MODES = {"GUIDED": 4, "AUTO": 3}  # ArduCopter custom_mode numbers
+MODES = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}  # ArduCopter custom_mode
+#: Per autopilot personality: the modes a scenario vehicle may start in, the modes a pilot may
+#: take it to (the first is the default ``pilot_mode``) and the mode that flies a mission.
+AUTOPILOTS = ("ardupilot",)
+START_MODES: dict[str, tuple[str, ...]] = {"ardupilot": ("GUIDED", "AUTO", "STABILIZE")}
+PILOT_MODES: dict[str, tuple[str, ...]] = {"ardupilot": ("STABILIZE", "LOITER", "RTL", "LAND", "GUIDED", "AUTO")}
+MISSION_MODES: dict[str, str] = {"ardupilot": "AUTO"}
 ALTITUDE_TYPES = ("pressure", "geometric")  # ADSB_ALTITUDE_TYPE 0 / 1
 FLAG_NAMES = ("coords", "altitude", "heading", "velocity", "callsign", "squawk", "vertical_velocity")
 DEFAULT_START_UNIX_S = 1_700_000_000.0
@@ -82,9 +104,17 @@ class MotionSpec:
     velocity_mps: tuple[float, float] | None = None  # constant velocity ...
     goal_m: tuple[float, float] | None = None  # ... or fly to goal_m at speed_mps, then hold
     speed_mps: float | None = None
+    via_m: tuple[tuple[float, float], ...] = ()  # waypoints before goal_m (scenario key mission_m)
+
+    @property
+    def waypoints_m(self) -> tuple[tuple[float, float], ...]:
+        """Every waypoint in order, the goal last (empty without a goal)."""
+        return () if self.goal_m is None else (*self.via_m, self.goal_m)
 
     def legs(self) -> tuple[Leg, ...]:
         if self.goal_m is not None and self.speed_mps is not None:
+            if self.via_m:
+                return fly_waypoints(self.start_m, self.alt_m, self.waypoints_m, self.speed_mps, self.climb_mps)
             return fly_to_goal(self.start_m, self.alt_m, self.goal_m, self.speed_mps, self.climb_mps)
         assert self.velocity_mps is not None
         return constant_velocity(self.start_m, self.alt_m, self.velocity_mps, self.climb_mps)
@@ -95,6 +125,16 @@ class VehicleSpec:
     sysid: int
     motion: MotionSpec
     mode: str = "GUIDED"
+    # the live simulator only
+    autopilot: str = "ardupilot"
+    on_ground: bool = False
+    wpnav_speed_mps: float | None = None  # None: max(10 m/s, the scenario speed)
+    wpnav_accel_mps2: float | None = None  # None: 2.5 m/s²
+    ignore_commands: bool = False
+    link_down_s: tuple[float, float | None] | None = None  # [t0, t1); t1 None: never back
+    pilot_takeover_s: float | None = None
+    pilot_mode: str = "STABILIZE"
+    pilot_velocity_mps: tuple[float, float] | None = None  # None: the pilot holds its velocity
 
     @property
     def track_id(self) -> str:
@@ -134,11 +174,13 @@ class Scenario:
 
 
 _MOTION_KEYS = ("start_m", "velocity_mps", "goal_m", "speed_mps", "heading_seed_deg", "alt_m", "climb_mps")
+_LIVE_KEYS = ("autopilot", "mission_m", "on_ground", "wpnav_speed_mps", "wpnav_accel_mps2", "ignore_commands",
+              "link_down_s", "pilot_takeover_s", "pilot_mode", "pilot_velocity_mps")
 _KEYS = {
     "(file)": ("scenario", "station", "vehicle", "traffic"),
     "scenario": ("name", "description", "duration_s", "start_unix_s"),
     "station": ("lat_deg", "lon_deg", "alt_m"),
-    "vehicle": ("sysid", "mode", *_MOTION_KEYS),
+    "vehicle": ("sysid", "mode", *_MOTION_KEYS, *_LIVE_KEYS),
     "traffic": ("icao", "callsign", "altitude_type", "emitter_type", "squawk", "tslc_s", "invalid_flags",
                 *_MOTION_KEYS),
 }
@@ -212,6 +254,35 @@ class _Table:
             self.fail(key, f"expected [east, north], two finite numbers, got {value!r}")
         return float(value[0]), float(value[1])
 
+    def flag(self, key: str, default: bool = False) -> bool:
+        value = self._get(key, default)
+        if not isinstance(value, bool):
+            self.fail(key, f"expected true or false, got {value!r}")
+        return bool(value)
+
+    def points(self, key: str) -> tuple[tuple[float, float], ...] | None:
+        value = self._get(key, None)
+        if value is None:
+            return None
+        if (not isinstance(value, list) or not value
+                or not all(isinstance(p, list) and len(p) == 2 and all(
+                    isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in p)
+                    for p in value)):
+            self.fail(key, f"expected [[east, north], ...], at least one pair of finite numbers, got {value!r}")
+        return tuple((float(p[0]), float(p[1])) for p in value)
+
+    def window(self, key: str) -> tuple[float, float | None] | None:
+        value = self._get(key, None)
+        if value is None:
+            return None
+        if (not isinstance(value, list) or len(value) not in (1, 2)
+                or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                           and v >= 0.0 for v in value)):
+            self.fail(key, f"expected [t0_s] or [t0_s, t1_s], times >= 0, got {value!r}")
+        if len(value) == 2 and value[1] <= value[0]:
+            self.fail(key, f"t1_s must be after t0_s, got {value!r}")
+        return float(value[0]), (float(value[1]) if len(value) == 2 else None)
+
     def names(self, key: str, allowed: Sequence[str]) -> frozenset[str]:
         value = self._get(key, [])
         if not isinstance(value, list) or not all(isinstance(v, str) and v in allowed for v in value):
@@ -224,6 +295,11 @@ def _motion(t: _Table) -> MotionSpec:
     climb = t.num("climb_mps", 0.0, lo=-100.0, hi=100.0)
     velocity = t.pair("velocity_mps", None)
     goal = t.pair("goal_m", None)
+    mission = t.points("mission_m") if t.has("mission_m") else None
+    if mission is not None:
+        if goal is not None:
+            t.fail("mission_m", "give either goal_m or mission_m, not both")
+        goal = mission[-1]
     heading = t.num("heading_seed_deg") if t.has("heading_seed_deg") else None
     speed = t.num("speed_mps", positive=True) if t.has("speed_mps") else None
     assert start is not None
@@ -241,21 +317,50 @@ def _motion(t: _Table) -> MotionSpec:
         assert heading is not None
         rad = math.radians(heading)  # counter-clockwise from east
         return MotionSpec(start, alt, climb, velocity_mps=(speed * math.cos(rad), speed * math.sin(rad)))
-    if goal == start:
-        t.fail("goal_m", "equals start_m")
+    via = mission[:-1] if mission is not None else ()
+    first = via[0] if via else goal
+    if first == start:
+        t.fail("mission_m" if mission is not None else "goal_m", "equals start_m")
+    if any(a == b for a, b in zip(mission or (), (mission or ())[1:], strict=False)):
+        t.fail("mission_m", "two consecutive waypoints are the same")
     if heading is not None:
-        implied = math.degrees(math.atan2(goal[1] - start[1], goal[0] - start[0]))
+        implied = math.degrees(math.atan2(first[1] - start[1], first[0] - start[0]))
         off = (heading - implied + 180.0) % 360.0 - 180.0
         if abs(off) > _HEADING_TOLERANCE_DEG:
             t.fail("heading_seed_deg", f"{heading} disagrees with start_m -> goal_m ({implied:.3f}, "
                                        "counter-clockwise from east)")
-    return MotionSpec(start, alt, climb, goal_m=goal, speed_mps=speed)
+    return MotionSpec(start, alt, climb, goal_m=goal, speed_mps=speed, via_m=via)
 
 
 def _vehicle(t: _Table) -> VehicleSpec:
     sysid = t.integer("sysid", lo=1, hi=255)
-    mode = t.text("mode", "GUIDED", choices=tuple(MODES))
-    return VehicleSpec(sysid, _motion(t), mode)
+    autopilot = t.text("autopilot", AUTOPILOTS[0], choices=AUTOPILOTS)
+    mode = t.text("mode", START_MODES[autopilot][0], choices=START_MODES[autopilot])
+    motion = _motion(t)
+    mission_mode = MISSION_MODES[autopilot]
+    if motion.via_m and mode != mission_mode:
+        t.fail("mission_m", f"needs mode = {mission_mode!r} (a mission is flown in {mission_mode})")
+    on_ground = t.flag("on_ground")
+    if on_ground:
+        if motion.velocity_mps is not None and motion.velocity_mps != (0.0, 0.0):
+            t.fail("velocity_mps", "an on_ground vehicle starts still: give [0.0, 0.0] or a goal in "
+                                   f"mode {mission_mode!r}")
+        if motion.goal_m is not None and mode != mission_mode:
+            t.fail("goal_m", f"an on_ground vehicle flies a goal as a mission: needs mode = {mission_mode!r}")
+    speed = t.num("wpnav_speed_mps", positive=True) if t.has("wpnav_speed_mps") else None
+    accel = t.num("wpnav_accel_mps2", positive=True) if t.has("wpnav_accel_mps2") else None
+    pilot_t = t.num("pilot_takeover_s", lo=0.0) if t.has("pilot_takeover_s") else None
+    pilot_modes = PILOT_MODES[autopilot]
+    pilot_mode = t.text("pilot_mode", pilot_modes[0], choices=pilot_modes)
+    pilot_velocity = t.pair("pilot_velocity_mps", None)
+    if pilot_t is None:
+        for key in ("pilot_mode", "pilot_velocity_mps"):
+            if t.has(key):
+                t.fail(key, "needs pilot_takeover_s")
+    return VehicleSpec(sysid, motion, mode, autopilot=autopilot, on_ground=on_ground, wpnav_speed_mps=speed,
+                       wpnav_accel_mps2=accel, ignore_commands=t.flag("ignore_commands"),
+                       link_down_s=t.window("link_down_s"), pilot_takeover_s=pilot_t, pilot_mode=pilot_mode,
+                       pilot_velocity_mps=pilot_velocity)
 
 
 def _traffic(t: _Table) -> TrafficSpec:
@@ -326,6 +431,8 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, tuple | list | frozenset):
@@ -339,9 +446,29 @@ def _motion_items(m: MotionSpec) -> list[tuple[str, Any]]:
     items: list[tuple[str, Any]] = [("start_m", m.start_m)]
     if m.velocity_mps is not None:
         items.append(("velocity_mps", m.velocity_mps))
+    elif m.via_m:
+        items += [("mission_m", m.waypoints_m), ("speed_mps", m.speed_mps)]
     else:
         items += [("goal_m", m.goal_m), ("speed_mps", m.speed_mps)]
     return [*items, ("alt_m", m.alt_m), ("climb_mps", m.climb_mps)]
+
+
+def _live_items(v: VehicleSpec) -> list[tuple[str, Any]]:
+    """The live-only keys that differ from their defaults."""
+    items: list[tuple[str, Any]] = []
+    if v.autopilot != AUTOPILOTS[0]:
+        items.append(("autopilot", v.autopilot))
+    for key in ("on_ground", "ignore_commands"):
+        if getattr(v, key):
+            items.append((key, True))
+    for key in ("wpnav_speed_mps", "wpnav_accel_mps2", "pilot_takeover_s", "pilot_velocity_mps"):
+        if getattr(v, key) is not None:
+            items.append((key, getattr(v, key)))
+    if v.link_down_s is not None:
+        items.append(("link_down_s", [t for t in v.link_down_s if t is not None]))
+    if v.pilot_takeover_s is not None:
+        items.append(("pilot_mode", v.pilot_mode))
+    return items
 
 
 def scenario_to_toml(s: Scenario) -> str:
@@ -352,7 +479,7 @@ def scenario_to_toml(s: Scenario) -> str:
         ("[station]", [("lat_deg", s.station.lat_deg), ("lon_deg", s.station.lon_deg),
                        ("alt_m", s.station.alt_m)]),
     ]
-    tables += [("[[vehicle]]", [("sysid", v.sysid), ("mode", v.mode), *_motion_items(v.motion)])
+    tables += [("[[vehicle]]", [("sysid", v.sysid), ("mode", v.mode), *_motion_items(v.motion), *_live_items(v)])
                for v in s.vehicles]
     tables += [("[[traffic]]", [("icao", f"{t.icao:06X}"), ("callsign", t.callsign),
                                 ("altitude_type", t.altitude_type), ("emitter_type", t.emitter_type),

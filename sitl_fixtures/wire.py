@@ -154,3 +154,36 @@ class Packer:
         buf = bytes(msg.pack(self._mav))
         self._mav.seq = (self._mav.seq + 1) % 256
         return buf
+
+
+# ---- the live simulator's further messages (canned logs use none of these) ----------------
+
+#: ArduCopter's POSITION_TARGET_GLOBAL_INT type_mask (GCS_MAVLink_Copter.cpp): velocity,
+#: acceleration, yaw and yaw rate ignored, plus the top four bits set.
+ARDUPILOT_TARGET_MASK = POSITION_TARGET_MASK | 0xF000
+PARAM_INDEX_NONE = 0xFFFF  # PARAM_VALUE.param_index of an unsolicited value (-1 as uint16)
+
+
+def target_global_int(g: Geo, time_boot_s: float, frame: int = mavlink.MAV_FRAME_GLOBAL,
+                      type_mask: int = ARDUPILOT_TARGET_MASK) -> mavlink.MAVLink_position_target_global_int_message:
+    """A position target at ``g`` (altitude above MSL, in metres) as ArduCopter sends it:
+    frame MAV_FRAME_GLOBAL, the target's own altitude."""
+    return mavlink.MAVLink_position_target_global_int_message(
+        round(time_boot_s * 1000.0) & 0xFFFFFFFF, frame, type_mask, round(g.lat_deg * 1e7), round(g.lon_deg * 1e7),
+        g.alt_m, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def param_value(name: str, value: float, param_type: int, count: int,
+                index: int) -> mavlink.MAVLink_param_value_message:
+    """PARAM_VALUE; ``index`` -1 (sent as 65535) for a value not asked for by index."""
+    return mavlink.MAVLink_param_value_message(name.encode("ascii"), float(value), param_type, count,
+                                               PARAM_INDEX_NONE if index < 0 else index)
+
+
+def extended_sys_state(landed_state: int) -> mavlink.MAVLink_extended_sys_state_message:
+    return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed_state)
+
+
+def mission_ack(target_system: int, target_component: int, result: int,
+                mission_type: int = 0) -> mavlink.MAVLink_mission_ack_message:
+    return mavlink.MAVLink_mission_ack_message(target_system, target_component, result, mission_type)

@@ -24,14 +24,14 @@ from gcs.geodesy import LocalFrame
 from gcs.model import TargetReport
 from sitl_fixtures.motion import Motion
 from sitl_fixtures.scenario import load_scenario
-from sitl_fixtures.wire import POSITION_TARGET_MASK
+from sitl_fixtures.wire import ARDUPILOT_TARGET_MASK
 
 REPO = Path(__file__).resolve().parents[1]
 HEADON = REPO / "sitl_fixtures" / "scenarios" / "headon.toml"
 GCS_SYSID, GCS_COMPID = 245, 190
 WAIT_S = 10.0  # generous upper bound for anything to arrive (a failure, not a measurement)
 
-# Three vehicles (one climbing, one parked) and two targets, one of them with invalid fields.
+# Three vehicles (one climbing, one hovering) and two targets, one of them with invalid fields.
 LIVE_SCENARIO = """
 [scenario]
 name = "live-test"
@@ -56,8 +56,7 @@ mode = "AUTO"
 [[vehicle]]
 sysid = 9
 start_m = [0.0, 0.0]
-goal_m = [0.0, 0.001]
-speed_mps = 1.0
+velocity_mps = [0.0, 0.0]
 alt_m = 410.0
 [[traffic]]
 icao = "A1B2C3"
@@ -225,8 +224,10 @@ def test_interval_default_stop_and_unsupported(live_scenario: Path) -> None:
         assert not [m for m in drain(conn, 1.0) if m.get_type() == "GLOBAL_POSITION_INT"]
         assert request(conn, 8, gpi, -5).result == mavlink.MAV_RESULT_DENIED
         assert request(conn, 8, mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000).result == mavlink.MAV_RESULT_UNSUPPORTED
-        ack = request(conn, 8, 0, 0, command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
-        assert (ack.command, ack.result) == (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_UNSUPPORTED)
+        ack = request(conn, 8, 0, 0, command=mavlink.MAV_CMD_DO_DIGICAM_CONTROL)
+        assert (ack.command, ack.result) == (mavlink.MAV_CMD_DO_DIGICAM_CONTROL, mavlink.MAV_RESULT_UNSUPPORTED)
+        ack = request(conn, 8, 0, 0, command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM)  # disarm in the air: refused
+        assert (ack.command, ack.result) == (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_FAILED)
         conn.close()
 
 
@@ -255,7 +256,9 @@ def test_global_position_int_matches_the_scenario_through_geodesy(live_scenario:
     assert (parked.vx, parked.vy, parked.hdg) == (0, 0, 65535)  # still: heading unknown
 
 
-def test_position_target_only_from_guided_vehicles_with_a_goal(tmp_path: Path) -> None:
+def test_position_target_only_while_flying_to_a_point(tmp_path: Path) -> None:
+    """As ArduCopter: GUIDED with a position target and AUTO flying a waypoint report it (frame GLOBAL,
+    the target's own altitude); GUIDED under velocity control reports none."""
     path = tmp_path / "goals.toml"
     path.write_text(GOALS_SCENARIO)
     s = load_scenario(path)
@@ -266,21 +269,23 @@ def test_position_target_only_from_guided_vehicles_with_a_goal(tmp_path: Path) -
         assert not [m for m in drain(conn, 1.0) if m.get_type() == "POSITION_TARGET_GLOBAL_INT"]  # not until asked
         for sysid in (1, 2, 3):  # every vehicle accepts the request ...
             assert request(conn, sysid, TARGET, 250_000 if sysid == 1 else 0).result == mavlink.MAV_RESULT_ACCEPTED
-        msgs = collect(conn, of_type("POSITION_TARGET_GLOBAL_INT"), 8)
+        msgs = collect(conn, of_type("POSITION_TARGET_GLOBAL_INT"), 10)
         msgs += [m for m in drain(conn, 1.5) if m.get_type() == "POSITION_TARGET_GLOBAL_INT"]
         conn.close()
-    assert {m.get_srcSystem() for m in msgs} == {1}  # ... but only a GUIDED vehicle with a goal has one
-    stamps = [m.time_boot_ms for m in msgs]
+    assert {m.get_srcSystem() for m in msgs} == {1, 2}  # ... but the one on a velocity has no target
+    stamps = [m.time_boot_ms for m in msgs if m.get_srcSystem() == 1]
     assert [b - a for a, b in itertools.pairwise(stamps)] == [250] * (len(stamps) - 1)
-    motion = Motion(s.vehicles[0].motion.legs())
     translate = Translator(InputConfig(), Counters()).translate
+    # the goal at the altitude it is reached at: sys 1 climbs 1 m/s for 2236 m at 8 m/s
+    goals = {1: (1200.0, -700.0, 100.0 + math.hypot(2000.0, 1000.0) / 8.0), 2: (500.0, 500.0, 150.0)}
     for m in msgs:
-        assert (m.coordinate_frame, m.type_mask) == (mavlink.MAV_FRAME_GLOBAL_INT, POSITION_TARGET_MASK)
-        assert abs(m.alt - motion.state_at(m.time_boot_ms / 1000.0).alt_m) < 1e-3  # the vehicle's, climbing
+        assert (m.coordinate_frame, m.type_mask) == (mavlink.MAV_FRAME_GLOBAL, ARDUPILOT_TARGET_MASK)
         report = translate(m, 0.0)
-        assert isinstance(report, TargetReport) and report.track_id == "sys:1" and report.alt_m == m.alt
+        sysid = m.get_srcSystem()
+        assert isinstance(report, TargetReport) and report.track_id == f"sys:{sysid}" and report.alt_m == m.alt
         east, north, _ = frame.to_enu(report.lat_deg, report.lon_deg, m.alt)
-        assert abs(east - 1200.0) < 0.02 and abs(north + 700.0) < 0.02
+        ge, gn, galt = goals[sysid]
+        assert abs(east - ge) < 0.02 and abs(north - gn) < 0.02 and abs(m.alt - galt) < 1e-3
 
 
 def _on_track(frame: LocalFrame, m: mavlink.MAVLink_message, motion: Motion) -> tuple[float, float]:
