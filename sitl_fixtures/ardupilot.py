@@ -42,7 +42,8 @@ Commands (COMMAND_LONG and COMMAND_INT), answered with COMMAND_ACK to the sender
 message (ACK command 11), COMPONENT_ARM_DISARM (arm on the ground in STABILIZE / GUIDED /
 LOITER; disarm on the ground; disarming in the air is FAILED, even forced: simplified),
 NAV_TAKEOFF, DO_CHANGE_SPEED (param2 m/s, GUIDED / AUTO / RTL), MISSION_START,
-DO_SET_MISSION_CURRENT, NAV_RETURN_TO_LAUNCH, NAV_LAND, REQUEST_AUTOPILOT_CAPABILITIES;
+DO_SET_MISSION_CURRENT, NAV_RETURN_TO_LAUNCH, NAV_LAND (the simulator itself answers
+SET_MESSAGE_INTERVAL, REQUEST_MESSAGE and REQUEST_AUTOPILOT_CAPABILITIES);
 anything else UNSUPPORTED.  MISSION_SET_CURRENT answers with MISSION_CURRENT.
 
 Parameters (PARAM_* through :class:`~sitl_fixtures.autopilot.ParamTable`): SYSID_THISMAV,
@@ -70,7 +71,6 @@ MODE_NAMES = {number: name for name, number in MODES.items()}
 #: Modes flown by the position controller (base_mode GUIDED_ENABLED while flying).
 POSITION_MODES = frozenset({"AUTO", "GUIDED", "LOITER", "RTL", "LAND"})
 ARMABLE_MODES = frozenset({"STABILIZE", "GUIDED", "LOITER"})
-MISSION_READY_S = 2.0  # mission uploads are refused (NO_SPACE) for this long after boot
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2 that forces
 LANDED_M = 0.01  # within this of the ground, slow and descending-or-still: landed
 ARRIVED_M = 0.05  # a vertical target (takeoff) is reached within this
@@ -160,7 +160,7 @@ class ArduCopter(Autopilot):
         self.nav_target: Point | None = None
         self.reached_s: float | None = None
         self.server = MissionServer(lambda: self.items, self._check_item, self._install, lambda: self.cur,
-                                    busy_until_s=MISSION_READY_S)
+                                    busy_until_s=world.mission_ready_s)
         self._setup(spec)
         self.emit("mode", 0.0, mode=spec.mode, by="scenario")
 
@@ -617,11 +617,6 @@ class ArduCopter(Autopilot):
             return ACK if self.set_mode("RTL", t_s, state, "command") else int(mavlink.MAV_RESULT_FAILED)
         if cmd == mavlink.MAV_CMD_NAV_LAND:
             return ACK if self.set_mode("LAND", t_s, state, "command") else int(mavlink.MAV_RESULT_FAILED)
-        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            version = self.message(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, t_s)
-            assert version is not None
-            reply(version)
-            return ACK
         return int(mavlink.MAV_RESULT_UNSUPPORTED)
 
     def _setpoint(self, msg: mavlink.MAVLink_message, t_s: float, state: State) -> bool:

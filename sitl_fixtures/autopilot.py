@@ -49,12 +49,14 @@ Point = tuple[float, float, float]  # east, north (m), altitude MSL (m)
 
 @dataclass(frozen=True)
 class World:
-    """What every autopilot of one run shares: the local frame, the station, the scenario's length."""
+    """What every autopilot of one run shares: the local frame, the station, the scenario's length, and how
+    long after boot mission uploads are refused (``--mission-ready-s``)."""
 
     frame: LocalFrame
     station: Station
     duration_s: float
     tick_s: float
+    mission_ready_s: float = 2.0
 
 
 @dataclass(frozen=True, slots=True)

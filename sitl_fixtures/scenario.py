@@ -338,7 +338,7 @@ def _vehicle(t: _Table) -> VehicleSpec:
     mode = t.text("mode", START_MODES[autopilot][0], choices=START_MODES[autopilot])
     motion = _motion(t)
     mission_mode = MISSION_MODES[autopilot]
-    if motion.via_m and mode != mission_mode:
+    if t.has("mission_m") and mode != mission_mode:
         t.fail("mission_m", f"needs mode = {mission_mode!r} (a mission is flown in {mission_mode})")
     on_ground = t.flag("on_ground")
     if on_ground:

@@ -8,7 +8,7 @@ prints one line on stdout, e.g.::
 
 ``tcp=``/``udpin=`` give the ports listened on (``0`` on the command line picks a free
 one), ``udpout=`` the local port it sends from, ``tcp-base=`` one port per vehicle in
-scenario order.  ``start_unix_s`` is the wall time of sim time 0.  ``--truth-out PATH``
+scenario order, ``udpout-base=HOST:P0@L0,P1@L1,...`` each vehicle's destination and own port.  ``start_unix_s`` is the wall time of sim time 0.  ``--truth-out PATH``
 writes the run's exact truth as JSON lines (:mod:`sitl_fixtures.truthlog`), the input of
 the independent referee (:mod:`sitl_fixtures.referee`).
 
@@ -41,7 +41,8 @@ What the simulator does itself, for every personality:
   asked with ``--adsb-on-request``;
 * ``--tcp`` serves one client at a time and waits for the next when it drops;
   ``--tcp-base PORT`` listens on PORT + 10·i for vehicle i alone (several SITL
-  instances); ``--udpin`` answers whoever last sent to it;
+  instances); ``--udpout-base HOST:PORT``: vehicle i alone sends from its own UDP socket to
+  PORT + i (PX4 SITL's 14540 + i, for MAVSDK); ``--udpin`` answers whoever last sent to it;
 * scenario faults: ``link_down_s = [t0, t1]``: the vehicle's own TCP port (``--tcp-base``)
   drops its client at t0 and refuses connections until t1; on shared links the vehicle
   neither sends nor receives in [t0, t1) (t1 absent: never back); ``pilot_takeover_s``: at
@@ -183,8 +184,9 @@ class Link:
 class UdpLink(Link):
     """UDP: sends to a fixed peer (``--udpout``) or to whoever last sent to it (``--udpin``)."""
 
-    def __init__(self, sim: Simulator, sock: socket.socket, peer: tuple[str, int] | None, kind: str) -> None:
-        super().__init__(sim, kind, range(len(sim.vehicles)), relay=True)
+    def __init__(self, sim: Simulator, sock: socket.socket, peer: tuple[str, int] | None, kind: str,
+                 vehicles: Sequence[int] | None = None, relay: bool = True) -> None:
+        super().__init__(sim, kind, range(len(sim.vehicles)) if vehicles is None else vehicles, relay=relay)
         self.sock, self.peer, self._fixed = sock, peer, peer is not None
         self.port = sock.getsockname()[1]
         sock.setblocking(False)
@@ -322,14 +324,15 @@ class Simulator:
     """The fleet, its links, the physics ticks and the emission schedule; :meth:`run` is the event loop."""
 
     def __init__(self, scenario: Scenario, *, time_scale: float = 1.0, adsb_on_request: bool = False,
-                 monotonic: Callable[[], float] = time.monotonic, truth_out: str | Path | None = None) -> None:
+                 monotonic: Callable[[], float] = time.monotonic, truth_out: str | Path | None = None,
+                 mission_ready_s: float = 2.0) -> None:
         if time_scale <= 0.0:
             raise ValueError("time_scale must be > 0")
         self.scenario = scenario
         self.time_scale = time_scale
         self.adsb_on_request = adsb_on_request
         self.frame = wire.station_frame(scenario.station)
-        world = World(self.frame, scenario.station, scenario.duration_s, TICK_S)
+        world = World(self.frame, scenario.station, scenario.duration_s, TICK_S, mission_ready_s)
         self.vehicles: list[SimVehicle] = []
         for spec in scenario.vehicles:
             autopilot = build(spec, world)
@@ -501,12 +504,15 @@ class Simulator:
     def _dispatch(self, link: Link, i: int, msg: mavlink.MAVLink_message, now: float) -> bool | None:
         kind = msg.get_type()
         reply = link.sender(i)
-        if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command in (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                                                                        mavlink.MAV_CMD_REQUEST_MESSAGE):
+        if kind in ("COMMAND_LONG", "COMMAND_INT") and msg.command in (
+                mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             if msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
                 result = self.set_interval(link, i, int(msg.param1), msg.param2)
-            else:
+            elif msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
                 result = self._request_message(link, i, int(msg.param1), now)
+            else:
+                result = self._request_message(link, i, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now)
             reply(wire.command_ack(msg.command, result, msg.get_srcSystem(), msg.get_srcComponent()))
             return result == mavlink.MAV_RESULT_ACCEPTED
         if kind == "REQUEST_DATA_STREAM":
@@ -655,7 +661,8 @@ def _host_port(text: str) -> tuple[str, int]:
 
 
 def open_links(sim: Simulator, *, bind: str = "127.0.0.1", udpout: Sequence[tuple[str, int]] = (),
-               udpin: Sequence[int] = (), tcp: Sequence[int] = (), tcp_base: int | None = None) -> list[str]:
+               udpin: Sequence[int] = (), tcp: Sequence[int] = (), tcp_base: int | None = None,
+               udpout_base: tuple[str, int] | None = None) -> list[str]:
     """Open the requested transports on ``sim``; returns the READY tokens that describe them."""
     tokens: list[str] = []
     for host, port in udpout:
@@ -663,6 +670,13 @@ def open_links(sim: Simulator, *, bind: str = "127.0.0.1", udpout: Sequence[tupl
         tokens.append(f"udpout={host}:{port}@{link.port}")
     for port in udpin:
         tokens.append(f"udpin={sim.add_link(UdpLink(sim, _udp(bind, port), None, 'udpin')).port}")
+    if udpout_base is not None:
+        host, base = udpout_base
+        pairs = []
+        for i in range(len(sim.vehicles)):
+            link = sim.add_link(UdpLink(sim, _udp(bind, 0), (host, base + i), "udpout-base", [i], relay=i == 0))
+            pairs.append(f"{base + i}@{link.port}")
+        tokens.append(f"udpout-base={host}:" + ",".join(pairs))
     everyone = range(len(sim.vehicles))
     for port in tcp:
         tokens.append(f"tcp={sim.add_link(TcpLink(sim, _listen_tcp(bind, port), everyone, True, 'tcp')).port}")
@@ -686,29 +700,35 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="TCP server, one client at a time, all vehicles; 0 = pick a free port")
     ap.add_argument("--tcp-base", type=int, metavar="PORT",
                     help="one TCP server per vehicle, vehicle i on PORT + 10*i (0 = free ports)")
+    ap.add_argument("--udpout-base", type=_host_port, metavar="HOST:PORT",
+                    help="one UDP link per vehicle: vehicle i sends from its own socket to HOST:PORT+i "
+                         "(PX4 SITL style, e.g. 127.0.0.1:14540 for MAVSDK)")
     ap.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     ap.add_argument("--time-scale", type=float, default=1.0, help="sim seconds per wall second")
     ap.add_argument("--duration-s", type=float, help="stop after this much sim time (default: run until signalled)")
     ap.add_argument("--adsb-on-request", action="store_true",
                     help="relay ADS-B traffic only once asked with SET_MESSAGE_INTERVAL(246)")
+    ap.add_argument("--mission-ready-s", type=float, default=2.0, metavar="S",
+                    help="mission uploads are refused (MISSION_ACK NO_SPACE) for this much sim time after boot")
     ap.add_argument("--truth-out", metavar="PATH",
                     help="write the run's exact truth as JSON lines (header, per-tick states, events)")
     ap.add_argument("--log-level", default="INFO")
     a = ap.parse_args(argv)
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
-    if not (a.udpout or a.udpin or a.tcp or a.tcp_base is not None):
-        ap.error("give at least one of --udpout, --udpin, --tcp, --tcp-base")
+    if not (a.udpout or a.udpin or a.tcp or a.tcp_base is not None or a.udpout_base is not None):
+        ap.error("give at least one of --udpout, --udpin, --tcp, --tcp-base, --udpout-base")
     if a.time_scale <= 0.0:
         ap.error("--time-scale must be > 0")
     try:
         scenario = load_scenario(a.scenario)
         try:
             sim = Simulator(scenario, time_scale=a.time_scale, adsb_on_request=a.adsb_on_request,
-                            truth_out=a.truth_out)
+                            truth_out=a.truth_out, mission_ready_s=a.mission_ready_s)
         except OSError as exc:
             raise GcsError(f"writing the truth to {a.truth_out}", str(exc)) from None
         try:
-            tokens = open_links(sim, bind=a.bind, udpout=a.udpout, udpin=a.udpin, tcp=a.tcp, tcp_base=a.tcp_base)
+            tokens = open_links(sim, bind=a.bind, udpout=a.udpout, udpin=a.udpin, tcp=a.tcp, tcp_base=a.tcp_base,
+                                udpout_base=a.udpout_base)
         except GcsError:
             sim.close()
             raise
