@@ -1,12 +1,18 @@
 """Fixtures: a multi-vehicle MAVLink simulator (like ArduPilot SITL), its scenarios,
 canned tlogs recorded from it, random encounters and analytic ground truth.
 
-* :mod:`sitl_fixtures.motion`     piecewise-linear vehicle model (``state_at(t)``, ``set_velocity``)
+* :mod:`sitl_fixtures.motion`     the analytic piecewise-linear model of scenarios (``state_at(t)``)
 * :mod:`sitl_fixtures.scenario`   strict TOML scenario loader and writer
 * :mod:`sitl_fixtures.truth`      exact conflict intervals of every pair of tracks
 * :mod:`sitl_fixtures.wire`       the MAVLink messages a simulated vehicle sends
 * :mod:`sitl_fixtures.record`     scenario -> tlog / truth JSON / gcs config, in virtual time
-* :mod:`sitl_fixtures.sim`        the live simulator process (UDP, TCP, one TCP port per vehicle)
+* :mod:`sitl_fixtures.sim`        the live simulator process (UDP, TCP, one port per vehicle; --truth-out)
+* :mod:`sitl_fixtures.vehicle`    its physics: 0.05 s ticks, acceleration-limited velocity, exact tracks
+* :mod:`sitl_fixtures.autopilot`  the personality interface (one vehicle's flight software), ParamTable
+* :mod:`sitl_fixtures.ardupilot`  the ArduCopter personality (modes, commands, missions, GUIDED, params)
+* :mod:`sitl_fixtures.mission`    the MAVLink mission protocol, vehicle side
+* :mod:`sitl_fixtures.truthlog`   the live run's truth as JSON lines
+* :mod:`sitl_fixtures.referee`    judges a truth file (exact min separation, arrivals, modes, commands)
 * :mod:`sitl_fixtures.encounters` random straight-line encounters with their truth
 * :mod:`sitl_fixtures.make_logs`  regenerates the canned logs in ``sitl_fixtures/logs/``
 
