@@ -18,7 +18,8 @@ mission built from a scenario flies exactly the scenario's lines, not their degE
 * download: MISSION_REQUEST_LIST → MISSION_COUNT to the sender → MISSION_REQUEST_INT (or
   MISSION_REQUEST) → MISSION_ITEM_INT (or MISSION_ITEM); a seq out of range is answered
   MISSION_ACK INVALID_SEQUENCE; the client's closing MISSION_ACK is taken silently;
-* MISSION_CLEAR_ALL → MISSION_ACK(ACCEPTED), the mission cut back to what ``clear`` leaves;
+* MISSION_CLEAR_ALL (or an upload of 0 items) → MISSION_ACK(ACCEPTED), the mission cut back to
+  its first ``keep_on_clear`` items (1: ArduPilot's home at seq 0; 0 for an autopilot without);
 * only ``mission_type`` MISSION (0): fence and rally transfers are answered UNSUPPORTED.
 
 What an item means (frames, commands) is the vehicle's business: ``check`` validates each
@@ -97,9 +98,10 @@ class MissionServer:
 
     def __init__(self, items: Callable[[], Sequence[MissionItem]], check: Callable[[MissionItem], MissionItem | int],
                  install: Callable[[list[MissionItem], float], None], current: Callable[[], int],
-                 busy_until_s: float = 0.0) -> None:
+                 busy_until_s: float = 0.0, keep_on_clear: int = 1) -> None:
         self._items, self._check, self._install, self._current = items, check, install, current
         self.busy_until_s = busy_until_s
+        self.keep_on_clear = keep_on_clear  # items a clear (or an empty upload) leaves: ArduPilot keeps home
         self.receiving = False
         self._count = 0
         self._next = 0
@@ -133,7 +135,7 @@ class MissionServer:
             if self.receiving:
                 reply(wire.mission_ack(*src, mavlink.MAV_MISSION_ERROR))
                 return False
-            self._install(list(self._items()[:1]), t_s)
+            self._install(list(self._items()[:self.keep_on_clear]), t_s)
             reply(wire.mission_ack(*src, ACCEPTED))
             return True
         if kind == "MISSION_ACK":
@@ -149,7 +151,7 @@ class MissionServer:
             return False
         if msg.count == 0:
             self.receiving = False
-            self._install(list(self._items()[:1]), t_s)
+            self._install(list(self._items()[:self.keep_on_clear]), t_s)
             reply(wire.mission_ack(*src, ACCEPTED))
             return True
         self.receiving, self._count, self._next, self._buffer = True, int(msg.count), 0, []
