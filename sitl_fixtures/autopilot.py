@@ -232,7 +232,7 @@ def _param_id(raw: str | bytes) -> str:
 
 PERSONALITIES: dict[str, Personality] = {}
 #: Modules that register a personality when imported (a new personality adds its module here).
-PERSONALITY_MODULES = ("sitl_fixtures.ardupilot",)
+PERSONALITY_MODULES = ("sitl_fixtures.ardupilot", "sitl_fixtures.px4")
 
 
 def register(name: str, personality: Personality) -> None:

@@ -24,7 +24,7 @@
     mode = "GUIDED"                 # or "AUTO" (a mission to goal_m), "STABILIZE" (a pilot flying)
 
     # optional, the live simulator only (python -m sitl_fixtures.sim):
-    autopilot = "ardupilot"         # the personality (ArduCopter); see sitl_fixtures/autopilot.py
+    autopilot = "ardupilot"         # the personality (ArduCopter), or "px4" (modes MISSION, HOLD, POSCTL ...)
     mission_m = [[e, n], ...]       # instead of goal_m: AUTO through these waypoints, the last the goal
     on_ground = false               # true: starts landed and disarmed at start_m (velocity_mps = [0, 0])
     wpnav_speed_mps = 10.0          # WPNAV_SPEED (default max(10, speed)); wpnav_accel_mps2 = 2.5
@@ -75,10 +75,12 @@ from sitl_fixtures.motion import Leg, constant_velocity, fly_to_goal, fly_waypoi
 MODES = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}  # ArduCopter custom_mode
 #: Per autopilot personality: the modes a scenario vehicle may start in, the modes a pilot may
 #: take it to (the first is the default ``pilot_mode``) and the mode that flies a mission.
-AUTOPILOTS = ("ardupilot",)
-START_MODES: dict[str, tuple[str, ...]] = {"ardupilot": ("GUIDED", "AUTO", "STABILIZE")}
-PILOT_MODES: dict[str, tuple[str, ...]] = {"ardupilot": ("STABILIZE", "LOITER", "RTL", "LAND", "GUIDED", "AUTO")}
-MISSION_MODES: dict[str, str] = {"ardupilot": "AUTO"}
+AUTOPILOTS = ("ardupilot", "px4")
+START_MODES: dict[str, tuple[str, ...]] = {"ardupilot": ("GUIDED", "AUTO", "STABILIZE"),
+                                           "px4": ("MISSION", "HOLD", "POSCTL")}
+PILOT_MODES: dict[str, tuple[str, ...]] = {"ardupilot": ("STABILIZE", "LOITER", "RTL", "LAND", "GUIDED", "AUTO"),
+                                           "px4": ("POSCTL", "HOLD", "RTL", "LAND", "MISSION")}
+MISSION_MODES: dict[str, str] = {"ardupilot": "AUTO", "px4": "MISSION"}
 ALTITUDE_TYPES = ("pressure", "geometric")  # ADSB_ALTITUDE_TYPE 0 / 1
 FLAG_NAMES = ("coords", "altitude", "heading", "velocity", "callsign", "squawk", "vertical_velocity")
 DEFAULT_START_UNIX_S = 1_700_000_000.0

@@ -42,7 +42,10 @@ What the simulator does itself, for every personality:
 * ``--tcp`` serves one client at a time and waits for the next when it drops;
   ``--tcp-base PORT`` listens on PORT + 10·i for vehicle i alone (several SITL
   instances); ``--udpout-base HOST:PORT``: vehicle i alone sends from its own UDP socket to
-  PORT + i (PX4 SITL's 14540 + i, for MAVSDK); ``--udpin`` answers whoever last sent to it;
+  PORT + i (PX4 SITL's 14540 + i, for MAVSDK); ``--mavsdk-udp-base [HOST:]PORT`` does the same for
+  the PX4 vehicles alone (``autopilot = "px4"``), the k-th of them to PORT + k, as PX4 SITL
+  instance k's onboard link, while their telemetry also goes out on the other links
+  (``mavsdk=HOST:P0@L0,...`` on the READY line); ``--udpin`` answers whoever last sent to it;
 * scenario faults: ``link_down_s = [t0, t1]``: the vehicle's own TCP port (``--tcp-base``)
   drops its client at t0 and refuses connections until t1; on shared links the vehicle
   neither sends nor receives in [t0, t1) (t1 absent: never back); ``pilot_takeover_s``: at
@@ -660,9 +663,14 @@ def _host_port(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def _mavsdk_base(text: str) -> tuple[str, int]:
+    return _host_port(text) if ":" in text else _host_port(f"127.0.0.1:{text}")
+
+
 def open_links(sim: Simulator, *, bind: str = "127.0.0.1", udpout: Sequence[tuple[str, int]] = (),
                udpin: Sequence[int] = (), tcp: Sequence[int] = (), tcp_base: int | None = None,
-               udpout_base: tuple[str, int] | None = None) -> list[str]:
+               udpout_base: tuple[str, int] | None = None,
+               mavsdk_udp_base: tuple[str, int] | None = None) -> list[str]:
     """Open the requested transports on ``sim``; returns the READY tokens that describe them."""
     tokens: list[str] = []
     for host, port in udpout:
@@ -677,6 +685,14 @@ def open_links(sim: Simulator, *, bind: str = "127.0.0.1", udpout: Sequence[tupl
             link = sim.add_link(UdpLink(sim, _udp(bind, 0), (host, base + i), "udpout-base", [i], relay=i == 0))
             pairs.append(f"{base + i}@{link.port}")
         tokens.append(f"udpout-base={host}:" + ",".join(pairs))
+    if mavsdk_udp_base is not None:  # PX4 SITL's onboard link: the k-th PX4 vehicle sends to PORT + k
+        host, base = mavsdk_udp_base
+        pairs = []
+        px4 = [i for i, v in enumerate(sim.vehicles) if v.autopilot.personality == "px4"]
+        for k, i in enumerate(px4):
+            link = sim.add_link(UdpLink(sim, _udp(bind, 0), (host, base + k), "mavsdk", [i], relay=False))
+            pairs.append(f"{base + k}@{link.port}")
+        tokens.append(f"mavsdk={host}:" + ",".join(pairs))
     everyone = range(len(sim.vehicles))
     for port in tcp:
         tokens.append(f"tcp={sim.add_link(TcpLink(sim, _listen_tcp(bind, port), everyone, True, 'tcp')).port}")
@@ -703,6 +719,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--udpout-base", type=_host_port, metavar="HOST:PORT",
                     help="one UDP link per vehicle: vehicle i sends from its own socket to HOST:PORT+i "
                          "(PX4 SITL style, e.g. 127.0.0.1:14540 for MAVSDK)")
+    ap.add_argument("--mavsdk-udp-base", type=_mavsdk_base, metavar="[HOST:]PORT",
+                    help="PX4 vehicles only: the k-th PX4 vehicle also sends from its own socket to HOST:PORT+k "
+                         "(PX4 SITL's MAVSDK link, 14540 + k; HOST defaults to 127.0.0.1)")
     ap.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     ap.add_argument("--time-scale", type=float, default=1.0, help="sim seconds per wall second")
     ap.add_argument("--duration-s", type=float, help="stop after this much sim time (default: run until signalled)")
@@ -715,8 +734,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--log-level", default="INFO")
     a = ap.parse_args(argv)
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
-    if not (a.udpout or a.udpin or a.tcp or a.tcp_base is not None or a.udpout_base is not None):
-        ap.error("give at least one of --udpout, --udpin, --tcp, --tcp-base, --udpout-base")
+    if not (a.udpout or a.udpin or a.tcp or a.tcp_base is not None or a.udpout_base is not None
+            or a.mavsdk_udp_base is not None):
+        ap.error("give at least one of --udpout, --udpin, --tcp, --tcp-base, --udpout-base, --mavsdk-udp-base")
     if a.time_scale <= 0.0:
         ap.error("--time-scale must be > 0")
     try:
@@ -728,7 +748,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise GcsError(f"writing the truth to {a.truth_out}", str(exc)) from None
         try:
             tokens = open_links(sim, bind=a.bind, udpout=a.udpout, udpin=a.udpin, tcp=a.tcp, tcp_base=a.tcp_base,
-                                udpout_base=a.udpout_base)
+                                udpout_base=a.udpout_base, mavsdk_udp_base=a.mavsdk_udp_base)
         except GcsError:
             sim.close()
             raise
