@@ -215,10 +215,11 @@ def test_takeover_flies_the_velocity_release_resumes_the_mission_let_go_sends_no
 
 def test_refused_takeover_is_retried_and_stop_releases_every_vehicle(tmp_path: Path) -> None:
     """With no pre-stream PX4 refuses OFFBOARD (the setpoint stream is younger than 1 s): the uplink backs
-    off and asks again.  stop() then hands both back, each in its own restore mode."""
+    off and asks again.  stop() then hands both back, each in its own restore mode (RTL: a DO_SET_MODE through
+    MavlinkDirect; HOLD: Offboard.stop)."""
     with rig(tmp_path, prestream_s=0.0) as r:
         up = r.uplink
-        up.apply(Orders(r.clock.now_s(), {1: r.order(1, OrderKind.COMMAND, r.fly(0.0, -2.0, 270.0)),
+        up.apply(Orders(r.clock.now_s(), {1: r.order(1, OrderKind.COMMAND, r.fly(0.0, -2.0, 270.0), "RTL"),
                                           2: r.order(2, OrderKind.COMMAND, r.fly(-2.0, 0.0, 180.0), "HOLD")}))
         r.wait("both in OFFBOARD", lambda: r.phase(1) is Phase.ACTIVE and r.phase(2) is Phase.ACTIVE)
         r.sleep_sim(3.0)
@@ -229,7 +230,7 @@ def test_refused_takeover_is_retried_and_stop_releases_every_vehicle(tmp_path: P
     for vehicle in ("sys:1", "sys:2"):
         results = acks(r.events, vehicle)
         assert results[0] != "ACCEPTED" and "ACCEPTED" in results  # refused first, accepted on a retry
-    assert mode_changes(truth, "sys:1")[-2:] == [("OFFBOARD", "command"), ("MISSION", "command")]
+    assert mode_changes(truth, "sys:1")[-2:] == [("OFFBOARD", "command"), ("RTL", "command")]  # MavlinkDirect
     assert mode_changes(truth, "sys:2")[-2:] == [("OFFBOARD", "command"), ("HOLD", "command")]
     refused = [e for e in referee.received(truth, command=176, target_system=1) if not e["accepted"]]
     assert refused  # the simulator's record: a DO_SET_MODE it did not accept
