@@ -86,14 +86,24 @@ def build_parser() -> argparse.ArgumentParser:
                    "(ArduPilot SITL --speedup N); default 1")
     _common(p)
 
-    p = sub.add_parser("demo", help="replay the bundled tlog of the seed's 4-UAV scenario and show its alerts",
-                       description="Replay the bundled seed4.tlog (Table 1 of the seed paper, package data in "
-                       "adapters/demo/) with its bundled configuration (D_hor 1000 m, look-ahead 300 s) and show "
-                       "the alerts and plans.")
-    p.add_argument("--replay", action="store_true",
-                   help="replay the bundled tlog (today also the default)")
+    p = sub.add_parser("demo", help="the closed loop: four simulated copters kept apart (--replay: the replay demo)",
+                       description="Start the bundled simulator (the seed's Table 1 scaled to copters: 1:30, half "
+                       "speed, AUTO missions that meet in the middle) as its own process on loopback, run the "
+                       "daemon against it with the closed loop on, print alerts, plans, commands and releases, "
+                       "stop once all four have arrived and been handed back, and draw a PNG (tracks flown "
+                       "with the planned legs; pairwise distance against the separation).  With --replay: "
+                       "replay the bundled seed4.tlog (Table 1 at full scale) and show its alerts and plans.")
+    p.add_argument("--replay", action="store_true", help="replay the bundled seed4.tlog instead (advisory plans)")
     p.add_argument("--speed", type=_speed, default=None, metavar="N|max",
-                   help="replay speed (default max); try --speed 60 on a terminal for the live table")
+                   help="--replay: replay speed (default max); try --speed 60 on a terminal for the live table")
+    p.add_argument("--time-scale", type=_time_scale, default=4.0, metavar="N",
+                   help="closed loop: the simulator and the daemon run at N x real time (default 4)")
+    p.add_argument("--plot", metavar="PATH", default="gcs-demo.png",
+                   help="closed loop: where to write the figure (default gcs-demo.png; '' for none)")
+    p.add_argument("--timeout-s", type=float, default=110.0,
+                   help="closed loop: give up after this much wall time (default 110)")
+    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help="closed loop: override a key of the bundled demo configuration")
     _common(p, config=False)
 
     try:
@@ -145,7 +155,12 @@ def _run(args: argparse.Namespace) -> int:
         from adapters.resolve_cli import run_resolve
 
         return run_resolve(args)
-    if args.command == "demo":  # --replay or not: the replay demo
+    if args.command == "demo" and not args.replay:
+        from adapters.demo_run import run_demo
+
+        return run_demo(_consumers(args), Counters(), _stop_on_signals(), time_scale=args.time_scale,
+                        plot_path=args.plot or None, timeout_s=args.timeout_s, overrides=args.set)
+    if args.command == "demo":  # the replay demo
         from adapters.demo import SEED4_CONFIG, SEED4_TLOG
 
         config = load_config(SEED4_CONFIG.read_text(), {}, [], source="bundled demo config")

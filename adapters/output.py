@@ -88,7 +88,8 @@ def _describe(ev: dict[str, Any]) -> str:
     if kind == "conflict_cleared":
         return f"{when}  cleared   {ev['a']:>12} / {ev['b']:<12} ({ev['reason']})"
     if kind == "plan":
-        head = (f"{when}  PLAN      {', '.join(ev['cluster'])}: "
+        why = f" ({ev['reason']})" if ev.get("reason") else ""
+        head = (f"{when}  PLAN      {', '.join(ev['cluster'])}{why}: "
                 f"{'conflict-free' if ev['feasible'] else 'NOT CONFLICT-FREE (best effort)'}, "
                 f"total delay {ev['total_delay_m']:.0f} m, min separation {ev['min_separation_m'] or 0:.0f} m, "
                 f"{ev['algorithm']} x{ev['iterations_run']}"
@@ -97,6 +98,19 @@ def _describe(ev: dict[str, Any]) -> str:
                                                       zip(u["course_deg"], u["speed_mps"], strict=True))
                 for u in ev["uavs"]]
         return "\n".join([head, f"{'':14}{'course/speed per ' + str(ev['step_s']) + ' s step':>12}", *legs])
+    if kind == "command":
+        if ev["action"] == "takeover":
+            return f"{when}  TAKEOVER  {ev['vehicle']:>12} -> {ev['mode']} (hand back in {ev['restore_mode']})"
+        if ev["action"] == "setpoint":
+            return (f"{when}  command   {ev['vehicle']:>12} step {ev['step']:>2}: course {ev['course_deg']:05.1f} "
+                    f"speed {ev['speed_mps']:g} m/s")
+        return f"{when}  HOLD      {ev['vehicle']:>12}"
+    if kind == "ack":
+        return f"{when}  ack       {ev['vehicle']:>12} {ev['command'].removeprefix('MAV_CMD_')}: {ev['result']}"
+    if kind == "release":
+        return f"{when}  RELEASE   {ev['vehicle']:>12} -> {ev['mode']} ({ev['reason']})"
+    if kind == "alarm":
+        return f"{when}  !! ALARM  {ev['vehicle'] or '':>12} {ev['reason']}: {ev['detail']}"
     if kind in ("track_new", "track_lost"):
         return f"{when}  {kind.replace('_', ' '):<9} {ev['track']}"
     return f"{when}  {kind} " + json.dumps({k: v for k, v in ev.items() if k not in ('event', 'time')})

@@ -236,7 +236,11 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
                 break
             nxt = pipe.scheduler.next_cycle_s
             wait = 0.5 if nxt is None else min(0.5, max(0.0, nxt - now))
-            pipe.step(clock.now_s(), links.get(wait))
+            pkt = links.get(wait)
+            # A backlog (after a long cycle) is taken first, each packet at its own time: a cycle then
+            # sees every report stamped before it, as in replay.  The clock moves the cycles on only
+            # once the queue is empty.
+            pipe.step(clock.now_s() if pkt is None else pkt.time_s, pkt)
         return pipe.finish()
 
 

@@ -72,6 +72,8 @@ class _Vehicle:
     request: _ModeRequest | None = None
     releasing: bool = False
     released: bool = False
+    was_guided: bool = False  # it has been in our guided mode under this order
+    abandoned: bool = False  # it left our mode (a pilot, a failsafe): never fought, wait for the core
 
 
 class ArduPilotUplink:
@@ -164,6 +166,9 @@ class ArduPilotUplink:
                         continue
                     self._vehicles[sysid] = _Vehicle(order, mode=self._modes.get(sysid))
                     continue
+                if order.kind is OrderKind.COMMAND and order.plan_id != v.order.plan_id and v.abandoned \
+                        and v.mode in (order.guided_mode, order.restore_mode):
+                    v.abandoned = v.was_guided = False  # a new plan takes it over afresh
                 v.order = order if order.kind is OrderKind.COMMAND or not v.releasing else v.order
                 if order.kind is OrderKind.RELEASE and not v.releasing:
                     v.order = order
@@ -210,10 +215,19 @@ class ArduPilotUplink:
                 if v.releasing:
                     self._drive_mode(v, v.order.restore_mode, now_mono)
                     continue
-                if v.mode != v.order.guided_mode:
-                    self._drive_mode(v, v.order.guided_mode, now_mono)
+                if v.abandoned:
+                    continue
+                if v.mode == v.order.guided_mode:
+                    v.was_guided, v.request = True, None
+                elif v.was_guided or (v.mode is not None and v.mode != v.order.restore_mode):
+                    # Someone else chose its mode (a pilot, a failsafe, another station): never switch it
+                    # back; the core decides what happens to it.
+                    v.abandoned = True
+                    _log.warning("sys %d left %s for %s by itself: no more commands until the core decides",
+                                 sysid, v.order.guided_mode, v.mode)
+                    continue
                 else:
-                    v.request = None
+                    self._drive_mode(v, v.order.guided_mode, now_mono)
                 self._stream(v, now_s)
 
     def _stream(self, v: _Vehicle, now_s: float) -> None:

@@ -60,6 +60,9 @@ _log = logging.getLogger("gcs.closed_loop")
 Vec2 = tuple[float, float]
 GUIDED_MODE = {Autopilot.ARDUPILOT: "GUIDED", Autopilot.PX4: "OFFBOARD"}
 _STILL_MPS = 0.5
+_DEFAULT_ACCEL_MPS2 = 2.5  # ArduCopter's WPNAV_ACCEL default, when the vehicle's is not known
+# Telemetry requests the links make of every vehicle: their ACKs are not decisions worth an event.
+_STREAM_COMMANDS = frozenset({"MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_REQUEST_MESSAGE"})
 
 
 class Phase:
@@ -87,6 +90,7 @@ class _Commanded:
     conformance_replans: int = 0
     conforming_since_s: float | None = None
     last_step: int = -2  # -1: the bridge
+    suspect: bool = False  # missed its plan once: planned around, and told to keep its velocity
     release_alarmed: bool = False
 
 
@@ -107,6 +111,7 @@ class _Plan:
     intruders: dict[str, tuple[Vec2, Vec2]]  # intruder -> (position at request_s, velocity)
     horizon_replanned: bool = False
     intruder_off: dict[str, int] = field(default_factory=dict)
+    steady: frozenset[str] = frozenset()  # commanded, but told to keep their velocity (suspected of not following)
 
     @property
     def id(self) -> str:
@@ -114,7 +119,7 @@ class _Plan:
 
     @property
     def members(self) -> tuple[str, ...]:
-        return self.event.cluster
+        return self.event.cluster + tuple(sorted(self.steady))
 
     @property
     def end_s(self) -> float:
@@ -128,7 +133,7 @@ class _Plan:
 
     def expected_m(self, member: str, t_s: float) -> Vec2:
         """Where ``member`` should be at ``t_s`` (linear within each step; the bridge before t0)."""
-        if t_s < self.t0_s:
+        if t_s < self.t0_s or member in self.steady:
             (x, y), (vx, vy) = self.bridge[member]
             dt = t_s - self.request_s
             return (x + vx * dt, y + vy * dt)
@@ -142,22 +147,40 @@ class _Plan:
         return (float(a[0] + (b[0] - a[0]) * u), float(a[1] + (b[1] - a[1]) * u))
 
 
-def _setpoints(plan: PlanEvent, request_s: float, bridge_vel: Mapping[str, Vec2]) -> dict[str, tuple[Setpoint, ...]]:
-    """Time-indexed setpoints of every member: the bridge, then one per plan step until arrival."""
+def _setpoints(plan: PlanEvent, request_s: float, bridge_vel: Mapping[str, Vec2],
+               accel_mps2: Mapping[str, float]) -> dict[str, tuple[Setpoint, ...]]:
+    """Time-indexed setpoints of every member: the bridge, then one per plan step until arrival.
+
+    Lead for the acceleration limit: a vehicle takes ``|dv| / a`` to change velocity, so each
+    new velocity is asked for half that time before its step starts; with a linear ramp the
+    vehicle is then where the plan puts it once the change is done, instead of lagging (or
+    leading) by ``|dv|^2 / 2a`` at every change of speed or heading.
+    """
     out: dict[str, tuple[Setpoint, ...]] = {}
     t0 = plan.t0_s
     step = plan.step_s
     for u in plan.plan.uavs:
-        sps: list[Setpoint] = []
+        accel = accel_mps2.get(u.id, _DEFAULT_ACCEL_MPS2)
         ve, vn = bridge_vel[u.id]
-        if t0 > request_s:
-            sps.append(Setpoint(request_s, t0, vn, ve, _course_deg(ve, vn), math.hypot(ve, vn), -1))
+        vels: list[tuple[float, float, float, int, float]] = []  # east, north, speed, step, nominal start
         last = len(u.speed_mps) if u.arrived_step is None else u.arrived_step
         for k in range(last):
             v = float(u.speed_mps[k])
             h = math.radians(float(u.heading_deg[k]))  # seed convention: counter-clockwise from east
-            east, north = v * math.cos(h), v * math.sin(h)
-            sps.append(Setpoint(t0 + k * step, t0 + (k + 1) * step, north, east, _course_deg(east, north), v, k))
+            vels.append((v * math.cos(h), v * math.sin(h), v, k, t0 + k * step))
+        starts: list[float] = []
+        prev_e, prev_n = ve, vn
+        for east, north, _, _, nominal in vels:
+            lead = min(math.hypot(east - prev_e, north - prev_n) / accel / 2.0, step / 2.0)
+            starts.append(max(request_s, nominal - lead))
+            prev_e, prev_n = east, north
+        sps: list[Setpoint] = []
+        first = starts[0] if starts else t0
+        if first > request_s:
+            sps.append(Setpoint(request_s, first, vn, ve, _course_deg(ve, vn), math.hypot(ve, vn), -1))
+        for i, (east, north, v, k, _) in enumerate(vels):
+            end = starts[i + 1] if i + 1 < len(vels) else t0 + (k + 1) * step
+            sps.append(Setpoint(starts[i], end, north, east, _course_deg(east, north), v, k))
         out[u.id] = tuple(sps)
     return out
 
@@ -196,7 +219,8 @@ class ClosedLoop:
         self.noncoop: dict[str, str] = {}  # track id -> why
         self.plans: dict[str, _Plan] = {}
         self._alarmed: set[tuple[str, str]] = set()  # (vehicle, reason) alarms standing
-        self._restore_after_loss: dict[str, str] = {}  # lost while commanded: the mode to hand back in
+        self._restore_after_loss: dict[str, str] = {}
+        self._attempts: dict[frozenset[str], float] = {}  # cluster -> when it was last planned for a left-over  # lost while commanded: the mode to hand back in
         self.plans_made = 0
 
     # ------------------------------------------------------------------ queries
@@ -239,7 +263,7 @@ class ClosedLoop:
                  acks: Sequence[AckReport] = ()) -> tuple[list[Event], Orders]:
         events: list[Event] = []
         for ack in acks:
-            if ack.track_id in self.fleet:
+            if ack.track_id in self.fleet and ack.command not in _STREAM_COMMANDS:
                 events.append(AckEvent(time_s, ack.track_id, ack.command, ack.result))
         replan: dict[str, str] = {}  # plan id -> reason
         self._recover(time_s, events)
@@ -359,12 +383,18 @@ class ClosedLoop:
 
     def _conformance(self, c: _Commanded, plan: _Plan, time_s: float, snap: TrackSnapshot,
                      events: list[Event], replan: dict[str, str]) -> None:
+        """Off the plan: too far from where the plan puts it, or (once a setpoint has had time to
+        take effect at the vehicle's acceleration limit) flying a velocity other than the setpoint's."""
         if c.track_id not in snap.ids:
             return
         k = snap.index(c.track_id)
         ex, ey = plan.expected_m(c.track_id, time_s)
         err = math.hypot(float(snap.pos_m[k, 0]) - ex, float(snap.pos_m[k, 1]) - ey)
-        if err <= self.res.conformance_m:
+        why = f"{err:.0f} m off its plan" if err > self.res.conformance_m else None
+        vel_err = self._velocity_error(c, plan, time_s, snap, k)
+        if why is None and vel_err is not None and vel_err > self.res.conformance_speed_mps:
+            why = f"{vel_err:.1f} m/s off its setpoint"
+        if why is None:
             c.off_cycles = 0
             if c.conforming_since_s is None:
                 c.conforming_since_s = time_s
@@ -378,12 +408,32 @@ class ClosedLoop:
         c.off_cycles = 0
         if c.conformance_replans == 0:
             c.conformance_replans = 1
-            _log.warning("%s is %.0f m off plan %s: replanning", c.track_id, err, plan.id)
+            c.suspect = True
+            self._alarm(events, time_s, c.track_id, "off_plan",
+                        f"{why}: replanning the others around it; it is told to keep its velocity")
             replan.setdefault(plan.id, "conformance")
         else:
             self._let_go(c, time_s, "non_conforming",
-                         f"{err:.0f} m off its plan again after a replan: ignoring commands? planning around it",
-                         events, replan)
+                         f"{why} again after a replan: ignoring commands? planning around it", events, replan)
+
+    def _velocity_error(self, c: _Commanded, plan: _Plan, time_s: float, snap: TrackSnapshot, k: int) -> float | None:
+        """|velocity - setpoint| once the setpoint in force has had time to take effect; None before."""
+        sps = plan.setpoints.get(c.track_id, ())
+        now = next((i for i, sp in enumerate(sps) if sp.t_start_s <= time_s < sp.t_end_s), None)
+        if now is None:
+            return None
+        sp = sps[now]
+        if now > 0:
+            prev = sps[now - 1]
+            dv = math.hypot(sp.vel_east_mps - prev.vel_east_mps, sp.vel_north_mps - prev.vel_north_mps)
+        else:
+            dv = math.hypot(sp.vel_east_mps - float(snap.vel_mps[k, 0]), sp.vel_north_mps - float(snap.vel_mps[k, 1]))
+        v = self.registry.get(c.track_id)
+        accel = v.limits.max_accel_mps2 if v is not None and v.limits.max_accel_mps2 else _DEFAULT_ACCEL_MPS2
+        settle_s = dv / accel + self.res.conformance_settle_s
+        if time_s - max(sp.t_start_s, c.since_s) < settle_s:
+            return None
+        return math.hypot(float(snap.vel_mps[k, 0]) - sp.vel_east_mps, float(snap.vel_mps[k, 1]) - sp.vel_north_mps)
 
     def _watch_intruders(self, plan: _Plan, time_s: float, snap: TrackSnapshot, replan: dict[str, str]) -> None:
         for t, ((x, y), (vx, vy)) in plan.intruders.items():
@@ -459,7 +509,14 @@ class ClosedLoop:
         self.commanded.pop(c.track_id, None)
         self.noncoop[c.track_id] = reason
         self._alarmed.add((c.track_id, reason))
-        self._alarm(events, time_s, c.track_id, reason, detail + "; gcs stops commanding it")
+        if reason == "non_conforming":
+            # It took the mode but not the setpoints: hand it back to its mission (one mode command,
+            # no more setpoints), so that it flies on predictably instead of braking in GUIDED.
+            self._alarm(events, time_s, c.track_id, reason, detail + "; gcs hands it back and stops commanding it")
+            self.commanded[c.track_id] = c
+            self._release(c, time_s, "non_conforming", events)
+        else:
+            self._alarm(events, time_s, c.track_id, reason, detail + "; gcs stops commanding it")
         plan = self.plans.get(c.plan_id)
         if plan is not None and plan.status == "active" and any(m in self.commanded for m in plan.members):
             replan[plan.id] = "non_cooperative"
@@ -475,13 +532,11 @@ class ClosedLoop:
         requests: list[tuple[set[str], set[tuple[str, str]], str]] = []
         for pid, reason in replan.items():
             plan = self.plans[pid]
-            members = {m for m in plan.members if m in self.commanded and self.commanded[m].phase != Phase.RELEASING}
-            if members:
+            members = {m for m in plan.members if m in self.commanded}  # those being handed back too
+            if any(self.commanded[m].phase != Phase.RELEASING for m in members):
                 requests.append((members, set(plan.event.trigger), reason))
         fresh = {x for c in newly for x in (c.a, c.b)}
         for group in clusters(active):
-            if not fresh.intersection(group):
-                continue
             fleet = {m for m in group if m in self.fleet}
             if not fleet:
                 continue
@@ -493,9 +548,24 @@ class ClosedLoop:
                 pl = self.plans.get(pid)
                 if pl is not None:
                     covered |= set(pl.members) | set(pl.intruders)
-            new_pairs = {(c.a, c.b) for c in newly if c.a in group and c.b in group}
-            if touching and all(a in covered and b in covered for a, b in new_pairs):
+            planned = {m for pid in touching if (pl := self.plans.get(pid)) is not None for m in pl.members}
+            uncovered = {(a, b) for a, b in pairs
+                         if not ((a in planned and b in covered) or (b in planned and a in covered))}
+            if not uncovered:
                 continue  # the plans in flight already keep these apart
+            # A confirmed conflict no plan covers (new, or left over: a vehicle just handed back, a plan
+            # that lost a member) is planned if one of its fleet vehicles can be; a cluster with none
+            # is looked at again only when a pair is newly confirmed (to say why it is not planned).
+            can = {x for pair in uncovered for x in pair if x in self.fleet
+                   and (x in self.commanded or self.why_not_commandable(x, time_s) is None)}
+            is_fresh = bool(fresh.intersection(group))
+            if not can and not is_fresh:
+                continue
+            key = frozenset(fleet)
+            last = self._attempts.get(key)
+            if not is_fresh and last is not None and time_s - last < self.config.resolver.step_s:
+                continue  # tried this very cluster a moment ago: give the last answer a step
+            self._attempts[key] = time_s
             members = set(fleet)
             for pid in touching:
                 pl = self.plans.get(pid)
@@ -515,13 +585,18 @@ class ClosedLoop:
 
     def _plan(self, time_s: float, members: tuple[str, ...], trigger: tuple[tuple[str, str], ...], reason: str,
               snap: TrackSnapshot, goals_m: Mapping[str, Vec2], events: list[Event]) -> None:
+        suspects = frozenset(t for t in members if t in self.commanded and self.commanded[t].suspect
+                             and self.commanded[t].phase != Phase.RELEASING and t in snap.ids)
+
         def plannable(t: str) -> bool:
-            if t in self.commanded:
-                return self.commanded[t].phase != Phase.RELEASING
-            return self.why_not_commandable(t, time_s) is None
+            if t in suspects:
+                return False
+            if t in self.commanded and self.commanded[t].phase != Phase.RELEASING:
+                return True
+            return self.why_not_commandable(t, time_s) is None  # being handed back: it may be taken again
 
         for t in members:
-            why = None if plannable(t) else self.why_not_commandable(t, time_s)
+            why = None if plannable(t) or t in suspects else self.why_not_commandable(t, time_s)
             if why is not None and t not in self.noncoop and (t, "not_commandable") not in self._alarmed:
                 self._alarmed.add((t, "not_commandable"))
                 self._alarm(events, time_s, t, "not_commandable", f"in conflict but {why}: planning around it")
@@ -552,7 +627,9 @@ class ClosedLoop:
             vel = (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1]))
             bridge_vel[t] = vel
             bridge[t] = ((float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1])), vel)
-        setpoints = _setpoints(ev, time_s, bridge_vel)
+        accel = {t: v.limits.max_accel_mps2 for t in ev.cluster
+                 if (v := self.registry.get(t)) is not None and v.limits.max_accel_mps2}
+        setpoints = _setpoints(ev, time_s, bridge_vel, accel)
         if not ev.plan.feasible and self.res.on_infeasible == "hold":
             setpoints = {t: (Setpoint(time_s, start_s + ev.plan.uavs[0].path_m.shape[0] * ev.step_s, 0.0, 0.0,
                                       _course_deg(*bridge_vel[t]), 0.0, 0),) for t in ev.cluster}
@@ -565,15 +642,22 @@ class ClosedLoop:
                 k = snap.index(t)
                 intruders[t] = ((float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1])),
                                 (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1])))
+        for t in suspects:  # told to keep the velocity they fly; the others were planned around them
+            k = snap.index(t)
+            vel = (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1]))
+            bridge[t] = ((float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1])), vel)
+            setpoints[t] = (Setpoint(time_s, start_s + steps * ev.step_s, vel[1], vel[0], _course_deg(*vel),
+                                     math.hypot(*vel), 0),)
+            arrive[t] = None
         plan = _Plan(ev, "active", time_s, start_s, ev.step_s, steps,
                      {u.id: np.asarray(u.path_m, dtype=float) for u in ev.plan.uavs}, bridge, setpoints, arrive,
-                     intruders)
+                     intruders, steady=suspects)
         for old in self.active_plans():
-            if set(old.members) & set(ev.cluster):
+            if set(old.members) & (set(ev.cluster) | suspects):
                 old.status = "superseded"
         self.plans[plan_id] = plan
         events.append(ev)
-        for t in ev.cluster:
+        for t in (*ev.cluster, *sorted(suspects)):
             c = self.commanded.get(t)
             if c is None:
                 v = self.registry.get(t)
@@ -586,6 +670,14 @@ class ClosedLoop:
                 self.commanded[t] = c
                 self.registry.hold_goal(t)
                 events.append(CommandEvent(time_s, t, "takeover", plan_id, mode=guided, restore_mode=v.mode))
+            elif c.phase == Phase.RELEASING:  # being handed back, and needed again
+                v = self.registry.get(t)
+                mode = v.mode if v is not None else c.restore_mode
+                c.plan_id, c.off_cycles, c.last_step, c.release_alarmed = plan_id, 0, -2, False
+                c.phase = Phase.ACTIVE if mode == c.guided_mode else Phase.TAKING_OVER
+                c.since_s = time_s
+                events.append(CommandEvent(time_s, t, "takeover", plan_id, mode=c.guided_mode,
+                                           restore_mode=c.restore_mode))
             else:
                 c.plan_id, c.off_cycles, c.last_step = plan_id, 0, -2
             if not ev.plan.feasible and self.res.on_infeasible == "hold":

@@ -108,7 +108,13 @@ class ResolutionConfig:
     command: bool = _f(True, doc="fly the plans: command fleet vehicles (live only; replay sends nothing)")
     lead_s: float = _f(1.0, lo=0.0, hi=60.0, doc="a plan starts this long (clock time) after the cycle that asks for it")
     conformance_m: float = _f(15.0, lo=0.0, lo_open=True, doc="replan when a vehicle is this far off its plan ...")
+    conformance_speed_mps: float = _f(2.0, lo=0.0, lo_open=True,
+                                      doc="... or flies this far from its setpoint's velocity once it has settled ...")
+    conformance_settle_s: float = _f(2.0, lo=0.0, doc="time a setpoint gets to take effect, beyond what the "
+                                     "vehicle's acceleration limit needs")
     conformance_cycles: int = _f(3, lo=1, hi=1000, doc="... for this many consecutive cycles")
+    fallback_separation_m: float = _f(0.0, lo=0.0, doc="no plan keeps resolver.separation_m: solve again for this "
+                                      "(0: a third of the way from the alert zone to resolver.separation_m)")
     on_infeasible: str = _f("best_effort", choices=("best_effort", "hold"),
                             doc="no conflict-free plan: fly the best-effort plan, or hold position")
     takeover_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, doc="a takeover not confirmed by then is refused")
@@ -129,6 +135,8 @@ class Config:
     resolution: ResolutionConfig = field(default_factory=ResolutionConfig)
     resolver: ResolverParams = field(default_factory=_daemon_resolver)
 
+
+NOT_CONFIG_ENV = frozenset({"GCS_LOG_LEVEL"})  # read by the command line itself, not configuration keys
 
 _ALIASES: dict[str, dict[str, str]] = {"station": {"lat": "lat_deg", "lon": "lon_deg"}}
 
@@ -263,7 +271,7 @@ def load_config(
         cfg = config_from_mapping(parse_toml(toml_text, source), cfg, source)
     sections = [f.name for f in dataclasses.fields(Config)]
     for name, value in sorted((env or {}).items()):
-        if not name.startswith("GCS_"):
+        if not name.startswith("GCS_") or name in NOT_CONFIG_ENV:
             continue
         rest = name[4:].lower()
         for section in sections:

@@ -28,6 +28,7 @@ reproduces its plans exactly.  Live, ``deadline_s`` bounds each solve.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import zlib
@@ -85,6 +86,17 @@ class PlanEvent:
                 "step_s": self.step_s, **body}
 
 
+def fallback_separation_m(config: Config) -> float | None:
+    """The separation a second solve keeps when none keeps ``resolver.separation_m`` (None: no second solve).
+
+    ``resolution.fallback_separation_m``; 0 (the default) means a third of the way from the alert
+    zone (``detection.horizontal_separation_m``) to ``resolver.separation_m``.
+    """
+    d_hor, sep = config.detection.horizontal_separation_m, config.resolver.separation_m
+    value = config.resolution.fallback_separation_m or d_hor + (sep - d_hor) / 3.0
+    return value if d_hor < value < sep else None
+
+
 def shifted(snap: TrackSnapshot, dt_s: float) -> TrackSnapshot:
     """``snap`` extrapolated ``dt_s`` further at constant velocity (and climb rate)."""
     if dt_s == 0.0:
@@ -123,6 +135,11 @@ class ResolutionHandler:
         self.config = config
         self.fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
         self.resolver = make_resolver(config.resolution.algorithm, config.resolver)
+        # When no plan keeps resolver.separation_m, one that keeps less, but still more than the
+        # alert zone, beats a best-effort plan that enters it.
+        fallback = fallback_separation_m(config)
+        self.fallback = None if fallback is None else make_resolver(
+            config.resolution.algorithm, dataclasses.replace(config.resolver, separation_m=fallback))
         self.now_s = now_s  # monotonic seconds for the live deadline; None in replay
         self.plans = 0
 
@@ -194,6 +211,13 @@ class ResolutionHandler:
             _log.info("no conflict-free plan for %s with %s flying on: planning them jointly",
                       ", ".join(cluster), ", ".join(blocking))
             cluster = tuple(sorted(set(cluster) | set(blocking)))
+        if not plan.feasible and self.fallback is not None:
+            second = self.fallback.solve(problem, seed=seed, deadline_s=deadline, now_s=self.now_s)
+            if second.feasible or second.min_separation_m > plan.min_separation_m:
+                _log.warning("no plan for %s keeps %.0f m: flying one that keeps %.0f m (%s)", ", ".join(cluster),
+                             params.separation_m, second.min_separation_m,
+                             "conflict-free at the fallback separation" if second.feasible else "best effort")
+                plan = second
         self.plans += 1
         _log.log(logging.INFO if plan.feasible else logging.WARNING,
                  "plan for %s: %s, total delay %.0f m, min separation %.0f m, %d iterations",

@@ -131,24 +131,42 @@ def test_pilot_taking_over_mid_plan_is_let_go_and_planned_around(world: tuple[Cl
     assert "sys:2" in replans[0]["intruders"]
 
 
-def test_a_vehicle_that_does_not_follow_is_replanned_then_dropped(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+def test_a_vehicle_that_does_not_follow_is_planned_around_then_dropped(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    """Off its plan: the others are replanned around it and it is told to keep its velocity; when it
+    does not do that either (it circles, whatever it is told), it is handed back and never commanded again."""
     loop, reg = world
     c = conflict(T0)
     loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
-    reasons = []
+    reasons: list[str | None] = []
+    plans = []
     t = T0
-    for _ in range(12):  # sys:1 keeps flying straight at 5 m/s whatever it is told; 10 m off after 2 s ...
+    pos, heading = np.array([-60.0, 0.0]), 0.0
+    for _ in range(25):
         t += 1.0
-        for s in (1, 2):
-            reg.ingest(heartbeat(s, t, "GUIDED"))
-        dt = t - T0
-        snap = snapshot(t, {"sys:1": (-60.0 + 5 * dt, 40.0 * dt), "sys:2": (60.0 - 5 * dt, 0.0)},
-                        {"sys:1": (5.0, 40.0), "sys:2": (-5.0, 0.0)})
+        heading += np.radians(20.0)
+        vel = 8.0 * np.array([np.cos(heading), np.sin(heading)])
+        pos = pos + vel
+        for s_ in (1, 2):
+            reg.ingest(heartbeat(s_, t, "GUIDED"))
+        snap = snapshot(t, {"sys:1": (float(pos[0]), float(pos[1])), "sys:2": (60.0 - 5 * (t - T0), 0.0)},
+                        {"sys:1": (float(vel[0]), float(vel[1])), "sys:2": (-5.0, 0.0)})
         events, orders = loop.on_cycle(t, [], [c], snap, GOALS)
-        reasons += [e.to_dict().get("reason") for e in events if e.to_dict()["event"] in ("plan", "alarm")]
-    assert reasons[0] == "conformance"
+        for e in events:
+            d = e.to_dict()
+            if d["event"] in ("plan", "alarm"):
+                reasons.append(d.get("reason"))
+            if d["event"] == "plan":
+                plans.append(d)
+        if 1 in orders.vehicles and orders.vehicles[1].kind is OrderKind.RELEASE:
+            break
+    assert reasons[:2] == ["off_plan", "conformance"]  # an alarm for the operator, and the replan
+    assert plans[0]["cluster"] == ["sys:2"] and "sys:1" in plans[0]["intruders"]  # planned around it
     assert "non_conforming" in reasons
-    assert orders.vehicles[1].kind is OrderKind.LET_GO
+    assert orders.vehicles[1].kind is OrderKind.RELEASE  # it took GUIDED but not the setpoints: handed back
+    reg.ingest(heartbeat(1, t + 1, "AUTO"))
+    _, orders = loop.on_cycle(t + 1, [], [c], snap, GOALS)
+    assert orders.vehicles[1].kind is OrderKind.LET_GO  # and never commanded again
+    assert loop.why_not_commandable("sys:1", t + 1) == "non-cooperative (non_conforming)"
 
 
 def test_release_when_the_straight_line_to_the_goal_is_clear(world: tuple[ClosedLoop, VehicleRegistry]) -> None:

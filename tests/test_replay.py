@@ -118,21 +118,15 @@ def gcs(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
                           timeout=timeout)
 
 
-def test_demo_command_shows_alerts() -> None:
-    res = gcs("demo")
+def test_replay_demo_shows_alerts() -> None:
+    """``gcs demo --replay``: the bundled seed4 log and config (``gcs demo`` alone is the closed loop)."""
+    res = gcs("demo", "--replay")
     assert res.returncode == 0, res.stderr
     assert "CONFIRMED" in res.stdout and "sys:2 / sys:3" in res.stdout
-    res = gcs("demo", "--json")
+    res = gcs("demo", "--replay", "--json")
     events = [json.loads(line) for line in res.stdout.splitlines()]
     assert {"conflict", "conflict_cleared", "track_new", "summary"} <= {e["event"] for e in events}
     assert events == run_replay(SEED4_TLOG, canned_config("seed4"))[0]  # the bundled log and config
-
-
-def test_demo_replay_is_todays_demo() -> None:
-    """``gcs demo --replay`` is the replay demo (``gcs demo`` will become the closed loop)."""
-    res = gcs("demo", "--replay", "--json")
-    assert res.returncode == 0, res.stderr
-    assert res.stdout == gcs("demo", "--json").stdout
 
 
 def test_replay_cli_json_matches_in_process() -> None:

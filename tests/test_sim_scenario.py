@@ -85,7 +85,7 @@ def test_bad_live_keys_name_the_key(keys: str, message: str) -> None:
 
 def test_seed_table1_copters_is_table1_scaled_1_to_30_at_half_speed() -> None:
     seed = load_scenario(SCENARIOS / "seed_table1.toml")
-    copters = load_scenario(SCENARIOS / "seed_table1_copters.toml")
+    copters = load_scenario(Path(__file__).resolve().parent.parent / "adapters" / "demo" / "seed_table1_copters.toml")
     assert copters.station == seed.station and len(copters.vehicles) == 4
     for big, small in zip(seed.vehicles, copters.vehicles, strict=True):
         assert small.sysid == big.sysid and small.mode == "AUTO"
