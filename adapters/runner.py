@@ -37,6 +37,10 @@ from gcs.scheduler import Scheduler
 from gcs.view import CycleView
 
 _log = logging.getLogger("gcs.runner")
+# Live, a cycle at T runs once the clock is this far (wall seconds) past T, so that a packet stamped just
+# before T, on its way from a link thread to the queue, is in it: the cycle then sees exactly what a
+# replay of the recording would.
+LIVE_GRACE_S = 0.02
 
 
 class Received(Protocol):
@@ -240,7 +244,7 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             # A backlog (after a long cycle) is taken first, each packet at its own time: a cycle then
             # sees every report stamped before it, as in replay.  The clock moves the cycles on only
             # once the queue is empty.
-            pipe.step(clock.now_s() if pkt is None else pkt.time_s, pkt)
+            pipe.step(clock.now_s() - LIVE_GRACE_S * time_scale if pkt is None else pkt.time_s, pkt)
         return pipe.finish()
 
 
