@@ -42,6 +42,7 @@ from types import TracebackType
 from typing import Any
 
 from adapters.mav import mavlink
+from adapters.signing import sign_outgoing
 from gcs.clock import Clock
 from gcs.counters import Counters
 from gcs.errors import LinkError
@@ -461,11 +462,14 @@ class MavlinkLink:
                  on_sent: Callable[[float, bytes], None] | None = None,
                  heartbeat_period_s: float = 1.0, stream_retry_s: float = 3.0, stream_requests_max: int = 5,
                  connect_timeout_s: float = 2.0, write_timeout_s: float = 2.0,
-                 state_interval_s: float = 1.0, limits_for: frozenset[int] = frozenset()) -> None:
+                 state_interval_s: float = 1.0, limits_for: frozenset[int] = frozenset(),
+                 signing_key: bytes | None = None, link_id: int = 0) -> None:
         self.url = url
         self.name = name or url
         self.address = parse_link_url(url, baud)
         self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        if signing_key is not None:
+            sign_outgoing(self.mav, signing_key, link_id)
         self.vehicles: dict[int, int] = {}  # sysid -> compid of the autopilots heard here
         self.received = 0
         self.sent = 0
@@ -733,7 +737,8 @@ class LinkSet:
                  **link_kwargs: Any) -> None:
         self._queue: queue.Queue[LinkPacket] = queue.Queue(max_queued)
         self._counters = counters
-        self.links = [MavlinkLink(url, self._deliver, clock, counters, **link_kwargs) for url in urls]
+        self.links = [MavlinkLink(url, self._deliver, clock, counters, link_id=i, **link_kwargs)
+                      for i, url in enumerate(urls)]
         self._by_name = {link.name: link for link in self.links}
         if len(self._by_name) != len(self.links):
             raise LinkError("opening links", f"the same link given twice in {list(urls)}")

@@ -24,6 +24,7 @@ from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
 from adapters.links import LinkSet
 from adapters.output import EventConsumer
+from adapters.signing import load_signing_key
 from adapters.tlog import TlogReader, TlogWriter
 from adapters.uplink import ArduPilotUplink
 from gcs.clock import ManualClock
@@ -226,7 +227,10 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
                 with lock:
                     writer.write(t_s, packet)
 
-        kwargs = {"limits_for": frozenset(config.fleet.sysids), **(link_kwargs or {})}
+        kwargs: dict[str, Any] = {"limits_for": frozenset(config.fleet.sysids), **(link_kwargs or {})}
+        if config.fleet.signing_key_file:
+            kwargs["signing_key"] = load_signing_key(config.fleet.signing_key_file)
+            _log.info("signing every packet sent (key from %s)", config.fleet.signing_key_file)
         links = stack.enter_context(LinkSet(list(urls), clock, counters, on_sent=on_sent, **kwargs))
         uplinks = list(_uplinks(config, links, clock, counters))
         # Entered after the links, so consumers stop while the links are still open.

@@ -76,6 +76,7 @@ from pathlib import Path
 from types import FrameType
 
 from adapters.mav import mavlink
+from adapters.signing import load_signing_key, require_signatures
 from gcs.errors import GcsError, LinkError
 from sitl_fixtures import wire
 from sitl_fixtures.autopilot import Autopilot, Send, World, build
@@ -150,8 +151,7 @@ class Link:
         self.relay = relay
         self.packers = {i: wire.Packer(sim.vehicles[i].sysid, sim.vehicles[i].autopilot.compid)
                         for i in self.vehicles}
-        self.parser = mavlink.MAVLink(None)
-        self.parser.robust_parsing = True
+        self.parser = sim.new_parser()
         self.streams: dict[tuple[int, int], list[_Stream]] = {}
         self.port = 0
 
@@ -181,6 +181,9 @@ class Link:
             _log.debug("%s: undecodable input: %s", self.kind, exc)
             return
         for msg in msgs:
+            if msg.get_type() == "BAD_DATA" and "signature" in str(getattr(msg, "reason", "")):
+                self.sim.refused(self, msg)
+                continue
             self.sim.handle(self, msg)
 
 
@@ -241,8 +244,7 @@ class TcpLink(Link):
         client.setblocking(False)
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.client = client
-        self.parser = mavlink.MAVLink(None)
-        self.parser.robust_parsing = True
+        self.parser = self.sim.new_parser()
         self.sim.selector.unregister(self.listener)  # one client at a time; others wait in the backlog
         self.sim.selector.register(client, selectors.EVENT_READ, self._on_readable)
         _log.info("%s port %d: client %s:%d connected", self.kind, self.port, *addr[:2])
@@ -328,7 +330,8 @@ class Simulator:
 
     def __init__(self, scenario: Scenario, *, time_scale: float = 1.0, adsb_on_request: bool = False,
                  monotonic: Callable[[], float] = time.monotonic, truth_out: str | Path | None = None,
-                 mission_ready_s: float = 2.0) -> None:
+                 mission_ready_s: float = 2.0, signing_key: bytes | None = None) -> None:
+        self.signing_key = signing_key
         if time_scale <= 0.0:
             raise ValueError("time_scale must be > 0")
         self.scenario = scenario
@@ -481,6 +484,27 @@ class Simulator:
         return int(mavlink.MAV_RESULT_ACCEPTED)
 
     # incoming -----------------------------------------------------------------------
+    def new_parser(self) -> mavlink.MAVLink:
+        """A parser for one link; with a signing key it refuses unsigned command-type messages."""
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        if self.signing_key is not None:
+            ids = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in COMMAND_TYPES}
+            require_signatures(parser, self.signing_key, ids)
+        return parser
+
+    def refused(self, link: Link, msg: mavlink.MAVLink_message) -> None:
+        """An unsigned (or badly signed) command: refused, as by a vehicle that enforces signing."""
+        buf = bytes(msg.get_msgbuf())
+        msgid = buf[7] | buf[8] << 8 | buf[9] << 16 if len(buf) >= 10 and buf[0] == 0xFD else (
+            buf[5] if len(buf) >= 6 else -1)
+        name = mavlink.mavlink_map[msgid].msgname if msgid in mavlink.mavlink_map else str(msgid)
+        src = buf[5] if len(buf) >= 6 and buf[0] == 0xFD else (buf[3] if len(buf) >= 4 else -1)
+        _log.warning("%s: refused %s from system %d: %s", link.kind, name, src, getattr(msg, "reason", ""))
+        if self.truth is not None:
+            self.truth.event("refused", self.now_s(), msg=name, link=link.kind, src_system=src,
+                             reason=str(getattr(msg, "reason", "")))
+
     def handle(self, link: Link, msg: mavlink.MAVLink_message) -> None:
         """Route a message to the vehicles it is addressed to on ``link``; record commands in the truth."""
         kind = msg.get_type()
@@ -731,6 +755,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="mission uploads are refused (MISSION_ACK NO_SPACE) for this much sim time after boot")
     ap.add_argument("--truth-out", metavar="PATH",
                     help="write the run's exact truth as JSON lines (header, per-tick states, events)")
+    ap.add_argument("--signing-key-file", metavar="FILE",
+                    help="require MAVLink 2 signatures (32-byte key, raw or 64 hex digits) on every command-type "
+                         "message; unsigned ones are refused (truth event 'refused')")
     ap.add_argument("--log-level", default="INFO")
     a = ap.parse_args(argv)
     logging.basicConfig(level=a.log_level.upper(), stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
@@ -743,7 +770,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         scenario = load_scenario(a.scenario)
         try:
             sim = Simulator(scenario, time_scale=a.time_scale, adsb_on_request=a.adsb_on_request,
-                            truth_out=a.truth_out, mission_ready_s=a.mission_ready_s)
+                            truth_out=a.truth_out, mission_ready_s=a.mission_ready_s,
+                            signing_key=None if a.signing_key_file is None else load_signing_key(
+                                a.signing_key_file, "--signing-key-file"))
         except OSError as exc:
             raise GcsError(f"writing the truth to {a.truth_out}", str(exc)) from None
         try:

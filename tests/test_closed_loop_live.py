@@ -166,3 +166,24 @@ def test_gcs_demo_runs_the_closed_loop_and_draws_the_figure(tmp_path: Path) -> N
     assert {e["vehicle"] for e in events if e["event"] == "release"} == set(FLEET)
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "4 of 4 arrived" in res.stderr
+
+
+def test_signed_commands_fly_and_unsigned_ones_are_refused(tmp_path: Path) -> None:
+    import os
+
+    key = tmp_path / "fleet.key"
+    key.write_text(os.urandom(32).hex() + "\n")
+    # The simulator enforces signing: an unsigned ground station is refused everything, even telemetry.
+    unsigned_dir = tmp_path / "unsigned"
+    unsigned_dir.mkdir()
+    unsigned = closed_loop(unsigned_dir, TABLE1.read_text(), sim_s=20.0, sim_extra=("--signing-key-file", str(key)))
+    assert unsigned.truth.of_kind("refused") and not unsigned.truth.of_kind("received")
+    assert not unsigned.of("track_new")
+    # Signed with the same key (fleet.signing_key_file): the closed loop flies as usual.
+    signed = closed_loop(tmp_path, TABLE1.read_text(), args=("--set", f"fleet.signing_key_file={key}"),
+                         sim_extra=("--signing-key-file", str(key)))
+    assert signed.returncode == 0, signed.stderr[-3000:]
+    assert not signed.truth.of_kind("refused")
+    assert_only_fleet_commanded(signed, {1, 2, 3, 4})
+    assert min_distance(signed, FLEET) >= D_HOR_M
+    assert set(FLEET) <= set(referee.arrivals(signed.truth))
