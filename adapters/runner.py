@@ -233,6 +233,10 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             _log.info("signing every packet sent (key from %s)", config.fleet.signing_key_file)
         links = stack.enter_context(LinkSet(list(urls), clock, counters, on_sent=on_sent, **kwargs))
         uplinks = list(_uplinks(config, links, clock, counters))
+        if uplinks and config.resolution.lead_s < config.resolution.deadline_s * time_scale:
+            _log.warning("resolution.lead_s (%g s) is shorter than a solve may take (deadline_s %g s x time scale "
+                         "%g): plans may start before their setpoints reach the vehicles", config.resolution.lead_s,
+                         config.resolution.deadline_s, time_scale)
         # Entered after the links, so consumers stop while the links are still open.
         pipe = stack.enter_context(Pipeline(config, counters, [*consumers, *uplinks], handler,
                                             solve_clock=time.perf_counter,

@@ -106,7 +106,8 @@ class ResolutionConfig:
     seed: int = _f(0, lo=0, doc="base seed; each plan's seed also depends on its cluster and time")
     deadline_s: float = _f(1.0, lo=0.0, lo_open=True, doc="live time budget per plan (replay: none, so it is exact)")
     command: bool = _f(True, doc="fly the plans: command fleet vehicles (live only; replay sends nothing)")
-    lead_s: float = _f(1.0, lo=0.0, hi=60.0, doc="a plan starts this long (clock time) after the cycle that asks for it")
+    lead_s: float = _f(2.0, lo=0.0, hi=60.0, doc="a plan starts this long (clock time) after the cycle that asks for "
+                       "it; keep it above deadline_s x the time scale")
     conformance_m: float = _f(15.0, lo=0.0, lo_open=True, doc="replan when a vehicle is this far off its plan ...")
     conformance_speed_mps: float = _f(2.0, lo=0.0, lo_open=True,
                                       doc="... or flies this far from its setpoint's velocity once it has settled ...")
