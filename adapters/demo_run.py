@@ -30,6 +30,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from adapters.output import Consumer
 from gcs.config import Config, load_config
 from gcs.counters import Counters
 from gcs.view import CycleView
@@ -86,7 +87,7 @@ class Simulator:
         self.stop()
 
 
-class ArrivalWatch:
+class ArrivalWatch(Consumer):
     """A consumer that sets ``stop`` once every fleet vehicle is at its goal and handed back.
 
     It also keeps the plans (for the figure)."""
@@ -98,18 +99,6 @@ class ArrivalWatch:
         self.events: list[dict[str, Any]] = []
         self.arrived: set[str] = set()
         self.goals: dict[str, tuple[float, float]] = {}
-
-    def start(self) -> None:
-        pass
-
-    def stop(self) -> None:
-        pass
-
-    def __enter__(self) -> ArrivalWatch:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        pass
 
     def on_cycle(self, view: CycleView) -> None:
         for ev in view.events:

@@ -23,7 +23,7 @@ from typing import Any, Protocol, Self
 from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
 from adapters.links import LinkSet
-from adapters.output import EventConsumer
+from adapters.output import Consumer, EventConsumer
 from adapters.signing import load_signing_key
 from adapters.tlog import TlogReader, TlogWriter
 from adapters.uplink import ArduPilotUplink
@@ -256,7 +256,7 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
         return pipe.finish()
 
 
-class UplinkConsumer:
+class UplinkConsumer(Consumer):
     """A command uplink as a pipeline consumer: each cycle's orders go to it; stopping it hands back."""
 
     def __init__(self, uplink: Any) -> None:
@@ -267,14 +267,6 @@ class UplinkConsumer:
 
     def stop(self) -> None:
         self.uplink.stop()
-
-    def __enter__(self) -> UplinkConsumer:
-        self.start()
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.stop()
 
     def on_cycle(self, view: CycleView) -> None:
         if view.orders is not None:
