@@ -102,8 +102,10 @@ class Translator:
         mavlink.MAVLINK_MSG_ID_COMMAND_ACK,
     })
 
-    def __init__(self, input_cfg: InputConfig, counters: Counters, gcs_sysid: int = 255) -> None:
-        self._gcs_sysid = gcs_sysid
+    def __init__(self, input_cfg: InputConfig, counters: Counters,
+                 own_ids: frozenset[tuple[int, int]] = frozenset({(255, 190), (245, 190)})) -> None:
+        # (system, component) ids whose ACKs are gcs's: its links (255/190) and its MAVSDK instance (245/190)
+        self._own_ids = own_ids
         self._link: str | None = None
         self._cfg = input_cfg
         self._max_speed2 = input_cfg.max_speed_mps ** 2
@@ -273,7 +275,7 @@ class Translator:
                             self._LANDED.get(msg.landed_state, "undefined"))
 
     def _command_ack(self, msg: Any, time_s: float) -> AckReport | None:
-        if msg.target_system != self._gcs_sysid:  # an ACK to another ground station (or MAVSDK)
+        if (msg.target_system, msg.target_component) not in self._own_ids:  # another station's (MAVProxy is 255 too)
             self._counters.count("ack_not_ours")
             return None
         cmd = mavlink.enums["MAV_CMD"].get(msg.command)

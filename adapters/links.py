@@ -744,10 +744,24 @@ class LinkSet:
             raise LinkError("opening links", f"the same link given twice in {list(urls)}")
         self._last_link: dict[int, MavlinkLink] = {}
         self._listeners: list[Callable[[LinkPacket], None]] = []
+        self._injected = mavlink.MAVLink(None)
 
     def add_listener(self, listener: Callable[[LinkPacket], None]) -> None:
         """Also hand every packet to ``listener``, on the link's own thread (it must be quick)."""
         self._listeners.append(listener)
+
+    def inject(self, frame: bytes, link: str, time_s: float) -> None:
+        """Deliver one packet heard elsewhere (a PX4 vehicle's ACK on MAVSDK's link) as if on ``link``:
+        it is recorded, translated and ingested like every other.  Thread-safe; bad bytes are counted."""
+        try:
+            msg = self._injected.decode(bytearray(frame))
+        except Exception as exc:  # untrusted bytes
+            self._counters.problem("bad_crc", f"{link}: bad MAVLink packet: {exc}")
+            return
+        try:
+            self._queue.put_nowait(LinkPacket(time_s, link, msg, bytes(frame)))
+        except queue.Full:
+            self._counters.problem("link_queue_full", f"{link}: packet queue full, packet dropped")
 
     def link_named(self, name: str) -> MavlinkLink | None:
         return self._by_name.get(name)

@@ -283,5 +283,6 @@ def _uplinks(config: Config, links: LinkSet, clock: Any, counters: Counters) -> 
 
         out.append(UplinkConsumer(Px4Uplink(config.fleet.sysids, list(config.fleet.px4_connections), clock,
                                             command_rate_hz=config.fleet.command_rate_hz, counters=counters,
-                                            takeover_modes=config.fleet.takeover_modes_px4)))
+                                            takeover_modes=config.fleet.takeover_modes_px4,
+                                            on_ack=lambda frame: links.inject(frame, "mavsdk", clock.now_s()))))
     return out

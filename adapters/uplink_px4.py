@@ -167,6 +167,9 @@ class _Socket:
     remote: Any | None  # udpout: the fixed destination
 
 
+_MSG_COMMAND_ACK = 77
+
+
 class _Gate:
     """MAVSDK's raw connection: UDP in and out, fleet-only in both directions (see the module docstring)."""
 
@@ -372,7 +375,8 @@ class Px4Uplink:
                  alarm_after_attempts: int = 3, release_attempts: int = 4, mode_grace_s: float = 1.5,
                  stop_timeout_s: float = 8.0, poll_s: float = 0.01,
                  on_event: Callable[[AckEvent | AlarmEvent], None] | None = None,
-                 on_sent: Callable[[int | None, bytes], None] | None = None) -> None:
+                 on_sent: Callable[[int | None, bytes], None] | None = None,
+                 on_ack: Callable[[bytes], None] | None = None) -> None:
         if not urls:
             raise LinkError("starting the PX4 uplink", "no MAVSDK connection URL")
         if not command_rate_hz > 0:
@@ -391,6 +395,7 @@ class Px4Uplink:
         self._stop_timeout_s = stop_timeout_s
         self._poll_s = poll_s
         self._on_event = on_event
+        self._on_ack = on_ack  # each COMMAND_ACK frame from a fleet vehicle, for the daemon's pipeline
         self._gate = _Gate(urls, self._fleet, self.counters, on_sent)
         self._vehicles = {s: _Vehicle(s) for s in self._fleet}
         self._orders: Orders | None = None
@@ -533,6 +538,8 @@ class Px4Uplink:
                 for sysid, compid, msgid, frame in frames:
                     if msgid == 0 and compid == _MAV_COMP_ID_AUTOPILOT1 and len(frame) > 10:
                         self._heartbeat(sysid, frame)
+                    elif msgid == _MSG_COMMAND_ACK and self._on_ack is not None:
+                        self._on_ack(frame)  # PX4 answers MAVSDK on this link only: the core hears it here
                 self._mavsdk.pass_received_raw_bytes(b"".join(f[3] for f in frames))
 
     def _heartbeat(self, sysid: int, frame: bytes) -> None:

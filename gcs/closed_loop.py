@@ -591,9 +591,11 @@ class ClosedLoop:
         def plannable(t: str) -> bool:
             if t in suspects:
                 return False
-            if t in self.commanded and self.commanded[t].phase != Phase.RELEASING:
-                return True
-            return self.why_not_commandable(t, time_s) is None  # being handed back: it may be taken again
+            if t in self.commanded:
+                # Being handed back: its mode change is in flight, so it is traffic until it is confirmed;
+                # a conflict it is still in is then planned again (a left-over), from its mission mode.
+                return self.commanded[t].phase != Phase.RELEASING
+            return self.why_not_commandable(t, time_s) is None
 
         for t in members:
             why = None if plannable(t) or t in suspects else self.why_not_commandable(t, time_s)

@@ -177,8 +177,6 @@ def test_mavproxy_adds_its_own_requests_but_flies_nothing(run: Run) -> None:
     assert not [e for e in run.truth.of_kind("mode") if e.get("by") not in ("scenario", "command")]
 
 
-@pytest.mark.xfail(strict=True, reason="adapters/decode.py Translator._command_ack checks target_system only: an "
-                   "ACK MAVProxy (255/230) asked for is reported as gcs's own `ack` event")
 def test_gcs_reports_only_the_acks_of_its_own_commands(run: Run) -> None:
     asked = [c for c in sent_by(run, MAVPROXY_IDS, flight_only=False) if c["msg"] == "COMMAND_LONG"]
     if not asked:

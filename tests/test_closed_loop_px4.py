@@ -188,8 +188,6 @@ def test_the_px4_pair_is_commanded_through_mavsdk_only_and_the_outsider_never(ru
     assert not summary["counters"].get("uplink_refused_sysid"), summary["counters"]
 
 
-@pytest.mark.xfail(strict=True, reason="adapters/runner.py builds Px4Uplink without on_event: PX4 ACKs and the "
-                   "uplink's own alarms never reach the JSON events")
 def test_px4_mode_change_acks_are_events(run: Run) -> None:
     acked = {e["vehicle"] for e in run.of("ack", command="MAV_CMD_DO_SET_MODE")}
     assert {tid(s) for s in ARDUPILOT} <= acked  # the ArduPilot ACKs come in on the telemetry link
