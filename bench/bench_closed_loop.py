@@ -348,6 +348,7 @@ class Sent:
     backwards: int = 0  # records stamped earlier than one before them
     max_backwards_s: float = 0.0  # daemon clock
     adsb_times: list[float] = field(default_factory=list)  # ADSB_VEHICLE received
+    adsb_interval_us: set[float] = field(default_factory=set)  # SET_MESSAGE_INTERVAL(ADSB_VEHICLE) asked for
 
     @property
     def adsb_per_s(self) -> float:
@@ -383,6 +384,9 @@ def read_commands(tlog: Path) -> Sent:
                 setpoints.setdefault(target, []).append(rec.time_s)
             elif rec.msg.command == mavlink.MAV_CMD_DO_SET_MODE:
                 set_modes.setdefault(target, []).append((rec.time_s, float(rec.msg.param2)))
+            elif rec.msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL \
+                    and int(rec.msg.param1) == mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE:
+                out.adsb_interval_us.add(float(rec.msg.param2))
     for times in setpoints.values():
         times.sort()  # sent packets are recorded from the uplink thread: a few ms out of order
     for modes in set_modes.values():
@@ -491,6 +495,8 @@ def alarm_summary(runs: Iterable[RunResult]) -> dict[str, int]:
 
 def latency_row(name: str, runs: list[RunResult]) -> tuple[str, list[Takeover]]:
     tks = [tk for r in runs for tk in takeovers(r)]
+    if not runs:
+        return f"| {name} | 0 | | | | | | | | | | |", tks
     fresh = [tk for tk in tks if not tk.streamed_before and tk.latency_ms is not None]
     lat = [tk.latency_ms for tk in fresh if tk.latency_ms is not None]
     comp = [tk.compute_ms for tk in fresh if tk.compute_ms is not None]
@@ -513,8 +519,9 @@ def cpu_row(n_traffic: int, run: RunResult) -> str:
     cycles = int(s.get("cycles", 0))
     total = run.gcs.final_cpu_s if run.gcs.final_cpu_s is not None else math.nan
     adsb_per_s = adsb_rate(run)
-    cells = [f"{n_traffic:,}", f"{adsb_per_s:,.0f}", f"{s.get('records', 0):,}", f"{cycles}", f"{total:.1f}",
-             f"{total / cycles * 1e3:.0f}" if cycles else "-", f"{total / run.wall_s:.2f}"]
+    plans, alarms = len(run.of("plan")), len(run.of("alarm"))
+    cells = [f"{n_traffic:,}", f"{adsb_per_s:,.0f}", f"{s.get('records', 0):,}", f"{plans} ({alarms})", f"{cycles}",
+             f"{total:.1f}", f"{total / cycles * 1e3:.0f}" if cycles else "-", f"{total / run.wall_s:.2f}"]
     offset = clock_offset(run)
     window = full_command_window(run)
     win = ["-", "-", "-", "-"]
@@ -591,13 +598,14 @@ def cycle_lateness_ms(run: RunResult) -> tuple[float, int]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs-4", type=int, default=12, help="demo runs (4 vehicles)")
+    ap.add_argument("--runs-4", type=int, default=16, help="demo runs (4 vehicles)")
     ap.add_argument("--runs-20", type=int, default=4, help="20-vehicle circle runs (no traffic)")
     ap.add_argument("--scale-4", type=float, default=4.0)
     ap.add_argument("--scale-20", type=float, default=2.0)
     ap.add_argument("--cpu-scale", type=float, default=2.0)
-    ap.add_argument("--traffic", default="1000,200", help="ADS-B target counts of the CPU runs, comma-separated")
-    ap.add_argument("--cpu-daemon-s", type=float, default=80.0, help="daemon clock s of each CPU run")
+    ap.add_argument("--traffic", default="1000,1000,200",
+                    help="ADS-B target counts of the CPU runs, comma-separated (one run each)")
+    ap.add_argument("--cpu-daemon-s", type=float, default=70.0, help="daemon clock s of each CPU run")
     ap.add_argument("--radius-m", type=float, default=400.0)
     ap.add_argument("--keep", type=Path, help="keep scenarios, configs, tlogs and truths here")
     ap.add_argument("--write", action="store_true")
@@ -609,7 +617,7 @@ def main() -> None:
     circle.write_text(circle_scenario(20, args.radius_m, 5.0))
     traffic = [int(v) for v in args.traffic.split(",") if v.strip()]
     busy: dict[int, Path] = {}
-    for n in traffic:
+    for n in sorted(set(traffic)):
         busy[n] = work / f"circle20_traffic{n}.toml"
         busy[n].write_text(circle_scenario(20, args.radius_m, 5.0) + "\n"
                            + traffic_toml(n, 1, 20_000.0, (150.0, 3000.0), (20.0, 70.0)))
@@ -634,7 +642,8 @@ def main() -> None:
     # The circle's first conflicts are confirmed at t ~ (radius - 96 m) / 5 m/s - 40 s; plans follow.
     t_plan_s = (args.radius_m - 96.0) / 5.0 - 40.0
     runs20 = [go(f"circle{k}", circle, config20, args.scale_20, t_plan_s + 30.0, 20) for k in range(args.runs_20)]
-    cpu_runs = [(n, go(f"adsb{n}", busy[n], config20, args.cpu_scale, args.cpu_daemon_s, 20)) for n in traffic]
+    cpu_runs = [(n, go(f"adsb{n}_{k}", busy[n], config20, args.cpu_scale, args.cpu_daemon_s, 20))
+                for k, n in enumerate(traffic)]
 
     wall = time.monotonic() - wall0
     others.stop()
@@ -655,7 +664,9 @@ def main() -> None:
     # -- latency table
     row4, tks4 = latency_row("4 (the demo: Table 1 copters)", runs4)
     row20, tks20 = latency_row("20 (circle, no traffic)", runs20)
-    cpu_lat = [latency_row(f"20 (circle) + {n:,} ADS-B targets", [r]) for n, r in cpu_runs]
+    levels = sorted({n for n, _ in cpu_runs}, reverse=True)
+    cpu_lat = [latency_row(f"20 (circle) + {n:,} ADS-B targets", [r for m, r in cpu_runs if m == n])
+               for n in levels]
 
     # -- CPU table
     cpu_lines = [cpu_row(n, r) for n, r in cpu_runs]
@@ -677,13 +688,24 @@ def main() -> None:
     def per_run(counts: dict[str, int]) -> str:
         return ", ".join(f"{k} {v}" for k, v in counts.items() if v) or "none"
     failed = [f"{r.label} (exit {r.returncode})" for r in all_runs if r.returncode != 0]
+    short = [f"{r.label} ran {int(r.summary.get('cycles', 0))} cycles in {args.cpu_daemon_s:g} s of daemon clock"
+             for _, r in cpu_runs if int(r.summary.get("cycles", 0)) < args.cpu_daemon_s - 2]
+    short_runs = ("Cycles still behind when the run's time was up were never run: " + "; ".join(short) + ". "
+                  if short else "")
+    intervals = sorted({us for _, r in cpu_runs for us in r.sent.adsb_interval_us})
+    asked = " / ".join(f"{us:,.0f} µs ({1e6 / us:g} Hz)" for us in intervals if us > 0) or "nothing"
+    hz = 1e6 / intervals[-1] if intervals and intervals[-1] > 0 else 1.0
+    kept_up = all(r.sent.adsb_per_s >= 0.97 * n * hz for n, r in cpu_runs)
+    kept_text = ("The simulator kept up: the ADSB_VEHICLE rate below is within 3 % of targets x rate."
+                 if kept_up else "The simulator did NOT keep up in every run: compare the ADSB_VEHICLE rate below "
+                 "with targets x rate.")
     first_plans = "; ".join(f"{r.label} {first_clusters(r)}" for r in [*runs20, *(r for _, r in cpu_runs)])
 
     def fmt_alarms(runs: Iterable[RunResult]) -> str:
         a = alarm_summary(runs)
         return ", ".join(f"`{k}` {v}" for k, v in sorted(a.items())) or "none"
 
-    traffic_desc = " and ".join(f"{n:,}" for n, _ in cpu_runs)
+    traffic_desc = " and ".join(f"{n:,}" for n in levels)
     cmd = (f"python bench/bench_closed_loop.py --runs-4 {args.runs_4} --runs-20 {args.runs_20} "
            f"--traffic {','.join(str(n) for n, _ in cpu_runs)}")
     text = "\n".join([
@@ -727,21 +749,29 @@ def main() -> None:
         "cycle), i.e. moved from one plan to the next, not a new takeover. p99: linear interpolation between "
         "order statistics.", "",
         f"**Daemon CPU, 20 vehicles under command and {traffic_desc} ADS-B tracks**, time scale "
-        f"{args.cpu_scale:g}, {args.cpu_daemon_s:g} s of daemon clock each. CPU = user + sys from "
+        f"{args.cpu_scale:g}, {args.cpu_daemon_s:g} s of daemon clock each. gcs's links ask every autopilot for "
+        f"ADSB_VEHICLE at an interval of {asked} (MAV_CMD_SET_MESSAGE_INTERVAL, as recorded), as for "
+        "GLOBAL_POSITION_INT, and the simulator honours the request, so every target arrives at that rate rather "
+        f"than the simulator's default 1 Hz: 200 targets give the message rate 1,000 would at 1 Hz. {kept_text} "
+        "CPU = user + sys from "
         "`/proc/PID/stat`; *whole run*: the last reading, taken from the zombie (start-up and the hand-backs at "
         "exit included), divided by the summary's `cycles`; *all 20 streamed*: the stretch in which every fleet "
         "vehicle was sent setpoints (from the tlog), CPU interpolated between 0.25 s samples, cycles = its "
         "length in daemon seconds (`cycle_s` = 1). The simulator is the same stretch.", "",
-        "| ADS-B targets | ADSB_VEHICLE per daemon s | packets received | cycles | daemon CPU s, whole run | "
-        "ms per cycle | CPU s per wall s | all 20 streamed: daemon s | ms per cycle | CPU s per wall s | "
-        "simulator CPU s per wall s | latest cycle, ms behind |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| ADS-B targets | ADSB_VEHICLE per daemon s | packets received | plans (alarms) | cycles | "
+        "daemon CPU s, whole run | ms per cycle | CPU s per wall s | all 20 streamed: daemon s | ms per cycle | "
+        "CPU s per wall s | simulator CPU s per wall s | latest cycle, ms behind |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         *cpu_lines, "",
         "*Latest cycle*: the most any cycle's events reached stdout after the cycle's time, beyond the "
-        "promptest line (the plan's solve is one of them). "
+        "promptest line (the plan's solve is one of them), and how many cycles were more than one cycle period "
+        "(wall) behind. The solve runs inside the cycle, so a long solve holds every later cycle back (they "
+        "then run from the backlog). CPU per cycle is what the link threads spend on the ADSB_VEHICLE stream "
+        "plus what the cycles spend detecting and solving: a run that replans more (the plans column) costs more "
+        f"per cycle. {short_runs}"
         f"Most late cycles elsewhere: 4 vehicles {late4:.0f} ms, 20 vehicles {late20:.0f} ms.", "",
         f"Alarms: 4 vehicles {fmt_alarms(runs4)}; 20 vehicles {fmt_alarms(runs20)}; "
-        + "; ".join(f"with {n:,} ADS-B {fmt_alarms([r])}" for n, r in cpu_runs) + ". "
+        + "; ".join(f"with {n:,} ADS-B ({r.label}) {fmt_alarms([r])}" for n, r in cpu_runs) + ". "
         f"Uplink watchdog hand-backs (`uplink watchdog: no orders for ... s` on stderr, per vehicle): "
         f"{per_run(watchdog)}. Plan events that repeat a solve of the same cycle (same cluster and seed): "
         f"{per_run(repeats)}. "
@@ -752,8 +782,8 @@ def main() -> None:
         "ones when the loop takes them. "
         + (f"Runs that did not exit 0: {', '.join(failed)}." if failed else "Every daemon exited 0."), ""])
     emit(SECTION, text, args.write)
-    for label, tks in (("4", tks4), ("20", tks20), *((f"20+{n}", t) for (n, _), (_, t) in zip(cpu_runs, cpu_lat,
-                                                                                             strict=True))):
+    for label, tks in (("4", tks4), ("20", tks20), *((f"20+{n}", t) for n, (_, t) in zip(levels, cpu_lat,
+                                                                                         strict=True))):
         for tk in tks:
             print(f"  [{label}] {tk.run} {tk.vehicle} cycle {tk.cycle_s:.0f}: setpoint "
                   f"{'-' if tk.latency_ms is None else f'{tk.latency_ms:.0f} ms'}"
