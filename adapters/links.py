@@ -94,6 +94,14 @@ def parse_link_url(url: str, baud: int = 57600) -> LinkAddress:
 
 # --------------------------------------------------------------------------- framing
 
+GCS_SYSID, GCS_COMPID = 255, 190  # gcs's own MAVLink ids on its links (MAV_COMP_ID_MISSIONPLANNER)
+
+
+def tlog_time(time_s: float) -> float:
+    """``time_s`` to the microsecond, exactly as a tlog records it and reads it back."""
+    return round(time_s * 1e6) / 1e6
+
+
 def _frame_size(buf: bytearray, pos: int) -> int | None:
     """Length of the frame whose magic byte is at ``pos``; None until its header is in."""
     if len(buf) - pos < 3:
@@ -456,7 +464,7 @@ class MavlinkLink:
     """
 
     def __init__(self, url: str, sink: Callable[[LinkPacket], None], clock: Clock, counters: Counters, *,
-                 name: str | None = None, source_system: int = 255, source_component: int = 190,
+                 name: str | None = None, source_system: int = GCS_SYSID, source_component: int = GCS_COMPID,
                  stream_interval_s: float = 0.2, target_interval_s: float = 1.0, baud: int = 57600,
                  reconnect_initial_s: float = 0.5, reconnect_max_s: float = 10.0,
                  on_sent: Callable[[float, bytes], None] | None = None,
@@ -645,7 +653,7 @@ class MavlinkLink:
         self._check_connection()  # before what the new peer said
         if not data:
             return
-        time_s = self._clock.now_s()
+        time_s = tlog_time(self._clock.now_s())  # as a recording stores it: a replay sees the same times
         for msg in self._framer.feed(data, datagram=self._transport.datagrams):
             self.received += 1
             self._note(msg)
@@ -759,7 +767,7 @@ class LinkSet:
             self._counters.problem("bad_crc", f"{link}: bad MAVLink packet: {exc}")
             return
         try:
-            self._queue.put_nowait(LinkPacket(time_s, link, msg, bytes(frame)))
+            self._queue.put_nowait(LinkPacket(tlog_time(time_s), link, msg, bytes(frame)))
         except queue.Full:
             self._counters.problem("link_queue_full", f"{link}: packet queue full, packet dropped")
 

@@ -22,7 +22,7 @@ from typing import Any, Protocol, Self
 
 from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
-from adapters.links import LinkSet
+from adapters.links import GCS_COMPID, GCS_SYSID, LinkSet
 from adapters.output import Consumer, EventConsumer
 from adapters.signing import load_signing_key
 from adapters.tlog import TlogReader, TlogWriter
@@ -122,13 +122,18 @@ class Pipeline:
             stack.__exit__(exc_type, exc, tb)
 
     # -- the loop body ---------------------------------------------------------------------
-    def step(self, now_s: float, received: Received | None = None) -> None:
+    def step(self, now_s: float | None, received: Received | None = None) -> None:
         """One turn of the loop, the same in replay and live.
 
         Runs the cycles due strictly before the packet's time (a cycle at T sees every report
         stamped <= T), records and ingests the packet, then runs the cycles due before
         ``now_s`` (the run's clock).  ``received`` None: only time passes.
         """
+        if received is not None and now_s is None:  # gcs's own packet, read back from a recording
+            self.stats.records += 1
+            if self.recorder is not None:
+                self.recorder(received.time_s, received.packet)
+            return  # live, what gcs sent was recorded, never translated, and moved no cycle
         if received is not None:
             t_s = received.time_s
             self._advance(t_s)
@@ -141,7 +146,8 @@ class Pipeline:
                 report = self.translator.translate(received.msg, t_s, getattr(received, "link", None))
                 if report is not None:
                     self.monitor.ingest(report)
-        self._advance(now_s)
+        if now_s is not None:
+            self._advance(now_s)
 
     def finish(self, end_s: float | None = None) -> dict[str, Any]:
         """The source has ended: run the cycle due at ``end_s`` if given (replay: the log's
@@ -190,7 +196,8 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
         for rec in reader:
             if stop is not None and stop.is_set():
                 break
-            clock.set(rec.time_s)  # the log clock never runs backwards
+            if (rec.sysid, rec.compid) != (GCS_SYSID, GCS_COMPID):
+                clock.set(rec.time_s)  # the log clock never runs backwards; gcs's own packets do not move it
             now = clock.now_s()
             if speed is not None:
                 if wall0 is None:
@@ -198,7 +205,10 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
                 delay = wall0 + (now - log0) / speed - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            pipe.step(now, rec)
+            if (rec.sysid, rec.compid) == (GCS_SYSID, GCS_COMPID):
+                pipe.step(None, rec)  # what gcs itself sent (a recorded live session): kept, never a clock tick
+            else:
+                pipe.step(now, rec)
         return pipe.finish(clock.now_s() if pipe.stats.records else None)
 
 

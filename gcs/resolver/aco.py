@@ -520,8 +520,12 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
     tau = np.full((geom.n, geom.steps, geom.k), params.initial_pheromone)
     t_start = now_s() if now_s is not None else 0.0
 
+    cut = [False]  # whether the budget ran out anywhere (warm start, polish, iterations): not reproducible
+
     def out_of_time() -> bool:
-        return deadline_s is not None and now_s is not None and now_s() - t_start >= deadline_s
+        if deadline_s is not None and now_s is not None and now_s() - t_start >= deadline_s:
+            cut[0] = True
+        return cut[0]
 
     best: _Best | None = None
     repair = variant.repair_first
@@ -572,6 +576,8 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
             continue
         break
     assert best is not None
+    if cut[0]:
+        reason = "deadline"  # even if it then stopped for another reason: a part of the search was cut short
     return build_plan(problem, geom, variant.name, seed, best.choice, tuple(history), reason)
 
 
