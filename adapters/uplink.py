@@ -96,6 +96,7 @@ class ArduPilotUplink:
         self._vehicles: dict[int, _Vehicle] = {}
         self._modes: dict[int, str] = {}  # sysid -> mode name from its heartbeat
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self.sent = 0
         links.add_listener(self._on_packet)
@@ -125,6 +126,7 @@ class ArduPilotUplink:
                 break
             time.sleep(0.05)
         self._stop.set()
+        self._wake.set()
         self._thread.join()
         self._thread = None
         with self._lock:
@@ -146,6 +148,7 @@ class ArduPilotUplink:
         with self._lock:
             self._orders = orders
             self._orders_mono_s = time.monotonic()
+            self._wake.set()  # act on new orders now, not at the next tick
             for sysid, order in orders.vehicles.items():
                 if order.autopilot is not Autopilot.ARDUPILOT:
                     continue
@@ -195,17 +198,22 @@ class ArduPilotUplink:
             if delay < 0:
                 next_s = time.monotonic()
                 delay = 0.0
-            self._stop.wait(delay)
+            if self._wake.wait(delay):  # new orders: a takeover or a new plan goes out at once
+                self._wake.clear()
+                next_s = time.monotonic()
 
     def _tick(self) -> None:
         now_mono = time.monotonic()
         now_s = self._clock.now_s()
         with self._lock:
             if self._orders is not None and now_mono - self._orders_mono_s > self._watchdog_s:
+                # The core is late (a long cycle) or gone: a vehicle keeps flying its plan, whose setpoints
+                # are time-indexed and conflict-free, and is handed back once they run out.
                 for v in self._vehicles.values():
-                    if not v.releasing:
-                        _log.error("uplink watchdog: no orders for %.1f s; handing sys %d back",
-                                   now_mono - self._orders_mono_s, v.order.sysid)
+                    end = v.order.end_s
+                    if not v.releasing and (end is None or now_s >= end):
+                        _log.error("uplink watchdog: no orders for %.1f s and sys %d's plan is over; handing it "
+                                   "back", now_mono - self._orders_mono_s, v.order.sysid)
                         self._begin_release(v, "watchdog")
             for sysid, v in list(self._vehicles.items()):
                 if v.released:

@@ -219,8 +219,10 @@ class ClosedLoop:
         self.noncoop: dict[str, str] = {}  # track id -> why
         self.plans: dict[str, _Plan] = {}
         self._alarmed: set[tuple[str, str]] = set()  # (vehicle, reason) alarms standing
-        self._restore_after_loss: dict[str, str] = {}
-        self._attempts: dict[frozenset[str], float] = {}  # cluster -> when it was last planned for a left-over  # lost while commanded: the mode to hand back in
+        self._restore_after_loss: dict[str, str] = {}  # lost while commanded: the mode to hand back in
+        self._pending_restore: dict[str, str] = {}  # heard again, still in our mode: to hand back when clear
+        self._attempts: dict[frozenset[str], float] = {}
+        self._deferred: list[tuple[tuple[str, ...], tuple[tuple[str, str], ...], str]] = []  # cluster -> when it was last planned for a left-over  # lost while commanded: the mode to hand back in
         self.plans_made = 0
 
     # ------------------------------------------------------------------ queries
@@ -269,8 +271,20 @@ class ClosedLoop:
         self._recover(time_s, events)
         self._supervise(time_s, snapshot, active, goals_m, events, replan)
         requests = self._triggers(time_s, newly_confirmed, active, replan)
+        requests = self._deferred + requests
+        self._deferred = []
+        self.planner.begin_cycle()
+        planned_now: set[str] = set()
         for members, trigger, reason in requests:
-            self._plan(time_s, members, trigger, reason, snapshot, goals_m, events)
+            if planned_now.issuperset(members):
+                continue  # a plan made this cycle already took every one of them in (escalation merged them)
+            if self.planner.out_of_budget():
+                # The cycle's solving time is spent: the rest is planned next cycle, first.
+                self._deferred.append((members, trigger, reason))
+                continue
+            planned_now.update(self._plan(time_s, members, trigger, reason, snapshot, goals_m, events))
+        if self._deferred:
+            _log.warning("this cycle's planning time is spent: %d requests wait for the next cycle", len(self._deferred))
         self._retire_plans()
         return events, self._orders(time_s)
 
@@ -296,11 +310,9 @@ class ClosedLoop:
                 guided = GUIDED_MODE.get(v.autopilot)
                 restore = self._restore_after_loss.pop(t, None)
                 if v.mode == guided and restore is not None:
-                    # we left it in our guided mode: hand it back now that it hears us again
-                    c = _Commanded(t, v.sysid, v.compid, v.autopilot, "", restore, guided, Phase.RELEASING,
-                                   time_s, 0.0, v.link)
-                    self.commanded[t] = c
-                    events.append(ReleaseEvent(time_s, t, "", restore, "link_restored"))
+                    # We left it in our guided mode (holding where its setpoints stopped): hand it back once
+                    # flying straight to its goal is clear, or plan it again if it is in a conflict.
+                    self._pending_restore[t] = restore
                 _log.info("%s heard again after its link was lost", t)
             elif why == "pilot_took_over" and v.mode in self.takeover_modes(v) and v.mode != GUIDED_MODE.get(v.autopilot):
                 del self.noncoop[t]
@@ -370,6 +382,17 @@ class ClosedLoop:
                 self._release(c, time_s, "clear", events)
         for plan in self.active_plans():
             self._watch_intruders(plan, time_s, snap, replan)
+        for t, restore in list(self._pending_restore.items()):
+            v = self.registry.get(t)
+            if t in self.commanded or v is None or v.mode != GUIDED_MODE.get(v.autopilot):
+                del self._pending_restore[t]  # planned again (with this restore mode), or someone else has it
+                continue
+            probe = _Commanded(t, v.sysid, v.compid, v.autopilot, "", restore, v.mode, Phase.ACTIVE, time_s, 0.0,
+                               v.link)
+            if self._straight_is_clear(probe, time_s, snap, goals_m):
+                del self._pending_restore[t]
+                self.commanded[t] = probe
+                self._release(probe, time_s, "link_restored", events)
 
     def _step_events(self, c: _Commanded, plan: _Plan, time_s: float, events: list[Event]) -> None:
         k = plan.step_at(time_s)
@@ -584,7 +607,8 @@ class ClosedLoop:
         return [(tuple(sorted(m)), tuple(sorted(p)), r) for m, p, r in merged]
 
     def _plan(self, time_s: float, members: tuple[str, ...], trigger: tuple[tuple[str, str], ...], reason: str,
-              snap: TrackSnapshot, goals_m: Mapping[str, Vec2], events: list[Event]) -> None:
+              snap: TrackSnapshot, goals_m: Mapping[str, Vec2], events: list[Event]) -> tuple[str, ...]:
+        """Plan ``members``; returns the vehicles the new plan commands (none if no plan was made)."""
         suspects = frozenset(t for t in members if t in self.commanded and self.commanded[t].suspect
                              and self.commanded[t].phase != Phase.RELEASING and t in snap.ids)
 
@@ -603,7 +627,7 @@ class ClosedLoop:
                 self._alarmed.add((t, "not_commandable"))
                 self._alarm(events, time_s, t, "not_commandable", f"in conflict but {why}: planning around it")
         if not any(plannable(t) for t in members if t in snap.ids):
-            return
+            return ()
         caps = {}
         for t in members:
             v = self.registry.get(t)
@@ -614,7 +638,7 @@ class ClosedLoop:
         ev = self.planner.plan_cluster(time_s, members, trigger, snap, goals_m, start_s=start_s,
                                        plannable=plannable, max_speed_mps=caps)
         if ev is None:
-            return
+            return ()
         plan_id = f"{'+'.join(ev.cluster)}@{time_s:.3f}"
         ev = PlanEvent(ev.time_s, ev.cluster, ev.intruders, ev.trigger, ev.step_s, ev.plan, plan_id, reason, start_s)
         if not ev.plan.feasible:
@@ -666,12 +690,13 @@ class ClosedLoop:
                 assert v is not None
                 k = snap.index(t)
                 guided = GUIDED_MODE[v.autopilot]
-                c = _Commanded(t, v.sysid, v.compid, v.autopilot, plan_id, v.mode, guided,
+                restore = self._pending_restore.pop(t, v.mode)  # a vehicle we left in GUIDED goes back to AUTO
+                c = _Commanded(t, v.sysid, v.compid, v.autopilot, plan_id, restore, guided,
                                Phase.ACTIVE if v.mode == guided else Phase.TAKING_OVER, time_s,
                                float(np.hypot(*snap.vel_mps[k])), v.link)
                 self.commanded[t] = c
                 self.registry.hold_goal(t)
-                events.append(CommandEvent(time_s, t, "takeover", plan_id, mode=guided, restore_mode=v.mode))
+                events.append(CommandEvent(time_s, t, "takeover", plan_id, mode=guided, restore_mode=restore))
             elif c.phase == Phase.RELEASING:  # being handed back, and needed again
                 v = self.registry.get(t)
                 mode = v.mode if v is not None else c.restore_mode
@@ -684,6 +709,7 @@ class ClosedLoop:
                 c.plan_id, c.off_cycles, c.last_step = plan_id, 0, -2
             if not ev.plan.feasible and self.res.on_infeasible == "hold":
                 events.append(CommandEvent(time_s, t, "hold", plan_id))
+        return (*ev.cluster, *sorted(suspects))
 
     def _retire_plans(self) -> None:
         for plan in self.active_plans():

@@ -47,6 +47,7 @@ from gcs.resolver import Intruder, Plan, Problem, UavState, make_resolver
 from gcs.tracks import TrackSnapshot
 
 _log = logging.getLogger("gcs.resolution")
+_MIN_SOLVE_S = 0.05  # a solve gets at least this much wall time
 
 Vec2 = tuple[float, float]
 
@@ -141,6 +142,7 @@ class ResolutionHandler:
         self.fallback = None if fallback is None else make_resolver(
             config.resolution.algorithm, dataclasses.replace(config.resolver, separation_m=fallback))
         self.now_s = now_s  # monotonic seconds for the live deadline; None in replay
+        self._budget_end_s: float | None = None  # live: when this cycle's solving time runs out
         self.plans = 0
 
     def on_confirmed(self, time_s: float, newly_confirmed: Sequence[ActiveConflict],
@@ -166,6 +168,23 @@ class ResolutionHandler:
             else:
                 events.append(ev)
         return events
+
+    def begin_cycle(self) -> None:
+        """Live: this cycle may spend ``2 x resolution.deadline_s`` solving, all plans together."""
+        self._budget_end_s = None if self.now_s is None else self.now_s() + 2.0 * self.config.resolution.deadline_s
+
+    def out_of_budget(self) -> bool:
+        """Live: this cycle's solving time is spent (never in replay, which has no deadline)."""
+        end = self._budget_end_s
+        return end is not None and self.now_s is not None and self.now_s() >= end - _MIN_SOLVE_S
+
+    def _deadline_s(self) -> float | None:
+        """A solve's budget: ``resolution.deadline_s``, within what is left of the cycle's (live only)."""
+        if self.now_s is None:
+            return None
+        end = self._budget_end_s
+        left = math.inf if end is None else end - self.now_s()
+        return max(_MIN_SOLVE_S, min(self.config.resolution.deadline_s, left))
 
     def plan_cluster(self, time_s: float, members: Sequence[str], trigger: tuple[tuple[str, str], ...],
                      snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *, start_s: float | None = None,
@@ -203,7 +222,7 @@ class ResolutionHandler:
                               intruders=tuple(self._intruder(t, snapshot) for t in others), params=params)
             seed = (self.config.resolution.seed + zlib.crc32((",".join(cluster) + f"@{time_s:.3f}").encode())) \
                 % (2**31)
-            deadline = self.config.resolution.deadline_s if self.now_s is not None else None
+            deadline = self._deadline_s()
             plan = self.resolver.solve(problem, seed=seed, deadline_s=deadline, now_s=self.now_s)
             blocking = tuple(t for t in others if t in self.fleet and t not in holding and plannable(t))
             if plan.feasible or not blocking:
@@ -212,7 +231,7 @@ class ResolutionHandler:
                       ", ".join(cluster), ", ".join(blocking))
             cluster = tuple(sorted(set(cluster) | set(blocking)))
         if not plan.feasible and self.fallback is not None:
-            second = self.fallback.solve(problem, seed=seed, deadline_s=deadline, now_s=self.now_s)
+            second = self.fallback.solve(problem, seed=seed, deadline_s=self._deadline_s(), now_s=self.now_s)
             if second.feasible or second.min_separation_m > plan.min_separation_m:
                 _log.warning("no plan for %s keeps %.0f m: flying one that keeps %.0f m (%s)", ", ".join(cluster),
                              params.separation_m, second.min_separation_m,
