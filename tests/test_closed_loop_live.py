@@ -143,7 +143,9 @@ def test_sigterm_mid_plan_hands_every_vehicle_back(tmp_path: Path) -> None:
 
 def test_a_tcp_link_that_drops_mid_plan_then_returns(tmp_path: Path) -> None:
     # Each vehicle on its own TCP port (as SITL instances); sys:1's port closes at t = 25 s, back at 35 s.
-    run = closed_loop(tmp_path, with_keys(TABLE1.read_text(), 1, "link_down_s = [25.0, 35.0]"), transport="tcp-base")
+    # Heard again, it holds (in GUIDED, where ArduPilot stopped it) until its way is clear, so it arrives late.
+    run = closed_loop(tmp_path, with_keys(TABLE1.read_text(), 1, "link_down_s = [25.0, 35.0]"), transport="tcp-base",
+                      sim_s=170.0)
     assert run.returncode == 0, run.stderr[-3000:]
     assert any(a["reason"] == "link_lost" for a in run.of("alarm", vehicle="sys:1")), run.of("alarm")
     assert min_distance(run, FLEET) >= D_HOR_M
