@@ -35,7 +35,7 @@ from collections.abc import Callable
 from typing import Any, ClassVar
 
 from adapters.mav import mavlink
-from adapters.modes import autopilot_of, mode_name
+from adapters.modes import mode_name
 from gcs.config import InputConfig
 from gcs.counters import Counters
 from gcs.errors import InputError
@@ -53,7 +53,7 @@ from gcs.model import (
     adsb_track_id,
     vehicle_track_id,
 )
-from gcs.vehicles import is_vehicle_heartbeat
+from gcs.vehicles import autopilot_family, is_vehicle_heartbeat
 
 _INT32_MAX = 2**31 - 1
 _DEG_E7 = 1e-7
@@ -252,7 +252,7 @@ class Translator:
         sysid = msg.get_srcSystem()
         return HeartbeatReport(vehicle_track_id(sysid), time_s, sysid, msg.get_srcComponent(), msg.type,
                                msg.autopilot, msg.base_mode, msg.custom_mode, msg.system_status,
-                               mode_name(autopilot_of(msg.autopilot), msg.custom_mode),
+                               mode_name(autopilot_family(msg.autopilot), msg.custom_mode),
                                bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), self._link)
 
     # -- vehicle state: parameters, mission, landed state, acknowledgements -----------------

@@ -106,8 +106,7 @@ class ArrivalWatch(Consumer):
             self.events.append(d)
             if d["event"] == "plan":
                 self.plans.append(d)
-        goals = getattr(view, "goals_m", {})
-        commanded = set(getattr(view, "commanded", ()))
+        goals, commanded = view.goals_m, view.commanded
         snap = view.snapshot
         for t in self.fleet:
             goal = goals.get(t)

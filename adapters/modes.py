@@ -20,7 +20,6 @@ and the simulator, so each fact lives here once.
 from __future__ import annotations
 
 from gcs.orders import Autopilot
-from gcs.vehicles import autopilot_family
 
 ARDUCOPTER_MODES: dict[int, str] = {
     0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 7: "CIRCLE",
@@ -67,8 +66,3 @@ def custom_mode(autopilot: Autopilot, name: str) -> int:
             if main_name == name and main != PX4_MAIN_AUTO:
                 return px4_custom_mode(main)
     raise KeyError(f"{autopilot} has no mode {name!r}")
-
-
-def autopilot_of(mav_autopilot: int) -> Autopilot:
-    """The family of a HEARTBEAT's MAV_AUTOPILOT value (3 = ArduPilotMega, 12 = PX4)."""
-    return autopilot_family(mav_autopilot)

@@ -39,7 +39,7 @@ from typing import Any
 
 from adapters.links import LinkPacket, LinkSet
 from adapters.mav import mavlink
-from adapters.modes import ARDUCOPTER_MODES, custom_mode
+from adapters.modes import custom_mode, mode_name
 from gcs.clock import Clock
 from gcs.counters import Counters
 from gcs.errors import LinkError
@@ -310,7 +310,7 @@ class ArduPilotUplink:
         if sysid not in self._fleet:
             return
         if kind == "HEARTBEAT" and msg.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and msg.get_srcComponent() == 1:
-            mode = ARDUCOPTER_MODES.get(msg.custom_mode, f"UNKNOWN({msg.custom_mode})")
+            mode = mode_name(Autopilot.ARDUPILOT, msg.custom_mode)
             with self._lock:
                 self._modes[sysid] = mode
         elif kind == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_DO_SET_MODE:

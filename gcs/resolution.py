@@ -265,9 +265,7 @@ class ResolutionHandler:
         speed = math.hypot(ve, vn)
         # seed convention: counter-clockwise from +x (east)
         heading = math.atan2(vn, ve) if speed >= 0.1 else math.atan2(goal[1] - y, goal[0] - x)
-        if max_speed_mps is not None and "max_speed_mps" in UavState.__dataclass_fields__:
-            return UavState(track_id, (x, y), goal, heading, speed, max_speed_mps=max_speed_mps)  # type: ignore[call-arg,unused-ignore]
-        return UavState(track_id, (x, y), goal, heading, speed)
+        return UavState(track_id, (x, y), goal, heading, speed, max_speed_mps=max_speed_mps)
 
     @staticmethod
     def _intruder(track_id: str, snap: TrackSnapshot) -> Intruder:

@@ -68,11 +68,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from adapters.modes import ARDUCOPTER_NUMBERS
 from gcs.errors import ScenarioError
 from gcs.model import adsb_track_id, vehicle_track_id
 from sitl_fixtures.motion import Leg, constant_velocity, fly_to_goal, fly_waypoints
 
-MODES = {"STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}  # ArduCopter custom_mode
+MODES = {m: ARDUCOPTER_NUMBERS[m] for m in ("STABILIZE", "AUTO", "GUIDED", "LOITER", "RTL", "LAND")}  # custom_mode
 #: Per autopilot personality: the modes a scenario vehicle may start in, the modes a pilot may
 #: take it to (the first is the default ``pilot_mode``) and the mode that flies a mission.
 AUTOPILOTS = ("ardupilot", "px4")

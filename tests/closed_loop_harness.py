@@ -88,8 +88,21 @@ def gcs_run(urls: Sequence[str], config: Path, *args: str, sim_s: float = 135.0,
 
 
 def finish(proc: subprocess.Popen[str], timeout_s: float = 120.0) -> tuple[list[dict[str, Any]], str, int]:
-    out, err = proc.communicate(timeout=timeout_s)
+    """gcs's JSON events, stderr and exit code; it is killed if it has not exited (the test then fails)."""
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     return [json.loads(line) for line in out.splitlines() if line.strip()], err, proc.returncode
+
+
+def judged(tmp: Path, truth_path: Path, events: list[dict[str, Any]], err: str, code: int) -> Run:
+    """The run, its truth read back; gcs's events and stderr are kept beside it for a post-mortem."""
+    (tmp / "gcs.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    (tmp / "gcs.stderr").write_text(err)
+    return Run(events, err, referee.load_truth(truth_path), code)
 
 
 def closed_loop(tmp: Path, scenario_text: str, config: Path = TABLE1_CONFIG, *, args: Sequence[str] = (),
@@ -111,4 +124,4 @@ def closed_loop(tmp: Path, scenario_text: str, config: Path = TABLE1_CONFIG, *, 
             proc.send_signal(signal.SIGTERM)
         events, err, code = finish(proc)
         time.sleep(1.0)  # let the simulator log the last hand-backs before it stops
-    return Run(events, err, referee.load_truth(truth_path), code)
+    return judged(tmp, truth_path, events, err, code)

@@ -17,7 +17,6 @@ cluster, at a constant velocity for the whole run: gcs must never command it.  T
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -40,6 +39,7 @@ from tests.closed_loop_harness import (
     Run,
     finish,
     gcs_run,
+    judged,
     simulator,
 )
 
@@ -109,16 +109,9 @@ def behind_mavproxy(tmp: Path) -> Run:
     with simulator(scenario, truth_path, "--tcp", "0") as ready, \
             mavproxy(f"tcp:127.0.0.1:{ready['tcp']}", f"udp:127.0.0.1:{port}", tmp / "mavproxy"):
         proc = gcs_run([f"udpin:127.0.0.1:{port}"], TABLE1_CONFIG)
-        try:
-            events, err, code = finish(proc)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+        events, err, code = finish(proc)
         time.sleep(1.0)  # let the simulator log the last hand-backs before it stops
-    (tmp / "gcs.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))  # for a post-mortem
-    (tmp / "gcs.stderr").write_text(err)
-    return Run(events, err, referee.load_truth(truth_path), code)
+    return judged(tmp, truth_path, events, err, code)
 
 
 @pytest.fixture(scope="module")

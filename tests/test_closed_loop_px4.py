@@ -19,7 +19,6 @@ continuous time, arrivals, final modes, and every command-type message the simul
 
 from __future__ import annotations
 
-import json
 import re
 import socket
 import time
@@ -37,6 +36,7 @@ from tests.closed_loop_harness import (
     Run,
     finish,
     gcs_run,
+    judged,
     simulator,
 )
 
@@ -108,16 +108,9 @@ def mixed_run(tmp: Path) -> Run:
         assert ports == [base, base + 1, base + 2], ready
         urls = ",".join(f"udpin://127.0.0.1:{p}" for p in ports)
         proc = gcs_run([f"tcp:127.0.0.1:{ready['tcp']}"], TABLE1_CONFIG, "--set", f"fleet.px4_connections={urls}")
-        try:
-            events, err, code = finish(proc)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+        events, err, code = finish(proc)
         time.sleep(1.0)  # let the simulator log the last hand-backs before it stops
-    (tmp / "gcs.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))  # for a post-mortem
-    (tmp / "gcs.stderr").write_text(err)
-    return Run(events, err, referee.load_truth(truth_path), code)
+    return judged(tmp, truth_path, events, err, code)
 
 
 @pytest.fixture(scope="module")
