@@ -24,8 +24,9 @@ from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
 from adapters.links import GCS_COMPID, GCS_SYSID, LinkSet
 from adapters.output import Consumer, EventConsumer
+from adapters.recording import TlogWriter
 from adapters.signing import load_signing_key
-from adapters.tlog import TlogReader, TlogWriter
+from adapters.tlog import TlogReader
 from adapters.uplink import ArduPilotUplink
 from gcs.clock import ManualClock
 from gcs.closed_loop import ClosedLoop
@@ -237,7 +238,11 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
                 with lock:
                     writer.write(t_s, packet)
 
-        kwargs: dict[str, Any] = {"limits_for": frozenset(config.fleet.sysids), **(link_kwargs or {})}
+        lk = config.links
+        kwargs: dict[str, Any] = {"limits_for": frozenset(config.fleet.sysids), "peer_timeout_s": lk.peer_timeout_s,
+                                  "max_peers": lk.max_peers, "max_vehicles": lk.max_vehicles,
+                                  "stream_requests_max": lk.stream_requests_max,
+                                  "max_requests_per_s": lk.max_requests_per_s, **(link_kwargs or {})}
         if config.fleet.signing_key_file:
             kwargs["signing_key"] = load_signing_key(config.fleet.signing_key_file)
             _log.info("signing every packet sent (key from %s)", config.fleet.signing_key_file)

@@ -1,7 +1,7 @@
 """Telemetry logs (.tlog): each MAVLink packet preceded by an 8-byte big-endian
 microsecond UNIX timestamp, as MAVProxy, QGroundControl and pymavlink write them.
 
-:class:`TlogWriter` appends records; :class:`TlogReader` streams them back, robustly.
+:class:`TlogReader` streams them back, robustly (:class:`adapters.recording.TlogWriter` writes them).
 
 The reader opens the file itself: ``mavutil.mavlink_connection`` is never used for
 files, because it takes a missing path for a serial port and *executes* a path that
@@ -45,43 +45,6 @@ from gcs.counters import Counters
 from gcs.errors import LogFileError
 
 _TS = struct.Struct(">Q")
-
-
-class TlogWriter:
-    """Appends ``(timestamp, packet)`` records; readable by ``gcs replay`` and pymavlink."""
-
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self._fh: BinaryIO | None = None
-        self.records = 0
-
-    def start(self) -> TlogWriter:
-        if self._fh is None:
-            self._fh = open(self.path, "wb")  # noqa: SIM115 - closed in stop()
-        return self
-
-    def stop(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
-
-    def write(self, time_s: float, packet: bytes | bytearray) -> None:
-        if self._fh is None:
-            raise RuntimeError("TlogWriter.write before start()")
-        self._fh.write(_TS.pack(round(time_s * 1e6)))
-        self._fh.write(packet)
-        self.records += 1
-
-    def flush(self) -> None:
-        if self._fh is not None:
-            self._fh.flush()
-
-    def __enter__(self) -> TlogWriter:
-        return self.start()
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.stop()
 
 
 _V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE

@@ -31,7 +31,8 @@ from benchdoc import DOC, emit, load, machine
 
 from adapters.decode import Translator
 from adapters.mav import mavlink, mavutil
-from adapters.tlog import TlogReader, TlogWriter
+from adapters.recording import TlogWriter
+from adapters.tlog import TlogReader
 from gcs.config import InputConfig, StationConfig
 from gcs.counters import Counters
 from gcs.model import HeartbeatReport, PositionReport

@@ -44,6 +44,8 @@ class StationConfig:
     lat_deg: float | None = _f(None, lo=-90.0, hi=90.0, optional=True, doc="station latitude, WGS84")
     lon_deg: float | None = _f(None, lo=-180.0, hi=180.0, optional=True, doc="station longitude, WGS84")
     alt_m: float = _f(0.0, lo=-500.0, hi=10000.0, doc="station altitude above MSL")
+    auto_origin_reports: int = _f(5, lo=1, hi=1000, doc="auto origin: position reports that must agree "
+                                  "(within input.max_range_m of one another) before one sets it; till then held")
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,20 @@ class InputConfig:
     max_vertical_speed_mps: float = _f(200.0, lo=0.0, lo_open=True, doc="vertical speed beyond which a report is absurd")
     min_alt_m: float = _f(-1000.0, doc="altitude below which a report is absurd")
     max_alt_m: float = _f(30000.0, doc="altitude above which a report is absurd")
+    max_range_m: float = _f(300_000.0, lo=0.0, lo_open=True, hi=2_000_000.0,
+                            doc="a report farther than this from the station is bad input")
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    """What a live link will do for the peers it hears (bounded against a hostile peer)."""
+
+    peer_timeout_s: float = _f(30.0, lo=0.0, lo_open=True, doc="a udpin peer silent this long is forgotten")
+    max_peers: int = _f(16, lo=1, hi=4096, doc="udpin peers a link sends to at most")
+    max_vehicles: int = _f(64, lo=1, hi=255, doc="autopilots per link gcs asks for their streams at most")
+    stream_requests_max: int = _f(5, lo=1, hi=100, doc="stream requests per vehicle before gcs gives up on it")
+    max_requests_per_s: float = _f(20.0, lo=0.0, lo_open=True, doc="stream and parameter requests per link "
+                                   "per second at most, all vehicles together")
 
 
 @dataclass(frozen=True)
@@ -134,6 +150,7 @@ class Config:
     input: InputConfig = field(default_factory=InputConfig)
     fleet: FleetConfig = field(default_factory=FleetConfig)
     resolution: ResolutionConfig = field(default_factory=ResolutionConfig)
+    links: LinksConfig = field(default_factory=LinksConfig)
     resolver: ResolverParams = field(default_factory=_daemon_resolver)
 
 

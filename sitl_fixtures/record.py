@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from adapters.mav import mavlink
-from adapters.tlog import TlogWriter
+from adapters.recording import TlogWriter
 from gcs.config import load_config
 from sitl_fixtures import wire
 from sitl_fixtures.motion import Motion, State

@@ -19,7 +19,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from adapters.links import LinkAddress, LinkPacket, LinkSet, MavlinkFramer, MavlinkLink, parse_link_url
+from adapters.framing import MavlinkFramer
+from adapters.links import LinkAddress, LinkPacket, LinkSet, MavlinkLink, parse_link_url
 from adapters.mav import mavlink, mavutil
 from gcs.clock import ManualClock
 from gcs.counters import Counters

@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 
 from adapters import tlog
 from adapters.mav import mavlink, mavutil
-from adapters.tlog import PacketDecoder, TlogReader, TlogRecord, TlogWriter
+from adapters.recording import TlogWriter
+from adapters.tlog import PacketDecoder, TlogReader, TlogRecord
 from gcs.counters import Counters
 from gcs.errors import LogFileError
 
