@@ -1,30 +1,283 @@
 """The one MAVLink framer: cuts bytes into MAVLink packets, checks them, resynchronises.
 
 Used by the live links (:class:`MavlinkFramer`) and, for the packet inside each record,
-by the tlog reader.
+by the tlog reader (:func:`packet_status`, :func:`header_candidates`, :func:`crc_ok`).
+
+A packet on the wire::
+
+    v2: 0xFD len incompat compat seq sys comp msgid(3, LE) payload crc(2) [signature(13) if incompat & 1]
+    v1: 0xFE len seq sys comp msgid payload crc(2)
+
+A *plausible header* (checked from tables, before any CRC) is one that a sender of this
+dialect can produce:
+
+- v2: incompat flags 0 or 1 (signed), a message id of the dialect, a payload of 1..255
+  bytes (MAVLink 2 trims trailing zeros down to one byte; a payload longer than the one
+  we know is a newer dialect's extension fields, which pymavlink decodes, so it is kept);
+- v1: a message id of the dialect and a payload of 1..the message's full length
+  (``unpacker.size``; MAVLink 1 carries no extension fields, pymavlink packs them all).
+
+Resynchronisation after bad data is vectorised (numpy over the buffer: candidates are
+the plausible headers, and where they are dense their CRCs are computed all at once
+from prefix CRCs), so that junk costs a few ns a byte whatever the bytes.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
+
 from adapters.mav import mavlink
 
 _V1, _V2 = 0xFE, 0xFD
+_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+_SIG_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
 _MAGIC = re.compile(rb"[\xfd\xfe]")
 
+# packet_status statuses
+OK = 0  # a whole packet of a known id whose CRC checks out
+BAD_CRC = 1  # a whole packet, plausible header, of a known id, whose CRC does not check out
+UNKNOWN_ID = 2  # a well-formed header (magic, flags) of a message id the dialect does not know
+NOT_A_HEADER = 3  # no magic byte, bad incompat flags, or a length the message cannot have
+SHORT = 4  # the buffer ends inside the header or the packet (a plausible header so far)
 
-def _frame_size(buf: bytearray, pos: int) -> int | None:
-    """Length of the frame whose magic byte is at ``pos``; None until its header is in."""
-    if len(buf) - pos < 3:
-        return None
-    if buf[pos] == _V1:
-        return 6 + buf[pos + 1] + 2
-    signature = 13 if buf[pos + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0
-    return 10 + buf[pos + 1] + 2 + signature
+Status = tuple[int, int, int, int, int]  # (status, length, msgid, sysid, compid)
+_NOT_A_HEADER: Status = (NOT_A_HEADER, 0, 0, 0, 0)
+_SHORT_HEADER: Status = (SHORT, 0, 0, 0, 0)
 
+_MAX_SPAN = 9 + 255  # bytes covered by a CRC before its CRC_EXTRA byte: header after the magic + payload
+
+
+def _crc16_python(data: bytes | bytearray | memoryview, initial: int | None = None) -> int:
+    acc = mavlink.x25crc()
+    acc.crc = 0xFFFF if initial is None else initial
+    acc.accumulate(bytes(data))
+    return int(acc.crc)
+
+
+# CRC-16/MCRF4XX (MAVLink's X.25): fastcrc's, as pymavlink uses it when installed.
+_crc16: Callable[[Any, int | None], int] = mavlink.mcrf4xx or _crc16_python
+
+# Dialect tables (pure, built at import from pymavlink's own tables).
+_EXTRA: dict[int, bytes] = {msgid: bytes((t.crc_extra,)) for msgid, t in mavlink.mavlink_map.items()}
+_FULL_LEN: dict[int, int] = {msgid: t.unpacker.size for msgid, t in mavlink.mavlink_map.items()}
+
+
+@functools.cache
+def _tables() -> tuple[Any, ...]:
+    """numpy lookup tables, built once per process on first use."""
+    size = max(mavlink.mavlink_map) + 1
+    known = np.zeros(size, dtype=bool)
+    extra = np.zeros(size, dtype=np.uint16)
+    v1_len_ok = np.zeros((256, 256), dtype=bool)  # [msgid, len]
+    for msgid, t in mavlink.mavlink_map.items():
+        known[msgid] = True
+        extra[msgid] = t.crc_extra
+        if msgid < 256:
+            v1_len_ok[msgid, 1:min(255, t.unpacker.size) + 1] = True
+    # the CRC's byte table, and Z^k (k zero bytes through the CRC register) split by byte
+    crc_t = np.zeros(256, dtype=np.uint16)
+    for b in range(256):
+        c = b
+        for _ in range(8):
+            c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
+        crc_t[b] = c
+    zlo = np.empty((_MAX_SPAN + 1, 256), dtype=np.uint16)
+    zhi = np.empty((_MAX_SPAN + 1, 256), dtype=np.uint16)
+    zlo[0] = np.arange(256, dtype=np.uint16)
+    zhi[0] = zlo[0] << 8
+    for k in range(_MAX_SPAN):
+        zlo[k + 1] = (zlo[k] >> 8) ^ crc_t[zlo[k] & 0xFF]
+        zhi[k + 1] = (zhi[k] >> 8) ^ crc_t[zhi[k] & 0xFF]
+    return known, extra, v1_len_ok, crc_t, zlo, zhi
+
+
+# --------------------------------------------------------------------------- one packet
+
+def packet_status(buf: bytes | bytearray, pos: int) -> Status:
+    """``(status, length, msgid, sysid, compid)`` of the packet that would start at ``buf[pos]``.
+
+    ``length`` is the whole packet's (header, payload, CRC, signature) once its header is
+    in the buffer (0 before, and for NOT_A_HEADER); msgid/sysid/compid likewise.  The
+    checks run in this order: magic and flags (NOT_A_HEADER), header cut off (SHORT),
+    unknown id (UNKNOWN_ID, whatever the buffer holds after its header), length allowed
+    for the id (NOT_A_HEADER), packet cut off (SHORT), CRC (BAD_CRC or OK).  The
+    signature of a signed packet is not checked (pymavlink does that, given a key).
+    """
+    left = len(buf) - pos
+    if left <= 0:
+        return _SHORT_HEADER
+    magic = buf[pos]
+    if magic == _V2:
+        if left < 3:
+            return _SHORT_HEADER
+        incompat = buf[pos + 2]
+        if incompat & ~_SIGNED:
+            return _NOT_A_HEADER
+        if left < 10:
+            return _SHORT_HEADER
+        plen = buf[pos + 1]
+        sig = _SIG_LEN if incompat else 0
+        length = 12 + plen + sig
+        msgid = buf[pos + 7] | buf[pos + 8] << 8 | buf[pos + 9] << 16
+        sysid, compid = buf[pos + 5], buf[pos + 6]
+        extra = _EXTRA.get(msgid)
+        if extra is None:
+            return (UNKNOWN_ID, length, msgid, sysid, compid)
+        if plen == 0:
+            return _NOT_A_HEADER
+    elif magic == _V1:
+        if left < 6:
+            return _SHORT_HEADER
+        plen = buf[pos + 1]
+        sig = 0
+        length = 8 + plen
+        msgid, sysid, compid = buf[pos + 5], buf[pos + 3], buf[pos + 4]
+        extra = _EXTRA.get(msgid)
+        if extra is None:
+            return (UNKNOWN_ID, length, msgid, sysid, compid)
+        if not 1 <= plen <= _FULL_LEN[msgid]:
+            return _NOT_A_HEADER
+    else:
+        return _NOT_A_HEADER
+    if left < length:
+        return (SHORT, length, msgid, sysid, compid)
+    end = pos + length - sig  # just after the CRC
+    crc = _crc16(extra, _crc16(memoryview(buf)[pos + 1:end - 2], None))
+    if crc != buf[end - 2] | buf[end - 1] << 8:
+        return (BAD_CRC, length, msgid, sysid, compid)
+    return (OK, length, msgid, sysid, compid)
+
+
+# --------------------------------------------------------------------------- many positions
+
+def header_candidates(buf: bytes | bytearray, start: int, end: int, offset: int = 0) -> npt.NDArray[np.int64]:
+    """Positions ``p`` in ``[start, end)``, ascending, where ``buf[p + offset]`` may start a packet.
+
+    Exactly the ``p`` for which ``packet_status(buf, p + offset)`` is OK, BAD_CRC or SHORT:
+    a magic byte with a plausible header (see the module docstring), or a magic byte whose
+    header the end of ``buf`` cuts off.  No CRC is computed.  ``offset`` = 8 for tlog
+    records (an 8-byte timestamp before the packet).  Costs a few ns per byte.
+    """
+    n = len(buf)
+    lo = max(0, start + offset)
+    hi = min(n, end + offset)
+    if hi <= lo:
+        return np.zeros(0, dtype=np.int64)
+    known, _extra, v1_len_ok, *_ = _tables()
+    seg = np.frombuffer(buf, dtype=np.uint8)[lo:min(n, hi + 9)]
+    head = seg[:hi - lo]
+    m = len(seg)
+    out = []
+    i1 = np.flatnonzero(head == _V1)
+    if len(i1):
+        full = i1[i1 + 5 < m]
+        out.append(full[v1_len_ok[seg[full + 5], seg[full + 1]]])
+        out.append(i1[i1 + 5 >= m])  # header cut off by the end of the buffer
+    i2 = np.flatnonzero(head == _V2)
+    if len(i2):
+        out.append(i2[i2 + 2 >= m])  # cut off before its flags
+        flagged = i2[i2 + 2 < m]
+        flagged = flagged[seg[flagged + 2] <= _SIGNED]
+        out.append(flagged[flagged + 9 >= m])  # cut off inside its header
+        full = flagged[flagged + 9 < m]
+        msgid = (seg[full + 7].astype(np.int64) | seg[full + 8].astype(np.int64) << 8
+                 | seg[full + 9].astype(np.int64) << 16)
+        inside = msgid < len(known)
+        ok = np.zeros(len(full), dtype=bool)
+        ok[inside] = known[msgid[inside]]
+        ok &= seg[full + 1] != 0
+        out.append(full[ok])
+    if not out:
+        return np.zeros(0, dtype=np.int64)
+    found = np.unique(np.concatenate(out).astype(np.int64))
+    return found + (lo - offset)
+
+
+def _frame_lengths(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> tuple[Any, Any, Any]:
+    """For plausible, whole headers at ``pos``: (packet length, signature length, msgid)."""
+    a = np.frombuffer(buf, dtype=np.uint8)
+    v2 = a[pos] == _V2
+    p2 = np.where(v2, pos, 0)  # v1 headers may end before a v2 header would
+    sig = np.where(v2 & (a[p2 + 2] == _SIGNED), _SIG_LEN, 0)
+    length = np.where(v2, 12, 8) + a[pos + 1].astype(np.int64) + sig
+    msgid = np.where(v2, a[p2 + 7].astype(np.int64) | a[p2 + 8].astype(np.int64) << 8
+                     | a[p2 + 9].astype(np.int64) << 16, a[pos + 5].astype(np.int64))
+    return length, sig, msgid
+
+
+def _prefix_crc(seg: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint16]:
+    """``S[i]`` = the CRC register after ``seg[:i]`` from 0 (``S[0]`` = 0), for i in 0..len(seg)."""
+    _known, _extra, _v1, crc_t, zlo, zhi = _tables()
+    n = len(seg)
+    block = 64 if n < 1 << 16 else 128
+    rows = -(-n // block) or 1
+    padded = np.zeros(rows * block, dtype=np.uint8)
+    padded[:n] = seg
+    mat = padded.reshape(rows, block)
+    local = np.empty((rows, block), dtype=np.uint16)  # register from 0 over the row's first i bytes
+    c = np.zeros(rows, dtype=np.uint16)
+    for i in range(block):
+        local[:, i] = c
+        c = (c >> 8) ^ crc_t[(c ^ mat[:, i]) & 0xFF]
+    ends = c.tolist()  # each row's register from 0 over the whole row
+    zlo_b, zhi_b = zlo[block].tolist(), zhi[block].tolist()
+    starts = [0] * rows
+    g = 0
+    for r in range(rows):
+        starts[r] = g
+        g = zlo_b[g & 0xFF] ^ zhi_b[g >> 8] ^ ends[r]
+    st = np.array(starts, dtype=np.uint16)[:, None]
+    k = np.arange(block)[None, :]
+    full = (zlo[k, st & 0xFF] ^ zhi[k, st >> 8] ^ local).reshape(-1)
+    return np.concatenate((full, np.array([g], dtype=np.uint16)))[:n + 1]
+
+
+def crc_ok(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """For candidate starts ``pos`` (from :func:`header_candidates`, with no offset): whether
+    the packet there is whole in ``buf`` and its CRC checks out (packet_status OK).
+
+    Vectorised: where the candidates are dense, all their CRCs come from one prefix-CRC
+    pass over the buffer, a few ns per byte whatever the bytes.
+    """
+    n = len(buf)
+    pos = np.asarray(pos, dtype=np.int64)
+    result = np.zeros(len(pos), dtype=bool)
+    whole_header = pos + np.where(np.frombuffer(buf, dtype=np.uint8)[np.minimum(pos, n - 1)] == _V2, 10, 6) <= n
+    idx = np.flatnonzero(whole_header)
+    if len(idx) == 0:
+        return result
+    p = pos[idx]
+    length, sig, msgid = _frame_lengths(buf, p)
+    whole = p + length <= n
+    idx, p, length, sig, msgid = idx[whole], p[whole], length[whole], sig[whole], msgid[whole]
+    if len(p) == 0:
+        return result
+    lo, hi = int(p[0]), int((p + length).max())
+    if len(p) < 24 or len(p) * 40 < hi - lo:  # sparse: one C CRC call each
+        for j, q in zip(idx.tolist(), p.tolist(), strict=True):
+            result[j] = packet_status(buf, q)[0] == OK
+        return result
+    _known, extra_t, _v1, crc_t, zlo, zhi = _tables()
+    a = np.frombuffer(buf, dtype=np.uint8)
+    s = _prefix_crc(a[lo:hi])
+    first = p + 1 - lo  # the CRC covers [first, last) and then the CRC_EXTRA byte
+    last = p + length - sig - 2 - lo
+    span = last - first
+    init = s[first] ^ 0xFFFF
+    reg = zlo[span, init & 0xFF] ^ zhi[span, init >> 8] ^ s[last]
+    reg = (reg >> 8) ^ crc_t[(reg ^ extra_t[msgid]) & 0xFF]
+    stored = a[last + lo].astype(np.uint16) | a[last + lo + 1].astype(np.uint16) << 8
+    result[idx] = reg == stored
+    return result
+
+
+# --------------------------------------------------------------------------- the live framer
 
 class MavlinkFramer:
     """Cuts a byte stream into MAVLink packets and decodes them with pymavlink.
@@ -38,6 +291,10 @@ class MavlinkFramer:
     reported once, under the kind of its first fault: ``bad_crc`` (a damaged packet),
     ``link_garbage`` (bytes that are not MAVLink, or a packet cut off at the end of a
     datagram) or ``link_unknown_message``.
+
+    The next packet after bad data is the first position whose :func:`packet_status` is
+    OK (or, on a stream, SHORT: it waits for the rest).  It is found with
+    :func:`header_candidates` and :func:`crc_ok`, so junk costs a few ns per byte.
     """
 
     def __init__(self, report: Callable[[str, str], None]) -> None:
@@ -52,55 +309,101 @@ class MavlinkFramer:
         buf = self._buf
         buf += data
         msgs: list[Any] = []
-        pos = 0
-        while pos < len(buf):
-            if buf[pos] == _V2 or buf[pos] == _V1:
-                start = pos  # the usual case: a packet right after the last one
+        pos, n = 0, len(buf)
+        while pos < n:
+            status, length, msgid, _sysid, _compid = packet_status(buf, pos)
+            if status == OK:
+                msg = self._decode(buf[pos:pos + length])
+                if msg is not None:
+                    self._in_bad_run = False
+                    msgs.append(msg)
+                    pos += length
+                    continue
+            elif status == SHORT and not datagram:
+                break  # wait for the rest
             else:
-                found = _MAGIC.search(buf, pos)
-                start = len(buf) if found is None else found.start()
-            if start > pos:
-                self._fault("link_garbage", f"{start - pos} bytes that are not MAVLink")
-                pos = start
-                continue
-            size = _frame_size(buf, pos)
-            if size is None or pos + size > len(buf):
-                if not datagram:
-                    break  # wait for the rest
-                self._fault("link_garbage", "a truncated MAVLink packet")
-                pos += 1
-                continue
-            msg = self._decode(buf[pos:pos + size])
-            if msg is None:
-                pos += 1
-                continue
-            self._in_bad_run = False
-            msgs.append(msg)
-            pos += size
+                self._fault_at(buf, pos, status, length, msgid)
+            pos = self._resync(buf, pos + 1, datagram)
         del buf[:pos]
         if datagram:
             self._in_bad_run = False
         return msgs
 
+    @staticmethod
+    def _resync(buf: bytearray, start: int, datagram: bool) -> int:
+        """The first position at or after ``start`` where a packet is (or, on a stream, may
+        be: SHORT) , else ``len(buf)``."""
+        n = len(buf)
+        # a few bytes of junk: a plain search is cheaper than setting numpy up
+        pos, limit = start, min(n, start + 48)
+        for _ in range(4):
+            found = _MAGIC.search(buf, pos, limit)
+            if found is None:
+                pos = limit
+                break
+            q = found.start()
+            status = packet_status(buf, q)[0]
+            if status == OK or (status == SHORT and not datagram):
+                return q
+            pos = q + 1
+        width = 512
+        while pos < n:
+            hi = min(n, pos + width)
+            cands = header_candidates(buf, pos, hi)
+            if len(cands):
+                good = crc_ok(buf, cands)
+                if not datagram:
+                    good |= _cut_off(buf, cands)  # a stream waits at the first one cut off
+                hits = np.flatnonzero(good)
+                if len(hits):
+                    return int(cands[hits[0]])
+            pos = hi
+            width *= 2
+        return n
+
     def _decode(self, frame: bytearray) -> Any | None:
-        if frame[0] == _V2:
-            msgid = frame[7] | frame[8] << 8 | frame[9] << 16
-            if frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
-                self._fault("bad_crc", f"bad MAVLink packet: unknown incompat_flags 0x{frame[2]:02x}")
-                return None
-        else:
-            msgid = frame[5]
-        if msgid not in mavlink.mavlink_map:
-            self._fault("link_unknown_message",
-                        f"MAVLink message id {msgid} is not in the dialect (its CRC cannot be checked)")
-            return None
         try:
             return self._mav.decode(frame)
         except Exception as exc:  # untrusted bytes: any failure to decode them is bad data
             self._fault("bad_crc", f"bad MAVLink packet: {exc}")
             return None
 
+    def _fault_at(self, buf: bytearray, pos: int, status: int, length: int, msgid: int) -> None:
+        if self._in_bad_run:
+            return
+        if status == SHORT:
+            self._fault("link_garbage", f"a truncated MAVLink packet ({len(buf) - pos} of {length or '?'} bytes)")
+        elif status == UNKNOWN_ID:
+            self._fault("link_unknown_message",
+                        f"MAVLink message id {msgid} is not in the dialect (its CRC cannot be checked)")
+        elif status == BAD_CRC:
+            name = mavlink.mavlink_map[msgid].msgname
+            self._fault("bad_crc", f"bad MAVLink packet: invalid CRC in a {length}-byte {name} (id {msgid})")
+        elif buf[pos] in (_V1, _V2):
+            if buf[pos] == _V2 and buf[pos + 2] & ~_SIGNED:
+                self._fault("bad_crc", f"bad MAVLink packet: unknown incompat_flags 0x{buf[pos + 2]:02x}")
+            else:
+                self._fault("bad_crc", f"bad MAVLink packet: a payload of {buf[pos + 1]} bytes, "
+                                       "which its message id cannot have")
+        else:
+            found = _MAGIC.search(buf, pos)
+            run = (len(buf) if found is None else found.start()) - pos
+            self._fault("link_garbage", f"{run} bytes that are not MAVLink")
+
     def _fault(self, kind: str, problem: str) -> None:
         if not self._in_bad_run:
             self._in_bad_run = True
             self._report(kind, problem)
+
+
+def _cut_off(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """Whether the packet at each candidate ``pos`` runs past the end of ``buf`` (status SHORT)."""
+    n = len(buf)
+    a = np.frombuffer(buf, dtype=np.uint8)
+    header = np.where(a[pos] == _V2, 10, 6)
+    cut = pos + header > n
+    whole = np.flatnonzero(~cut)
+    if len(whole):
+        length, _sig, _msgid = _frame_lengths(buf, pos[whole])
+        cut[whole] = pos[whole] + length > n
+    return cut
