@@ -40,6 +40,7 @@ _ALT_TOLERANCE_M = 1e-4  # geodetic_at_altitude stops when every height is this 
 _ALT_MAX_ITERATIONS = 10
 _WGS84_A_M = 6378137.0  # semi-major axis
 _WGS84_E2 = 6.69437999014e-3  # first eccentricity squared
+EARTH_MEAN_RADIUS_M = 6371008.8  # IUGG mean radius: great-circle ranges (plausibility checks, not geometry)
 
 
 def _arrays(*values: ArrayLike) -> list[FloatArray]:
@@ -177,6 +178,18 @@ def north_east_offset_m(lat0_deg: float, lon0_deg: float, lat1_deg: float, lon1_
     d_lon_deg = (lon1_deg - lon0_deg + 180.0) % 360.0 - 180.0  # across the antimeridian too
     return (math.radians(lat1_deg - lat0_deg) * (meridional_m + h_m),
             math.radians(d_lon_deg) * (prime_vertical_m + h_m) * math.cos(lat_mid))
+
+
+def great_circle_m(lat0_deg: float, lon0_deg: float, lat1_deg: float, lon1_deg: float) -> float:
+    """Great-circle distance (m) on the mean-radius sphere, any distance (haversine; within 0.5 % of the ellipsoid's).
+
+    For plausibility ranges (``input.max_range_m``), not for detection geometry.  Scalar, no pyproj.
+    """
+    phi0, phi1 = math.radians(lat0_deg), math.radians(lat1_deg)
+    s_lat = math.sin(0.5 * (phi1 - phi0))
+    s_lon = math.sin(0.5 * math.radians(lon1_deg - lon0_deg))
+    h = s_lat * s_lat + math.cos(phi0) * math.cos(phi1) * s_lon * s_lon
+    return 2.0 * EARTH_MEAN_RADIUS_M * math.asin(math.sqrt(min(1.0, h)))
 
 
 @overload

@@ -71,7 +71,7 @@ class Monitor:
         self.config = config
         self.counters = counters
         self.params = DetectionParams.from_config(det)
-        self.store = TrackStore(config.station, det.track_timeout_s, counters)
+        self.store = TrackStore(config.station, det.track_timeout_s, counters, config.input)
         self.lifecycle = ConflictLifecycle(det.confirm_cycles, det.update_time_change_s,
                                            det.update_distance_change_m)
         self.handler = handler
@@ -79,14 +79,17 @@ class Monitor:
         self.controller: CycleController | None = None  # the closed loop, when gcs commands its fleet
         self._acks: list[AckReport] = []
         self._fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
-        self._known: set[str] = set()
+        self._known: set[str] = set()  # tracks announced (track_new) and not yet lost
         self.cycles = 0
-        self.reports = 0
+
+    @property
+    def reports(self) -> int:
+        """Position reports taken into tracks (those held for the auto origin once ingested)."""
+        return self.store.accepted
 
     def ingest(self, report: Report) -> None:
         if isinstance(report, PositionReport):
-            if self.store.ingest(report):
-                self.reports += 1
+            self.store.ingest(report)
         elif isinstance(report, HeartbeatReport):
             self.store.ingest_heartbeat(report)
             self.vehicles.ingest(report)
@@ -117,9 +120,14 @@ class Monitor:
     def cycle(self, now_s: float) -> CycleResult:
         snap = self.store.snapshot(now_s)
         events: list[Event] = []
+        # track_lost only for a track announced by track_new: one that was created and timed out between two
+        # cycles was never seen, and is not lost either.
         for tid in snap.dropped:
-            self._known.discard(tid)
-            events.append(TrackEvent("track_lost", now_s, tid))
+            if tid in self._known:
+                self._known.discard(tid)
+                events.append(TrackEvent("track_lost", now_s, tid))
+        if len(snap.dropped) > len(self._known):  # a flood went: a set never shrinks on deletion, rebuild it
+            self._known = set(self._known)
         for tid in snap.ids:
             if tid not in self._known:
                 self._known.add(tid)

@@ -14,9 +14,30 @@ Rules (see ``docs/tracks.md``):
 
 * A report not newer than its track's last one (older, same time, or NaN time) is
   ignored: ``stale_report`` (silent count).
+* A report that would start a track but is older than the last cycle by more than
+  ``timeout_s`` (so that the next snapshot would drop it before it is ever seen) is
+  ignored: ``late_report`` (a problem, naming the track and the lag).  A vehicle whose
+  clock lags by more than the timeout thus never flaps; one whose reports stop, then
+  resume, is dropped (``track_lost``) and then new again (``track_new``).
 * Non-finite lat/lon or time: the report is skipped, ``non_finite_position``.  A
   non-finite altitude or velocity is treated as unknown, ``non_finite_field``.
-  (Range and sentinel checks are the adapters' job: the store trusts SI reports.)
+* A report farther than ``input.max_range_m`` (great circle) from the station is
+  skipped: ``out_of_range`` (a problem naming the track and the distance).  On the hot
+  path this costs four comparisons: a lat/lon box inscribed in the range circle is
+  accepted outright, only reports outside it get the exact distance.  (Speed, altitude
+  and sentinel checks are the adapters' job.)
+* Auto origin (station lat/lon unset): reports are HELD, not lost, until
+  ``station.auto_origin_reports`` of them lie within ``input.max_range_m`` of one of
+  them (the earliest such report, in arrival order: deterministic, so a replay
+  reproduces it).  That report's lat/lon becomes the origin (logged, with how many
+  agreed and how many were out of range), then every held report is ingested in
+  arrival order under the rules above.  One vehicle reporting that many times agrees
+  with itself.  At most ``HOLD_MAX_REPORTS`` are held: when full, the held report
+  that agrees with the fewest others (the oldest among them) is let go,
+  ``origin_hold_full``.
+* At most ``max_tracks`` tracks (``MAX_TRACKS``): a report that would start one more
+  is refused, ``track_limit``; tracks already held keep being updated, and MAVLink
+  systems (``sys:*``, at most 256, the fleet among them) are always admitted.
 * Unknown altitude: the track keeps its previous altitude; a track that has never had
   one is held (counted, shown by :meth:`info`) but left OUT of snapshots, so out of
   detection, until an altitude arrives: ``no_altitude`` per such report.  Vertical
@@ -27,7 +48,8 @@ Rules (see ``docs/tracks.md``):
   is held (0 for a new track).  Flagged ``velocity_estimated``.
 * Unknown vertical speed: 0.
 * A track not updated for ``timeout_s`` (``now - last > timeout_s``) is dropped at the
-  next snapshot.
+  next snapshot.  After a drop that removed most rows, the per-track dicts are rebuilt
+  so that a flood's hash tables do not stay allocated.
 
 Velocities in reports are on the target's own north/east/up axes; in a snapshot they
 are on the station's east/north axes.  Altitude (not ENU up) carries the vertical.
@@ -36,6 +58,7 @@ are on the station's east/north axes.  Altitude (not ENU up) carries the vertica
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cached_property
@@ -46,9 +69,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.config import StationConfig
+from gcs.config import InputConfig, StationConfig
 from gcs.counters import Counters
-from gcs.geodesy import FloatArray, LocalFrame, north_east_offset_m
+from gcs.geodesy import EARTH_MEAN_RADIUS_M, FloatArray, LocalFrame, great_circle_m, north_east_offset_m
 from gcs.model import AltitudeKind, HeartbeatReport, PositionReport, Source, TargetReport
 
 _log = logging.getLogger("gcs.tracks")
@@ -56,6 +79,9 @@ _log = logging.getLogger("gcs.tracks")
 MIN_ESTIMATE_SPAN_S = 0.5  # shortest time base of a finite-difference velocity
 MAX_WINDOW_AGE_S = 5.0  # an estimation window older than this is restarted, not used
 _MAV_AUTOPILOT_INVALID = 8  # MAV_AUTOPILOT_INVALID: a component that is not the autopilot
+HOLD_MAX_REPORTS = 256  # auto origin: reports held at most until enough agree
+MAX_TRACKS = 10_000  # tracks held at most (MAVLink systems besides); ~10x a dense real sky within 300 km
+_VEHICLE_PREFIX = "sys:"
 
 
 @dataclass(frozen=True)
@@ -107,18 +133,98 @@ def _frozen(*arrays: FloatArray) -> list[FloatArray]:
     return list(arrays)
 
 
+def _unit_vector(lat_deg: float, lon_deg: float) -> tuple[float, float, float]:
+    phi, lam = math.radians(lat_deg), math.radians(lon_deg)
+    return math.cos(phi) * math.cos(lam), math.cos(phi) * math.sin(lam), math.sin(phi)
+
+
+class _OriginVote:
+    """The auto origin's vote: reports held until ``needed`` lie within ``range_m`` of one of them.
+
+    ``votes[k]`` is how many held reports (k itself included) lie within range of held
+    report k; "within range" is a dot product of unit vectors against cos(range / R).
+    O(held) numpy work per report, and only until the origin is set.
+    """
+
+    def __init__(self, needed: int, range_m: float, capacity: int) -> None:
+        self.needed = max(1, needed)
+        self.capacity = max(1, capacity)
+        self._cos_range = math.cos(min(math.pi, range_m / EARTH_MEAN_RADIUS_M))
+        self.held: list[PositionReport] = []
+        self._xyz = np.empty((self.capacity, 3))
+        self._votes = np.zeros(self.capacity, dtype=np.int64)
+
+    def add(self, report: PositionReport) -> tuple[int | None, PositionReport | None]:
+        """Hold ``report`` (finite lat/lon); the earliest held report with enough votes, if any, and the evicted one."""
+        evicted = self._evict() if len(self.held) >= self.capacity else None
+        n = len(self.held)
+        u = np.array(_unit_vector(report.lat_deg, report.lon_deg))
+        near = self._xyz[:n] @ u >= self._cos_range
+        self._votes[:n] += near
+        self._votes[n] = 1 + int(np.count_nonzero(near))
+        self._xyz[n] = u
+        self.held.append(report)
+        agreed = np.flatnonzero(self._votes[:n + 1] >= self.needed)
+        return (int(agreed[0]) if agreed.size else None), evicted
+
+    def votes(self, k: int) -> int:
+        return int(self._votes[k])
+
+    def _evict(self) -> PositionReport:
+        """Let go of the held report with the fewest votes (the oldest among them)."""
+        n = len(self.held)
+        k = int(np.argmin(self._votes[:n]))  # argmin: the first, i.e. the oldest, of the least agreed
+        self._votes[:n] -= self._xyz[:n] @ self._xyz[k] >= self._cos_range
+        self._xyz[k:n - 1] = self._xyz[k + 1:n].copy()
+        self._votes[k:n - 1] = self._votes[k + 1:n].copy()
+        return self.held.pop(k)
+
+
+def _inner_box(lat_deg: float, lon_deg: float, range_m: float) -> tuple[float, float, float, float]:
+    """(lat_lo, lat_hi, lon_lo, lon_hi), deg: a box around the point whose corners (so all of it) lie within range.
+
+    On a sphere the farthest point of such a box from its centre is a corner, so
+    checking the corners suffices.  Empty (lo > hi) where none is useful (at a pole).
+    """
+    delta_deg = math.degrees(min(math.pi / 2, range_m / EARTH_MEAN_RADIUS_M))
+    half_lat = delta_deg / math.sqrt(2.0)
+    for _ in range(60):
+        pole_side = abs(lat_deg) + half_lat
+        if pole_side >= 89.0:
+            half_lat *= 0.9
+            continue
+        half_lon = half_lat / math.cos(math.radians(pole_side))
+        box = (lat_deg - half_lat, lat_deg + half_lat, max(-180.0, lon_deg - half_lon),
+               min(180.0, lon_deg + half_lon))
+        if all(great_circle_m(lat_deg, lon_deg, la, lo) <= range_m for la in box[:2] for lo in box[2:]):
+            return box
+        half_lat *= 0.95
+    return (math.inf, -math.inf, math.inf, -math.inf)
+
+
 class TrackStore:
     """Latest report of every target, turned into a :class:`TrackSnapshot` per cycle."""
 
-    def __init__(self, station: StationConfig, timeout_s: float, counters: Counters) -> None:
+    def __init__(self, station: StationConfig, timeout_s: float, counters: Counters,
+                 limits: InputConfig | None = None, max_tracks: int = MAX_TRACKS,
+                 hold_max_reports: int = HOLD_MAX_REPORTS) -> None:
         if not timeout_s > 0:
             raise ValueError(f"track timeout must be > 0 s, got {timeout_s!r}")
+        limits = InputConfig() if limits is None else limits
         self._station = station
         self._timeout_s = timeout_s
         self._counters = counters
+        self._range_m = limits.max_range_m
+        self._max_tracks = max_tracks
+        self._last_cycle_s = -math.inf  # the latest snapshot's time
+        self.accepted = 0  # reports taken into a track (held ones count once ingested)
         self.frame: LocalFrame | None = None
+        self._box = (math.inf, -math.inf, math.inf, -math.inf)  # lat_lo, lat_hi, lon_lo, lon_hi: surely in range
+        self._vote: _OriginVote | None = None
         if station.lat_deg is not None and station.lon_deg is not None:
-            self.frame = LocalFrame(station.lat_deg, station.lon_deg, station.alt_m)
+            self._set_frame(LocalFrame(station.lat_deg, station.lon_deg, station.alt_m))
+        else:
+            self._vote = _OriginVote(station.auto_origin_reports, self._range_m, hold_max_reports)
         # Columns, one row per track (rows are compacted when tracks are dropped).
         self._rows: dict[str, int] = {}
         self._ids: list[str] = []
@@ -146,13 +252,23 @@ class TrackStore:
     def __contains__(self, track_id: object) -> bool:
         return track_id in self._rows
 
+    @property
+    def held(self) -> int:
+        """Reports held for the auto origin (0 once it is set)."""
+        return 0 if self._vote is None else len(self._vote.held)
+
     # -- ingest: the hot path -------------------------------------------------------
 
     def ingest(self, report: PositionReport) -> bool:
-        """Take one report; False if it was ignored (stale or unusable)."""
+        """Take one report; False if it was ignored (stale, unusable, out of range, refused).
+
+        True: taken, or held until the auto origin is set (then judged like any other).
+        """
         track_id = report.track_id
         row = self._rows.get(track_id)
         if row is None:
+            if self.frame is None:
+                return self._hold(report)
             if not self._admit(report):
                 return False
             row = self._new_row(track_id)
@@ -162,9 +278,9 @@ class TrackStore:
             return False
         lat = report.lat_deg
         lon = report.lon_deg
-        if not isfinite(lat + lon):
-            self._bad_position(report)
-            return False
+        lat_lo, lat_hi, lon_lo, lon_hi = self._box
+        if not (lat_lo <= lat <= lat_hi and lon_lo <= lon <= lon_hi) and not self._plausible(report):
+            return False  # (nan fails the box, and _plausible counts it)
         vn = report.vel_north_mps
         ve = report.vel_east_mps
         if vn is None or ve is None or not isfinite(vn + ve):
@@ -188,19 +304,74 @@ class TrackStore:
         self._last[row] = report
         if report.callsign is not None:
             self._callsigns[track_id] = report.callsign
+        self.accepted += 1
         return True
 
     # -- ingest: the slow paths -----------------------------------------------------
 
+    def _set_frame(self, frame: LocalFrame) -> None:
+        self.frame = frame
+        self._box = _inner_box(frame.lat_deg, frame.lon_deg, self._range_m)
+
     def _admit(self, report: PositionReport) -> bool:
-        """Checks for the first report of a track; sets the origin in auto mode."""
+        """Checks for the first report of a track (the frame is set)."""
         if not isfinite(report.time_s + report.lat_deg + report.lon_deg):
             self._bad_position(report)
             return False
-        if self.frame is None:
-            self.frame = LocalFrame(report.lat_deg, report.lon_deg, self._station.alt_m)
-            _log.info("station origin (auto) set from the first report of %s: lat %.7f deg, lon %.7f deg, "
-                      "alt %.1f m", report.track_id, report.lat_deg, report.lon_deg, self._station.alt_m)
+        lag_s = self._last_cycle_s - report.time_s
+        if lag_s > self._timeout_s:
+            self._counters.problem("late_report", f"{report.track_id}: report stamped {lag_s:.1f} s before the last "
+                                   f"cycle, older than the track timeout ({self._timeout_s:g} s): ignored")
+            return False
+        if not self._plausible(report):
+            return False
+        if len(self._ids) >= self._max_tracks and not report.track_id.startswith(_VEHICLE_PREFIX):
+            self._counters.problem("track_limit", f"{report.track_id}: new track refused, {len(self._ids)} tracks "
+                                   "held (the limit; MAVLink systems are still admitted)")
+            return False
+        return True
+
+    def _plausible(self, report: PositionReport) -> bool:
+        """Finite and within ``max_range_m`` of the station (the frame is set); counts it if not."""
+        lat, lon = report.lat_deg, report.lon_deg
+        if not isfinite(lat + lon):
+            self._bad_position(report)
+            return False
+        assert self.frame is not None
+        range_m = great_circle_m(self.frame.lat_deg, self.frame.lon_deg, lat, lon)
+        if range_m > self._range_m:
+            self._counters.problem("out_of_range", f"{report.track_id}: report {range_m / 1000.0:.1f} km from the "
+                                   f"station (lat {lat:.6f}, lon {lon:.6f} deg), beyond input.max_range_m = "
+                                   f"{self._range_m / 1000.0:g} km: skipped")
+            return False
+        return True
+
+    def _hold(self, report: PositionReport) -> bool:
+        """Auto origin: hold ``report``; set the origin and ingest the held reports once enough agree."""
+        assert self._vote is not None
+        if not isfinite(report.time_s + report.lat_deg + report.lon_deg):
+            self._bad_position(report)
+            return False
+        vote = self._vote
+        centre, evicted = vote.add(report)
+        if evicted is not None:
+            self._counters.problem("origin_hold_full", f"auto origin: {len(vote.held)} reports held and no "
+                                   f"{vote.needed} of them within {self._range_m / 1000.0:g} km of one another; "
+                                   f"let go the report of {evicted.track_id} at lat {evicted.lat_deg:.6f}, lon "
+                                   f"{evicted.lon_deg:.6f} deg (the least agreed, oldest)")
+        if centre is None:
+            return True
+        c = vote.held[centre]
+        agreed = vote.votes(centre)
+        held = vote.held
+        self._vote = None
+        self._set_frame(LocalFrame(c.lat_deg, c.lon_deg, self._station.alt_m))
+        _log.info("station origin (auto) set at the report of %s: lat %.7f deg, lon %.7f deg, alt %.1f m; "
+                  "%d of the %d reports held lie within input.max_range_m (%g km) of it, %d out of range",
+                  c.track_id, c.lat_deg, c.lon_deg, self._station.alt_m, agreed, len(held),
+                  self._range_m / 1000.0, len(held) - agreed)
+        for r in held:
+            self.ingest(r)
         return True
 
     def _new_row(self, track_id: str) -> int:
@@ -315,6 +486,7 @@ class TrackStore:
 
     def snapshot(self, now_s: float) -> TrackSnapshot:
         """Drop timed-out tracks, then all others with an altitude, extrapolated to ``now_s``."""
+        self._last_cycle_s = now_s
         t = np.array(self._t, dtype=np.float64)
         alive = ~(now_s - t > self._timeout_s)
         dropped: tuple[str, ...] = ()
@@ -353,8 +525,13 @@ class TrackStore:
             self._targets.pop(track_id, None)
         keep = alive.tolist()
         for column in self._columns:
-            column[:] = compress(column, keep)
+            column[:] = compress(column, keep)  # a list shrinks its buffer below half use
         self._rows = {track_id: row for row, track_id in enumerate(self._ids)}
+        if len(dead) > len(self._ids):  # most went (a flood): dicts never shrink on deletion, so rebuild them
+            self._callsigns = dict(self._callsigns)
+            self._windows = dict(self._windows)
+            self._targets = dict(self._targets)
+            self._heartbeats = dict(self._heartbeats)
         return dropped
 
     def _forget_heartbeats(self, now_s: float) -> None:

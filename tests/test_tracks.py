@@ -129,8 +129,10 @@ def test_a_report_not_newer_than_the_last_one_is_ignored(store: TrackStore, coun
     np.testing.assert_allclose(store.snapshot(T0 + 5.01).pos_m[0], [400.0, 0.0], atol=1e-3)
 
 
-def test_auto_origin_is_the_first_valid_report(counters: Counters, caplog: pytest.LogCaptureFixture) -> None:
-    store = TrackStore(StationConfig(alt_m=35.0), timeout_s=10.0, counters=counters)
+def test_auto_origin_of_one_report_is_the_first_valid_report(counters: Counters,
+                                                              caplog: pytest.LogCaptureFixture) -> None:
+    # auto_origin_reports = 1: the first valid report sets the origin (the default, 5, is in test_tracks_hostile)
+    store = TrackStore(StationConfig(alt_m=35.0, auto_origin_reports=1), timeout_s=10.0, counters=counters)
     assert store.frame is None
     empty = store.snapshot(T0)
     assert empty.ids == () and empty.pos_m.shape == (0, 2)
@@ -290,7 +292,7 @@ def test_snapshot_arrays_are_read_only(store: TrackStore) -> None:
 
 
 def test_many_tracks_match_a_direct_conversion(counters: Counters) -> None:
-    store = TrackStore(STATION, timeout_s=10.0, counters=counters)
+    store = TrackStore(STATION, timeout_s=10.0, counters=counters, max_tracks=20_000)  # above the default cap
     rng = np.random.default_rng(11)
     n = 20_000
     east, north = rng.uniform(-50_000.0, 50_000.0, (2, n))
