@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import re
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -68,33 +69,46 @@ _EXTRA: dict[int, bytes] = {msgid: bytes((t.crc_extra,)) for msgid, t in mavlink
 _FULL_LEN: dict[int, int] = {msgid: t.unpacker.size for msgid, t in mavlink.mavlink_map.items()}
 
 
+@dataclass(frozen=True)
+class _Tables:
+    """numpy lookup tables of the dialect and of the CRC (int64, so that they index without a cast)."""
+
+    known: npt.NDArray[np.bool_]  # [msgid]
+    extra: npt.NDArray[np.int64]  # [msgid] CRC_EXTRA
+    v1_len_ok: npt.NDArray[np.bool_]  # [msgid * 256 + payload length], msgid < 256
+    crc: npt.NDArray[np.int64]  # [byte]: the CRC register step, (c >> 8) ^ crc[(c ^ byte) & 0xFF]
+    zlo: npt.NDArray[np.int64]  # [k * 256 + low byte]: k zero bytes through the register
+    zhi: npt.NDArray[np.int64]  # [k * 256 + high byte]
+
+
 @functools.cache
-def _tables() -> tuple[Any, ...]:
-    """numpy lookup tables, built once per process on first use."""
+def _tables() -> _Tables:
+    """Built once per process, on first use."""
     size = max(mavlink.mavlink_map) + 1
-    known = np.zeros(size, dtype=bool)
-    extra = np.zeros(size, dtype=np.uint16)
-    v1_len_ok = np.zeros((256, 256), dtype=bool)  # [msgid, len]
+    if size > 1 << 16:  # header_candidates takes a v2 id's high byte for 0
+        raise RuntimeError(f"the dialect has a message id of {size - 1}, above the 65535 this framer handles")
+    known = np.zeros(1 << 16, dtype=bool)
+    extra = np.zeros(1 << 16, dtype=np.int64)
+    v1_len_ok = np.zeros((256, 256), dtype=bool)
     for msgid, t in mavlink.mavlink_map.items():
         known[msgid] = True
         extra[msgid] = t.crc_extra
         if msgid < 256:
             v1_len_ok[msgid, 1:min(255, t.unpacker.size) + 1] = True
-    # the CRC's byte table, and Z^k (k zero bytes through the CRC register) split by byte
-    crc_t = np.zeros(256, dtype=np.uint16)
+    crc = np.zeros(256, dtype=np.int64)
     for b in range(256):
         c = b
         for _ in range(8):
             c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
-        crc_t[b] = c
-    zlo = np.empty((_MAX_SPAN + 1, 256), dtype=np.uint16)
-    zhi = np.empty((_MAX_SPAN + 1, 256), dtype=np.uint16)
-    zlo[0] = np.arange(256, dtype=np.uint16)
+        crc[b] = c
+    zlo = np.empty((_MAX_SPAN + 1, 256), dtype=np.int64)
+    zhi = np.empty((_MAX_SPAN + 1, 256), dtype=np.int64)
+    zlo[0] = np.arange(256)
     zhi[0] = zlo[0] << 8
     for k in range(_MAX_SPAN):
-        zlo[k + 1] = (zlo[k] >> 8) ^ crc_t[zlo[k] & 0xFF]
-        zhi[k + 1] = (zhi[k] >> 8) ^ crc_t[zhi[k] & 0xFF]
-    return known, extra, v1_len_ok, crc_t, zlo, zhi
+        zlo[k + 1] = (zlo[k] >> 8) ^ crc[zlo[k] & 0xFF]
+        zhi[k + 1] = (zhi[k] >> 8) ^ crc[zhi[k] & 0xFF]
+    return _Tables(known, extra, v1_len_ok.reshape(-1), crc, zlo.reshape(-1), zhi.reshape(-1))
 
 
 # --------------------------------------------------------------------------- one packet
@@ -169,111 +183,102 @@ def header_candidates(buf: bytes | bytearray, start: int, end: int, offset: int 
     hi = min(n, end + offset)
     if hi <= lo:
         return np.zeros(0, dtype=np.int64)
-    known, _extra, v1_len_ok, *_ = _tables()
+    t = _tables()
     seg = np.frombuffer(buf, dtype=np.uint8)[lo:min(n, hi + 9)]
     head = seg[:hi - lo]
     m = len(seg)
-    out = []
+    mask = np.zeros(hi - lo, dtype=bool)
     i1 = np.flatnonzero(head == _V1)
     if len(i1):
-        full = i1[i1 + 5 < m]
-        out.append(full[v1_len_ok[seg[full + 5], seg[full + 1]]])
-        out.append(i1[i1 + 5 >= m])  # header cut off by the end of the buffer
+        if i1[-1] + 5 >= m:  # headers cut off by the end of the buffer
+            mask[i1[i1 + 5 >= m]] = True
+            i1 = i1[i1 + 5 < m]
+        mask[i1[t.v1_len_ok[(seg[i1 + 5].astype(np.int64) << 8) | seg[i1 + 1]]]] = True
     i2 = np.flatnonzero(head == _V2)
     if len(i2):
-        out.append(i2[i2 + 2 >= m])  # cut off before its flags
-        flagged = i2[i2 + 2 < m]
-        flagged = flagged[seg[flagged + 2] <= _SIGNED]
-        out.append(flagged[flagged + 9 >= m])  # cut off inside its header
-        full = flagged[flagged + 9 < m]
-        msgid = (seg[full + 7].astype(np.int64) | seg[full + 8].astype(np.int64) << 8
-                 | seg[full + 9].astype(np.int64) << 16)
-        inside = msgid < len(known)
-        ok = np.zeros(len(full), dtype=bool)
-        ok[inside] = known[msgid[inside]]
-        ok &= seg[full + 1] != 0
-        out.append(full[ok])
-    if not out:
-        return np.zeros(0, dtype=np.int64)
-    found = np.unique(np.concatenate(out).astype(np.int64))
-    return found + (lo - offset)
+        if i2[-1] + 9 >= m:
+            tail = i2[i2 + 9 >= m]
+            mask[tail[(tail + 2 >= m) | (seg[np.minimum(tail + 2, m - 1)] <= _SIGNED)]] = True
+            i2 = i2[i2 + 9 < m]
+        i2 = i2[(seg[i2 + 2] <= _SIGNED) & (seg[i2 + 1] != 0) & (seg[i2 + 9] == 0)]  # every id < 65536
+        mask[i2[t.known[(seg[i2 + 8].astype(np.int64) << 8) | seg[i2 + 7]]]] = True
+    return np.flatnonzero(mask) + (lo - offset)
 
 
-def _frame_lengths(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> tuple[Any, Any, Any]:
-    """For plausible, whole headers at ``pos``: (packet length, signature length, msgid)."""
-    a = np.frombuffer(buf, dtype=np.uint8)
-    v2 = a[pos] == _V2
-    p2 = np.where(v2, pos, 0)  # v1 headers may end before a v2 header would
-    sig = np.where(v2 & (a[p2 + 2] == _SIGNED), _SIG_LEN, 0)
-    length = np.where(v2, 12, 8) + a[pos + 1].astype(np.int64) + sig
-    msgid = np.where(v2, a[p2 + 7].astype(np.int64) | a[p2 + 8].astype(np.int64) << 8
-                     | a[p2 + 9].astype(np.int64) << 16, a[pos + 5].astype(np.int64))
-    return length, sig, msgid
+def _prefix_crc(seg: npt.NDArray[np.uint8]) -> npt.NDArray[np.int64]:
+    """``S[i]`` = the CRC register after ``seg[:i]`` from 0 (``S[0]`` = 0), for i in 0..len(seg).
 
-
-def _prefix_crc(seg: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint16]:
-    """``S[i]`` = the CRC register after ``seg[:i]`` from 0 (``S[0]`` = 0), for i in 0..len(seg)."""
-    _known, _extra, _v1, crc_t, zlo, zhi = _tables()
+    In blocks: the registers from 0 within every block at once (one numpy step per byte
+    of a block), then each block's start register (one Python step per block), then the
+    two combined (the register is linear: S[b + i] = Z^i(S[b]) ^ local[b, i]).
+    """
+    t = _tables()
     n = len(seg)
-    block = 64 if n < 1 << 16 else 128
+    block = 32 if n < 1 << 13 else 64 if n < 1 << 16 else 128
     rows = -(-n // block) or 1
     padded = np.zeros(rows * block, dtype=np.uint8)
     padded[:n] = seg
-    mat = padded.reshape(rows, block)
-    local = np.empty((rows, block), dtype=np.uint16)  # register from 0 over the row's first i bytes
-    c = np.zeros(rows, dtype=np.uint16)
+    cols = padded.reshape(rows, block).T.astype(np.int64)  # cols[i] = byte i of every block
+    local = np.empty((block, rows), dtype=np.int64)
+    c = np.zeros(rows, dtype=np.int64)
+    crc = t.crc
     for i in range(block):
-        local[:, i] = c
-        c = (c >> 8) ^ crc_t[(c ^ mat[:, i]) & 0xFF]
-    ends = c.tolist()  # each row's register from 0 over the whole row
-    zlo_b, zhi_b = zlo[block].tolist(), zhi[block].tolist()
+        local[i] = c
+        c = (c >> 8) ^ crc[(c ^ cols[i]) & 0xFF]
+    ends = c.tolist()  # each block's register from 0 over the whole block
+    zlo_b = t.zlo[block * 256:(block + 1) * 256].tolist()
+    zhi_b = t.zhi[block * 256:(block + 1) * 256].tolist()
     starts = [0] * rows
     g = 0
     for r in range(rows):
         starts[r] = g
         g = zlo_b[g & 0xFF] ^ zhi_b[g >> 8] ^ ends[r]
-    st = np.array(starts, dtype=np.uint16)[:, None]
-    k = np.arange(block)[None, :]
-    full = (zlo[k, st & 0xFF] ^ zhi[k, st >> 8] ^ local).reshape(-1)
-    return np.concatenate((full, np.array([g], dtype=np.uint16)))[:n + 1]
+    st = np.array(starts, dtype=np.int64)
+    k = (np.arange(block, dtype=np.int64) * 256)[:, None]
+    full = (t.zlo[k + (st & 0xFF)] ^ t.zhi[k + (st >> 8)] ^ local).T.reshape(-1)
+    out = np.empty(n + 1, dtype=np.int64)
+    out[:n] = full[:n]
+    out[n] = g if n == rows * block else full[n]
+    return out
+
+
+_LONGEST = 12 + 255 + _SIG_LEN  # the longest packet
 
 
 def crc_ok(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
-    """For candidate starts ``pos`` (from :func:`header_candidates`, with no offset): whether
-    the packet there is whole in ``buf`` and its CRC checks out (packet_status OK).
+    """For ascending candidate starts ``pos`` (from :func:`header_candidates`, no offset):
+    whether the packet there is whole in ``buf`` and its CRC checks out (packet_status OK).
 
-    Vectorised: where the candidates are dense, all their CRCs come from one prefix-CRC
-    pass over the buffer, a few ns per byte whatever the bytes.
+    Where the candidates are dense (crafted junk), all their CRCs come from one prefix-CRC
+    pass over the buffer: a few tens of ns per byte whatever the bytes.
     """
     n = len(buf)
     pos = np.asarray(pos, dtype=np.int64)
     result = np.zeros(len(pos), dtype=bool)
-    whole_header = pos + np.where(np.frombuffer(buf, dtype=np.uint8)[np.minimum(pos, n - 1)] == _V2, 10, 6) <= n
-    idx = np.flatnonzero(whole_header)
-    if len(idx) == 0:
+    safe = int(np.searchsorted(pos, n - _LONGEST, side="right"))  # pos[:safe]: whole packets
+    for j in range(safe, len(pos)):
+        result[j] = packet_status(buf, int(pos[j]))[0] == OK
+    if safe == 0:
         return result
-    p = pos[idx]
-    length, sig, msgid = _frame_lengths(buf, p)
-    whole = p + length <= n
-    idx, p, length, sig, msgid = idx[whole], p[whole], length[whole], sig[whole], msgid[whole]
-    if len(p) == 0:
+    p = pos[:safe]
+    if safe < 24 or safe * 40 < int(p[-1] - p[0]):  # sparse: one C CRC call each
+        result[:safe] = [packet_status(buf, q)[0] == OK for q in p.tolist()]
         return result
-    lo, hi = int(p[0]), int((p + length).max())
-    if len(p) < 24 or len(p) * 40 < hi - lo:  # sparse: one C CRC call each
-        for j, q in zip(idx.tolist(), p.tolist(), strict=True):
-            result[j] = packet_status(buf, q)[0] == OK
-        return result
-    _known, extra_t, _v1, crc_t, zlo, zhi = _tables()
+    t = _tables()
     a = np.frombuffer(buf, dtype=np.uint8)
-    s = _prefix_crc(a[lo:hi])
-    first = p + 1 - lo  # the CRC covers [first, last) and then the CRC_EXTRA byte
-    last = p + length - sig - 2 - lo
-    span = last - first
-    init = s[first] ^ 0xFFFF
-    reg = zlo[span, init & 0xFF] ^ zhi[span, init >> 8] ^ s[last]
-    reg = (reg >> 8) ^ crc_t[(reg ^ extra_t[msgid]) & 0xFF]
-    stored = a[last + lo].astype(np.uint16) | a[last + lo + 1].astype(np.uint16) << 8
-    result[idx] = reg == stored
+    v2 = a[p] == _V2
+    plen = a[p + 1].astype(np.int64)
+    span = plen + np.where(v2, 9, 5)  # the CRC covers a[p + 1:p + 1 + span], then CRC_EXTRA
+    last = p + 1 + span
+    msgid = np.where(v2, (a[p + 9].astype(np.int64) << 16) | (a[p + 8].astype(np.int64) << 8) | a[p + 7],
+                     a[p + 5])
+    lo = int(p[0])
+    s = _prefix_crc(a[lo:int(last.max())])
+    init = s[p + 1 - lo] ^ 0xFFFF
+    k = span * 256
+    reg = t.zlo[k + (init & 0xFF)] ^ t.zhi[k + (init >> 8)] ^ s[last - lo]
+    reg = (reg >> 8) ^ t.crc[(reg ^ t.extra[msgid]) & 0xFF]
+    result[:safe] = reg == (a[last].astype(np.int64) | a[last + 1].astype(np.int64) << 8)
     return result
 
 
@@ -399,11 +404,7 @@ class MavlinkFramer:
 def _cut_off(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
     """Whether the packet at each candidate ``pos`` runs past the end of ``buf`` (status SHORT)."""
     n = len(buf)
-    a = np.frombuffer(buf, dtype=np.uint8)
-    header = np.where(a[pos] == _V2, 10, 6)
-    cut = pos + header > n
-    whole = np.flatnonzero(~cut)
-    if len(whole):
-        length, _sig, _msgid = _frame_lengths(buf, pos[whole])
-        cut[whole] = pos[whole] + length > n
+    cut = np.zeros(len(pos), dtype=bool)
+    for j in range(int(np.searchsorted(pos, n - _LONGEST, side="right")), len(pos)):
+        cut[j] = packet_status(buf, int(pos[j]))[0] == SHORT
     return cut

@@ -326,8 +326,8 @@ def test_a_stream_frames_the_same_however_it_is_cut(seed: int) -> None:
 
 
 def test_the_tables_are_the_dialects() -> None:
-    known, extra, v1_len_ok, *_ = framing._tables()
-    assert np.flatnonzero(known).tolist() == sorted(mavlink.mavlink_map)
+    t = framing._tables()
+    assert np.flatnonzero(t.known).tolist() == sorted(mavlink.mavlink_map)
     gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
-    assert extra[gpi] == mavlink.MAVLink_global_position_int_message.crc_extra
-    assert np.flatnonzero(v1_len_ok[gpi]).tolist() == list(range(1, 29))
+    assert t.extra[gpi] == mavlink.MAVLink_global_position_int_message.crc_extra
+    assert np.flatnonzero(t.v1_len_ok.reshape(256, 256)[gpi]).tolist() == list(range(1, 29))
