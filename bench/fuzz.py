@@ -1,0 +1,1134 @@
+"""Seeded fuzz run of hostile and damaged input: tlogs and live links (issue 7).
+
+    python bench/fuzz.py [--packets 1000000] [--seed 0] [--events-per-kind 3] [--only KIND]
+                         [--repro-dir DIR] [--findings FILE] [--write]
+
+The clean base is the canned logs (``adapters/demo/seed4.tlog``, ``sitl_fixtures/logs/busy.tlog``),
+read with :class:`adapters.tlog.TlogReader` (``want_ids=None``) into their records.  Each input is
+a slice of a base (or a whole base), mutated by one *kind*, from a ``random.Random`` seeded by
+``(seed, kind, input index)``: the same seed gives the same inputs and the same table (but times).
+
+Two classes of mutation:
+
+* **preserving**: the valid records stay byte for byte intact; only garbage is added around them
+  (random bytes, runs of 0xFD/0xFE, near-valid headers with a bad CRC, fake headers of unknown ids
+  whose length covers the next record, valid packets of unrelated systems or copies of records
+  stamped hours to years away from their neighbours, cut-off copies, a garbage prefix, stray bytes
+  at the end, another log concatenated behind a time gap).  Judge: the reader yields exactly the
+  clean records (*lost*: clean records not yielded; *extra*: yielded records that are not clean
+  ones), and on the first ``--events-per-kind`` inputs the replay's events (all but the summary,
+  :func:`adapters.runner.replay` with the base's config) equal those of the clean records' replay.
+* **destructive**: valid records themselves are damaged (bit flips, dropped bytes, records cut
+  short, overwritten bytes, a high timestamp bit flipped).  Judge: every record *not* touched is
+  still yielded (*lost* counts the untouched ones missing), and the replay's events equal those of
+  the clean records without the damaged ones (one bad record costs that record, nothing more).
+
+Live kinds send the same junk, as UDP datagrams and as a TCP stream cut into random chunks, to a
+real :class:`adapters.links.MavlinkLink` (``udpin`` / ``tcpin`` on loopback) from a raw socket,
+paced so that the socket buffers never overflow (the sender waits for the link to deliver what it
+has sent; kernel drops of the link's UDP socket are read from ``/proc/net/udp`` and reported apart,
+as *sock drops*).  Judge: every valid packet sent (preserving) or not damaged (destructive) is
+delivered, byte for byte; the link's thread is alive at the end and logged no unexpected error.
+
+Every input runs in a worker process behind a watchdog: an exception or a dead worker is a
+*crash*; a tlog read that takes longer than ``5 s + 2 s/MiB`` (the clean logs read at ~0.15 s/MiB)
+or a live input that does not finish in ``30 s`` is a *hang* (the worker is killed and restarted).
+With ``--repro-dir`` the first failing input of each kind is saved there (and, for tlogs, a minimal
+one: one mutation on a 30-record slice), with a line per finding in ``--findings``.  ``--write``
+replaces docs/fuzz.md with the command, the machine and the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import io
+import json
+import logging
+import math
+import multiprocessing
+import multiprocessing.connection
+import os
+import random
+import socket
+import struct
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from adapters.clock import WallClock  # noqa: E402
+from adapters.demo import SEED4_CONFIG, SEED4_TLOG  # noqa: E402
+from adapters.links import LinkPacket, MavlinkLink  # noqa: E402
+from adapters.mav import mavlink  # noqa: E402
+from adapters.output import JsonLinesSink  # noqa: E402
+from adapters.runner import replay  # noqa: E402
+from adapters.tlog import TlogReader  # noqa: E402
+from gcs.config import load_config  # noqa: E402
+from gcs.counters import Counters  # noqa: E402
+from gcs.errors import LogFileError  # noqa: E402
+
+DOC = ROOT / "docs" / "fuzz.md"
+BUSY_TLOG = ROOT / "sitl_fixtures" / "logs" / "busy.tlog"
+BUSY_CONFIG = ROOT / "sitl_fixtures" / "scenarios" / "busy.gcs.toml"
+
+_TS = struct.Struct(">Q")
+_MIN_US = 946_684_800_000_000  # 2000-01-01: the reader's plausible range
+_MAX_US = 4_102_444_800_000_000  # 2100-01-01
+_HOUR_US = 3_600_000_000
+_YEAR_US = 365 * 86_400_000_000
+_KNOWN = sorted(mavlink.mavlink_map)
+_UNKNOWN_V1 = [i for i in range(256) if i not in mavlink.mavlink_map]
+_FOREIGN_SYSIDS = range(200, 251)  # systems in neither canned log
+TLOG_SLACK_S, TLOG_S_PER_MIB = 5.0, 2.0  # a tlog read slower than this is a hang
+LIVE_TIMEOUT_S = 30.0
+EVENTS_TIMEOUT_S = 300.0
+LIVE_SHARE = 0.2  # of --packets, for the live kinds
+CLEAN_S_PER_BYTE = 0.0  # the reader's time per byte of a clean log, measured at the start of a run
+
+
+# --------------------------------------------------------------------------- bases
+
+@dataclass(frozen=True)
+class Base:
+    """A clean log: its records (8-byte timestamp + packet, as stored) and its gcs config."""
+
+    name: str
+    records: tuple[bytes, ...]
+    config_text: str
+
+
+def load_base(name: str, tlog: Path, config: Path) -> Base:
+    with TlogReader(tlog, Counters(), want_ids=None) as reader:
+        records = tuple(_TS.pack(round(r.time_s * 1e6)) + r.packet for r in reader)
+    if b"".join(records) != tlog.read_bytes():
+        raise RuntimeError(f"{tlog}: the reader's records do not rebuild the file; not a clean base")
+    return Base(name, records, config.read_text())
+
+
+def load_bases() -> tuple[Base, ...]:
+    return (load_base("seed4", SEED4_TLOG, SEED4_CONFIG), load_base("busy", BUSY_TLOG, BUSY_CONFIG))
+
+
+def ts_of(record: bytes) -> int:
+    return int(_TS.unpack_from(record)[0])
+
+
+def restamp(record: bytes, ts_us: int) -> bytes:
+    return _TS.pack(ts_us) + record[8:]
+
+
+# --------------------------------------------------------------------------- junk generators
+
+def far_ts(rng: random.Random, near_us: int) -> int:
+    """A timestamp 1 h .. 20 years away from ``near_us`` (either way), inside 2000..2100."""
+    for _ in range(100):
+        jump = int(math.exp(rng.uniform(math.log(_HOUR_US), math.log(20 * _YEAR_US))))
+        ts = near_us + (jump if rng.random() < 0.5 else -jump)
+        if _MIN_US < ts < _MAX_US:
+            return ts
+    return near_us + _HOUR_US
+
+
+def near_ts(rng: random.Random, near_us: int) -> int:
+    return near_us + rng.randint(-50_000, 50_000)
+
+
+def j_random(rng: random.Random) -> bytes:
+    return rng.randbytes(rng.choice((rng.randint(1, 16), rng.randint(1, 512))))
+
+
+def j_magic(rng: random.Random, lo: int = 16, hi: int = 4096) -> bytes:
+    n = rng.randint(lo, hi)
+    style = rng.randrange(4)
+    if style == 0:
+        return b"\xfd" * n
+    if style == 1:
+        return b"\xfe" * n
+    if style == 2:
+        return b"\xfd\xfe" * (n // 2)
+    return bytes(rng.choice((0xFD, 0xFE)) for _ in range(n))
+
+
+def j_near_packet(rng: random.Random) -> bytes:
+    """A MAVLink packet of a known id with a plausible header and a wrong CRC (or a length that
+    runs past its bytes)."""
+    msgid = rng.choice(_KNOWN)
+    mlen = rng.randint(0, 255) if rng.random() < 0.3 else rng.randint(1, 60)
+    body_len = mlen if rng.random() < 0.7 else rng.randint(0, mlen)
+    payload = rng.randbytes(body_len)
+    crc = rng.randbytes(2)
+    if msgid < 256 and rng.random() < 0.3:
+        return bytes((0xFE, mlen, rng.randrange(256), rng.randrange(256), rng.randrange(256), msgid)) + payload + crc
+    head = bytes((0xFD, mlen, 0, 0, rng.randrange(256), rng.randrange(256), rng.randrange(256),
+                  msgid & 0xFF, msgid >> 8 & 0xFF, msgid >> 16))
+    packet = head + payload + crc
+    if body_len == mlen:  # make sure the CRC is wrong
+        extra = bytes((mavlink.mavlink_map[msgid].crc_extra,))
+        acc = mavlink.x25crc(packet[1:-2])
+        acc.accumulate(extra)
+        good = acc.crc.to_bytes(2, "little")
+        if packet[-2:] == good:
+            packet = packet[:-2] + bytes((good[0] ^ 1, good[1]))
+    return packet
+
+
+def fake_header(rng: random.Random, covered: int) -> bytes:
+    """A v2 (or v1) packet header of an unknown message id whose length makes the frame end
+    exactly ``covered`` bytes after the header (so that it swallows what follows)."""
+    mlen = covered - 2
+    if not 0 <= mlen <= 255:
+        mlen = rng.randint(0, 255)
+    if rng.random() < 0.25:
+        return bytes((0xFE, mlen, rng.randrange(256), rng.randrange(256), rng.randrange(256),
+                      rng.choice(_UNKNOWN_V1)))
+    while True:
+        msgid = rng.randrange(1 << 24)
+        if msgid not in mavlink.mavlink_map:
+            break
+    return bytes((0xFD, mlen, 0, 0, rng.randrange(256), rng.randrange(256), rng.randrange(256),
+                  msgid & 0xFF, msgid >> 8 & 0xFF, msgid >> 16))
+
+
+_FOREIGN_CACHE: list[bytes] = []
+_SENTINEL_MAV = mavlink.MAVLink(None, srcSystem=254, srcComponent=1)
+SENTINEL = bytes(_SENTINEL_MAV.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                 .pack(_SENTINEL_MAV))  # ends a TCP input: no frame is left waiting for more bytes
+
+
+def foreign_packets() -> list[bytes]:
+    """Valid packets (HEARTBEAT of an autopilot, GLOBAL_POSITION_INT, ADSB_VEHICLE) of systems in
+    neither base log."""
+    if not _FOREIGN_CACHE:
+        rng = random.Random(7)
+        for sysid in _FOREIGN_SYSIDS:
+            mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+            lat, lon = rng.randint(-900_000_000, 900_000_000), rng.randint(-1_800_000_000, 1_800_000_000)
+            for msg in (mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                             0, 0, mavlink.MAV_STATE_ACTIVE),
+                        mav.global_position_int_encode(1000, lat, lon, 100_000, 90_000, 500, 0, 0, 9000),
+                        mav.adsb_vehicle_encode(0xA00000 + sysid, lat, lon, 0, 100_000, 9000, 20_000, 0,
+                                                b"FUZZ", 0, 1, 0x1F, 0)):
+                _FOREIGN_CACHE.append(bytes(msg.pack(mav)))
+    return _FOREIGN_CACHE
+
+
+# --------------------------------------------------------------------------- mutated inputs
+
+@dataclass
+class Mutated:
+    """One mutated input: a tlog (``data``) or live traffic (``units``)."""
+
+    kind: str
+    index: int
+    base: str
+    config_text: str
+    packets: int  # valid records (packets) in the input
+    clean: list[bytes]  # what must come out, in order (tlog: whole records; live: packets)
+    damaged: int = 0  # records (packets) damaged by a destructive kind
+    data: bytes = b""  # tlog
+    units: list[tuple[bytes, int]] = field(default_factory=list)  # live: (datagram or chunk, clean packets done)
+    valid: set[bytes] = field(default_factory=set)  # live: every valid packet sent (clean or not)
+    junk_bytes: int = 0
+
+    @property
+    def nbytes(self) -> int:
+        return len(self.data) if self.data else sum(len(u) for u, _ in self.units)
+
+
+Gen = Callable[[random.Random, Base, list[bytes], int], tuple[bytes, list[bytes], int]]
+
+
+def _slice(rng: random.Random, base: Base, lo: int, hi: int | None) -> list[bytes]:
+    n = len(base.records)
+    if hi is None:
+        return list(base.records)
+    size = min(n, rng.randint(lo, hi))
+    start = rng.randrange(n - size + 1)
+    return list(base.records[start:start + size])
+
+
+def _n_ops(rng: random.Random, n: int, ops: int | None) -> int:
+    if ops is not None:
+        return ops
+    return max(1, int(n * rng.choice((0.0005, 0.005, 0.02, 0.05))))
+
+
+def _gaps(rng: random.Random, n: int, k: int, inner: bool = False, spaced: bool = False) -> list[int]:
+    """``k`` distinct gaps (0 = before the first record, n = after the last), sorted."""
+    if spaced:  # far-jump records: never adjacent, never first or last
+        slots = range(2, n - 1, 4)
+        return sorted(rng.sample(slots, min(k, len(slots)))) if len(slots) else []
+    pool = range(1, n) if inner else range(n + 1)
+    return sorted(rng.sample(pool, min(k, len(pool))))
+
+
+def _insert(records: list[bytes], inserts: dict[int, bytes]) -> bytes:
+    parts: list[bytes] = []
+    for i, rec in enumerate(records):
+        junk = inserts.get(i)
+        if junk:
+            parts.append(junk)
+        parts.append(rec)
+    tail = inserts.get(len(records))
+    if tail:
+        parts.append(tail)
+    return b"".join(parts)
+
+
+def _neighbour_ts(records: list[bytes], gap: int) -> int:
+    return ts_of(records[min(gap, len(records) - 1)])
+
+
+def tlog_junk(what: str, rng: random.Random, records: list[bytes], gap: int) -> bytes:
+    """Garbage to insert before ``records[gap]`` (timestamps plausible for that place)."""
+    t_us = _neighbour_ts(records, gap)
+    nxt = records[gap] if gap < len(records) else b""
+    if what == "random_bytes":
+        return j_random(rng)
+    if what == "magic_runs":
+        return j_magic(rng)
+    if what == "near_headers":
+        return _TS.pack(near_ts(rng, t_us)) + j_near_packet(rng)
+    if what == "fake_unknown":
+        covered = len(nxt) if rng.random() < 0.7 or gap + 1 >= len(records) else len(nxt) + len(records[gap + 1])
+        return _TS.pack(near_ts(rng, t_us)) + fake_header(rng, covered)
+    if what == "truncated_copy":
+        src = records[min(gap, len(records) - 1) if rng.random() < 0.5 else max(gap - 1, 0)]
+        return src[:rng.randint(1, len(src) - 1)]
+    if what == "foreign_far":
+        return _TS.pack(far_ts(rng, t_us)) + rng.choice(foreign_packets())
+    if what == "far_copy":
+        src = records[gap]
+        return restamp(src, far_ts(rng, t_us))
+    raise ValueError(what)
+
+
+_SIMPLE_JUNK = ("random_bytes", "magic_runs", "near_headers", "fake_unknown", "truncated_copy")
+
+
+def gen_insert(what: str) -> Gen:
+    def gen(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+        far = what in ("foreign_far", "far_copy")
+        inserts: dict[int, bytes] = {}
+        for gap in _gaps(rng, len(records), ops, inner=far, spaced=far):
+            inserts[gap] = tlog_junk(rng.choice(_SIMPLE_JUNK) if what == "mixed" else what, rng, records, gap)
+        return _insert(records, inserts), records, 0
+    return gen
+
+
+def gen_mixed(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+    inserts: dict[int, bytes] = {}
+    gaps = _gaps(rng, len(records), ops, inner=True)
+    for gap in gaps:
+        what = rng.choice((*_SIMPLE_JUNK, "foreign_far", "far_copy"))
+        if what in ("foreign_far", "far_copy") and (gap - 1 in inserts or gap + 1 in gaps or gap < 2
+                                                     or gap > len(records) - 2):
+            what = "random_bytes"  # far jumps stay isolated between clean records
+        inserts[gap] = tlog_junk(what, rng, records, gap)
+    return _insert(records, inserts), records, 0
+
+
+def gen_prefix(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+    n = rng.choice((rng.randint(1, 4096), rng.randint(4096, 65536)))
+    junk = rng.randbytes(n) if rng.random() < 0.7 else j_magic(rng, n, n)
+    return junk + b"".join(records), records, 0
+
+
+def gen_stray_tail(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+    return b"".join(records) + rng.randbytes(rng.randint(1, 16)), records, 0
+
+
+def gen_concat(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+    """The slice, then a slice of a canned log restamped to start 1 h .. 2 years after (or before)
+    the slice's end, with (half the time) garbage at the junction."""
+    other = _BASES[rng.randrange(len(_BASES))]
+    second = _slice(rng, other, 200, 4000)
+    gap_us = int(math.exp(rng.uniform(math.log(_HOUR_US), math.log(2 * _YEAR_US))))
+    if rng.random() < 0.5:  # after the slice
+        start_us = ts_of(records[-1]) + gap_us
+    else:  # wholly before it
+        start_us = ts_of(records[0]) - gap_us - (ts_of(second[-1]) - ts_of(second[0]))
+    shift = start_us - ts_of(second[0])
+    second = [restamp(r, ts_of(r) + shift) for r in second]
+    junk = tlog_junk(rng.choice(_SIMPLE_JUNK), rng, second, 0) if rng.random() < 0.5 else b""
+    both = records + second
+    return b"".join(records) + junk + b"".join(second), both, 0
+
+
+def gen_magic_flood(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+    gap = rng.randrange(1, len(records))
+    run = bytes((rng.choice((0xFD, 0xFE)),)) * rng.randint(256 * 1024, 1024 * 1024)
+    return _insert(records, {gap: run}), records, 0
+
+
+def _damage(what: str, rng: random.Random, rec: bytes, tlog: bool) -> bytes:
+    lo = 8 if tlog else 0
+    b = bytearray(rec)
+    if what == "bitflip":
+        for _ in range(rng.randint(1, 3)):
+            i = rng.randrange(lo, len(b))
+            b[i] ^= 1 << rng.randrange(8)
+    elif what == "byte_drop":
+        for _ in range(min(rng.randint(1, 3), len(b) - 1)):
+            del b[rng.randrange(len(b))]
+    elif what == "truncate":
+        del b[rng.randint(1, len(b) - 1):]
+    elif what == "overwrite":
+        for _ in range(rng.randint(1, 4)):
+            i = rng.randrange(lo, len(b))
+            b[i] = (b[i] + rng.randint(1, 255)) % 256
+    elif what == "ts_flip":
+        ts = ts_of(rec) ^ (1 << rng.randint(36, 49))
+        b[:8] = _TS.pack(ts)
+    else:
+        raise ValueError(what)
+    return bytes(b)
+
+
+def gen_damage(what: str) -> Gen:
+    def gen(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+        n = len(records)
+        if what == "ts_flip":
+            hit = set(_gaps(rng, n, ops, spaced=True))
+        else:
+            hit = set(rng.sample(range(n), min(ops, n)))
+        out = [_damage(what, rng, r, True) if i in hit else r for i, r in enumerate(records)]
+        clean = [r for i, r in enumerate(records) if i not in hit]
+        return b"".join(out), clean, len(hit)
+    return gen
+
+
+# --------------------------------------------------------------------------- live traffic
+
+def live_junk(what: str, rng: random.Random, packets: list[bytes], i: int) -> bytes:
+    nxt = packets[i] if i < len(packets) else b""
+    if what == "random_bytes":
+        return j_random(rng)
+    if what == "magic_runs":
+        return j_magic(rng, 16, 2048)
+    if what == "near_headers":
+        return j_near_packet(rng)
+    if what == "fake_unknown":
+        return fake_header(rng, len(nxt))
+    if what == "truncated_copy":
+        src = packets[min(i, len(packets) - 1)]
+        return src[:rng.randint(1, len(src) - 1)]
+    raise ValueError(what)
+
+
+def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], ops: int,
+              udp: bool) -> tuple[list[tuple[bytes, int]], list[bytes], set[bytes], int, int]:
+    """(units, clean packets, every valid packet, damaged, junk bytes) of one live input.
+
+    UDP: a datagram per packet, junk as datagrams of its own or glued before the packet (a fake
+    header always glued: it must cover the packet).  TCP: one stream, cut into chunks of 1..4096
+    bytes, then 300 zero bytes and a sentinel HEARTBEAT so that no frame is left waiting."""
+    packets = [r[8:] for r in records]
+    n = len(packets)
+    what = kind.what
+    junk_at: dict[int, bytes] = {}
+    hit: set[int] = set()
+    if kind.preserving:
+        for gap in _gaps(rng, n, min(ops, 12) if what == "magic_flood" else ops):
+            if what == "magic_flood":
+                junk_at[gap] = bytes((rng.choice((0xFD, 0xFE)),)) * 65_000
+            else:
+                junk_at[gap] = live_junk(rng.choice(_SIMPLE_JUNK) if what == "mixed" else what, rng, packets, gap)
+    else:
+        hit = set(rng.sample(range(n), min(ops, n)))
+    clean = [p for i, p in enumerate(packets) if i not in hit]
+    sent = [_damage(rng.choice(("bitflip", "byte_drop", "truncate", "overwrite")), rng, p, False) if i in hit
+            else p for i, p in enumerate(packets)]
+    junk_bytes = sum(len(j) for j in junk_at.values())
+    units: list[tuple[bytes, int]] = []
+    done = 0
+    if udp:
+        for i, p in enumerate(sent):
+            junk = junk_at.get(i, b"")
+            glue = what == "fake_unknown" or rng.random() < 0.5
+            if junk and not glue:
+                units.append((junk, done))
+            done += i not in hit
+            units.append(((junk if glue else b"") + p, done))
+        if n in junk_at:
+            units.append((junk_at[n], done))
+    else:
+        stream = bytearray()
+        ends: list[int] = []  # stream offset where each clean packet ends
+        for i, p in enumerate(sent):
+            stream += junk_at.get(i, b"")
+            stream += p
+            if i not in hit:
+                ends.append(len(stream))
+        stream += junk_at.get(n, b"")
+        stream += bytes(300) + SENTINEL
+        pos, k = 0, 0
+        while pos < len(stream):
+            end = min(len(stream), pos + rng.choice((rng.randint(1, 64), rng.randint(1, 4096))))
+            while k < len(ends) and ends[k] <= end - 300:  # decodable whatever junk is pending
+                k += 1
+            units.append((bytes(stream[pos:end]), k))
+            pos = end
+        units[-1] = (units[-1][0], len(clean))
+    return units, clean, {*packets, SENTINEL}, len(hit), junk_bytes
+
+
+# --------------------------------------------------------------------------- kinds
+
+@dataclass(frozen=True)
+class Kind:
+    name: str
+    target: str  # "tlog", "udp" or "tcp"
+    preserving: bool
+    what: str
+    doc: str
+    sizes: tuple[int, int | None] = (1000, 8000)  # records per input (None: a whole base)
+    gen: Gen | None = None
+
+
+def _tlog_kinds() -> list[Kind]:
+    p, d = True, False
+    return [
+        Kind("random_bytes", "tlog", p, "random_bytes", "runs of 1..512 random bytes between records",
+             gen=gen_insert("random_bytes")),
+        Kind("magic_runs", "tlog", p, "magic_runs", "runs of 16..4096 bytes of 0xFD / 0xFE between records",
+             gen=gen_insert("magic_runs")),
+        Kind("near_headers", "tlog", p, "near_headers",
+             "a plausible timestamp and a packet of a known id with a bad CRC or cut short",
+             gen=gen_insert("near_headers")),
+        Kind("fake_unknown", "tlog", p, "fake_unknown",
+             "a plausible timestamp and a header of an unknown id whose length covers the next 1-2 records",
+             gen=gen_insert("fake_unknown")),
+        Kind("truncated_copy", "tlog", p, "truncated_copy", "a cut-off copy of a neighbouring record",
+             gen=gen_insert("truncated_copy")),
+        Kind("foreign_far", "tlog", p, "foreign_far",
+             "a valid packet of an unrelated system stamped 1 h..20 y away from its neighbours (isolated)",
+             gen=gen_insert("foreign_far")),
+        Kind("far_copy", "tlog", p, "far_copy",
+             "a copy of the next record stamped 1 h..20 y away from its neighbours (isolated)",
+             gen=gen_insert("far_copy")),
+        Kind("mixed", "tlog", p, "mixed", "all of the above, mixed in one file", gen=gen_mixed),
+        Kind("prefix", "tlog", p, "prefix", "1 B..64 KiB of random bytes or magic bytes before the first record",
+             gen=gen_prefix),
+        Kind("stray_tail", "tlog", p, "stray_tail", "1..16 stray bytes after the last record", gen=gen_stray_tail),
+        Kind("short_stray", "tlog", p, "short_stray", "a 1..3-record log followed by 1..16 stray bytes",
+             sizes=(1, 3), gen=gen_stray_tail),
+        Kind("concat", "tlog", p, "concat",
+             "another log appended, 1 h..2 y later or earlier, with garbage at the junction half the time",
+             gen=gen_concat),
+        Kind("magic_flood", "tlog", p, "magic_flood", "one run of 256 KiB..1 MiB of a single magic byte",
+             sizes=(0, None), gen=gen_magic_flood),
+        Kind("bitflip", "tlog", d, "bitflip", "1..3 bits flipped in a record's packet", gen=gen_damage("bitflip")),
+        Kind("byte_drop", "tlog", d, "byte_drop", "1..3 bytes dropped from a record", gen=gen_damage("byte_drop")),
+        Kind("truncate", "tlog", d, "truncate", "a record cut short (the next one follows at once)",
+             gen=gen_damage("truncate")),
+        Kind("overwrite", "tlog", d, "overwrite", "1..4 bytes of a record's packet overwritten",
+             gen=gen_damage("overwrite")),
+        Kind("ts_flip", "tlog", d, "ts_flip", "one timestamp bit 36..49 flipped (a jump of 19 h..18 y), isolated",
+             gen=gen_damage("ts_flip")),
+    ]
+
+
+def _live_kinds() -> list[Kind]:
+    out = []
+    for target in ("udp", "tcp"):
+        for what, doc in (("random_bytes", "runs of 1..512 random bytes between packets"),
+                          ("magic_runs", "runs of 16..2048 bytes of 0xFD / 0xFE"),
+                          ("near_headers", "packets of known ids with a bad CRC or cut short"),
+                          ("fake_unknown", "a header of an unknown id whose length covers the next packet"),
+                          ("truncated_copy", "a cut-off copy of a neighbouring packet"),
+                          ("mixed", "all of the above, mixed")):
+            out.append(Kind(f"{target}_{what}", target, True, what, doc, sizes=(500, 3000)))
+        out.append(Kind(f"{target}_damage", target, False, "damage",
+                        "packets damaged: bits flipped, bytes dropped or overwritten, cut short", sizes=(500, 3000)))
+    out.append(Kind("udp_magic_flood", "udp", True, "magic_flood", "65,000-byte datagrams of one magic byte",
+                    sizes=(500, 2000)))
+    return out
+
+
+KINDS: dict[str, Kind] = {k.name: k for k in (*_tlog_kinds(), *_live_kinds())}
+_BASES: tuple[Base, ...] = ()
+
+
+def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | None = None,
+           ops: int | None = None, tag: str = "") -> Mutated:
+    """Input ``index`` of ``kind``: a deterministic function of (seed, kind, index)."""
+    rng = random.Random(f"{seed}:{kind.name}:{index}{tag}")
+    base = _BASES[rng.randrange(len(_BASES))]
+    lo, hi = size or kind.sizes
+    records = _slice(rng, base, lo, hi)
+    n_ops = _n_ops(rng, len(records), ops)
+    m = Mutated(kind.name, index, base.name, base.config_text, len(records), [])
+    if kind.target == "tlog":
+        assert kind.gen is not None
+        m.data, m.clean, m.damaged = kind.gen(rng, base, records, n_ops)
+        m.packets = len(m.clean) + m.damaged
+        m.junk_bytes = len(m.data) - sum(len(r) for r in records) if kind.preserving else 0
+        if kind.name == "concat":
+            m.junk_bytes = len(m.data) - sum(len(r) for r in m.clean)
+    else:
+        m.units, m.clean, m.valid, m.damaged, m.junk_bytes = make_live(kind, rng, base, records, n_ops,
+                                                                       kind.target == "udp")
+    return m
+
+
+# --------------------------------------------------------------------------- judging
+
+@dataclass
+class Outcome:
+    lost: int = 0  # clean records (packets) not delivered
+    extra: int = 0  # delivered records that are not clean ones (tlog) / not valid ones sent (live)
+    refused: str = ""  # the reader refused the whole file (LogFileError)
+    sock_drops: int = 0  # live UDP: datagrams the kernel dropped
+    link_errors: int = 0  # live: unexpected errors logged by the link (counted as crashes)
+    problems: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def _multiset_diff(want: Sequence[bytes], got: Sequence[bytes]) -> tuple[int, Counter[bytes]]:
+    have = Counter(got)
+    lost = 0
+    for item in want:
+        if have[item] > 0:
+            have[item] -= 1
+        else:
+            lost += 1
+    return lost, +have
+
+
+def read_records(path: Path) -> tuple[list[bytes], Counters]:
+    counters = Counters()
+    with TlogReader(path, counters, want_ids=None) as reader:
+        out = [_TS.pack(round(r.time_s * 1e6)) + r.packet for r in reader]
+    return out, counters
+
+
+def judge_tlog(m: Mutated, path: Path) -> Outcome:
+    path.write_bytes(m.data)
+    t0 = time.perf_counter()
+    try:
+        got, counters = read_records(path)
+    except LogFileError as exc:
+        return Outcome(lost=len(m.clean), refused=str(exc), seconds=time.perf_counter() - t0)
+    seconds = time.perf_counter() - t0
+    lost, left = _multiset_diff(m.clean, got)
+    return Outcome(lost=lost, extra=sum(left.values()), problems=counters.as_dict(), seconds=seconds)
+
+
+def replay_events(path: Path, config_text: str) -> list[dict[str, Any]]:
+    out = io.StringIO()
+    try:
+        replay(path, load_config(config_text), Counters(), [JsonLinesSink(out)])
+    except LogFileError as exc:
+        return [{"event": "refused", "error": str(exc)}]
+    return [e for e in map(json.loads, out.getvalue().splitlines()) if e["event"] != "summary"]
+
+
+def judge_events(m: Mutated, path: Path, ref_path: Path) -> str:
+    """'' if the mutated file's events equal the clean records', else what differs."""
+    ref_path.write_bytes(b"".join(m.clean))
+    want = replay_events(ref_path, m.config_text)
+    path.write_bytes(m.data)
+    got = replay_events(path, m.config_text)
+    if got == want:
+        return ""
+    first = next((i for i, (a, b) in enumerate(zip(want, got, strict=False)) if a != b), min(len(want), len(got)))
+    return (f"{len(got)} events vs {len(want)} clean; first difference at #{first}: "
+            f"{json.dumps(got[first]) if first < len(got) else '-'} vs {json.dumps(want[first]) if first < len(want) else '-'}")
+
+
+class _ErrorCount(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.ERROR)
+        self.n = 0
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.n += 1
+
+
+def _udp_drops(port: int) -> int:
+    try:
+        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return 0
+    for line in lines:
+        cols = line.split()
+        if cols[1].endswith(f":{port:04X}"):
+            return int(cols[-1])
+    return 0
+
+
+def judge_live(m: Mutated, target: str) -> Outcome:
+    delivered: list[bytes] = []
+    lock = threading.Lock()
+
+    def sink(pkt: LinkPacket) -> None:
+        with lock:
+            delivered.append(pkt.packet)
+
+    errors = _ErrorCount()
+    links_log = logging.getLogger("gcs.links")
+    links_log.addHandler(errors)
+    counters = Counters()
+    url = "udpin:127.0.0.1:0" if target == "udp" else "tcpin:127.0.0.1:0"
+    t0 = time.perf_counter()
+    link = MavlinkLink(url, sink, WallClock(), counters, heartbeat_period_s=0.5)
+    alive = True
+    drops = 0
+    try:
+        link.start()
+        addr = link.local_address
+        assert addr is not None
+        port = int(addr[1])
+        if target == "udp":
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        else:
+            tx = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+        with tx:
+            pending = 0
+            for i, (unit, done) in enumerate(m.units):
+                if target == "udp":
+                    tx.sendto(unit, ("127.0.0.1", port))
+                else:
+                    tx.sendall(unit)
+                    with contextlib.suppress(BlockingIOError, OSError):
+                        tx.setblocking(False)
+                        while tx.recv(65536):
+                            pass
+                    tx.setblocking(True)
+                    tx.settimeout(5.0)
+                pending += len(unit)
+                if pending > 48_000 or i % 32 == 31 or i == len(m.units) - 1:
+                    pending = 0
+                    _wait_for(lambda done=done: len(delivered) >= done, 2.0)  # type: ignore[misc]
+            _wait_for(lambda: len(delivered) >= len(m.clean), 2.0)
+            time.sleep(0.02)
+            if target == "udp":
+                drops = _udp_drops(port)
+    finally:
+        thread = link._thread
+        alive = thread is not None and thread.is_alive()
+        link.stop()
+        links_log.removeHandler(errors)
+    seconds = time.perf_counter() - t0
+    with lock:
+        got = list(delivered)
+    lost, _ = _multiset_diff(m.clean, got)
+    extra = sum(1 for p in got if p not in m.valid)
+    return Outcome(lost=lost, extra=extra, sock_drops=drops,
+                   link_errors=errors.n + (0 if alive else 1), problems=counters.as_dict(), seconds=seconds)
+
+
+def _wait_for(cond: Callable[[], bool], timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.0005)
+    return True
+
+
+# --------------------------------------------------------------------------- worker and watchdog
+
+def _worker(conn: multiprocessing.connection.Connection, seed: int, tmp: str) -> None:
+    logging.disable(logging.WARNING)  # the counters' warnings; errors still reach the link's counter
+    path, ref = Path(tmp) / f"in{os.getpid()}.tlog", Path(tmp) / f"ref{os.getpid()}.tlog"
+    while True:
+        job = conn.recv()
+        if job is None:
+            return
+        name, index, events = job
+        kind = KINDS[name]
+        stage = "mutate"
+        try:
+            m = mutate(kind, seed, index)
+            conn.send(("size", m.nbytes, m.packets, m.damaged, m.junk_bytes))
+            stage = "read"
+            out = judge_tlog(m, path) if kind.target == "tlog" else judge_live(m, kind.target)
+            conn.send(("read", out))
+            if events and kind.target == "tlog":
+                stage = "events"
+                conn.send(("events", judge_events(m, path, ref)))
+        except Exception:
+            conn.send(("crash", stage, traceback.format_exc()))
+        finally:
+            with contextlib.suppress(OSError):
+                path.unlink()
+
+
+class Watchdog:
+    """A worker process that runs one input at a time; killed and restarted when it hangs."""
+
+    def __init__(self, seed: int, tmp: str) -> None:
+        self.seed, self.tmp = seed, tmp
+        self._ctx = multiprocessing.get_context("fork")
+        self._proc: Any = None
+        self._conn: multiprocessing.connection.Connection | None = None
+
+    def _spawn(self) -> None:
+        parent, child = self._ctx.Pipe()
+        self._proc = self._ctx.Process(target=_worker, args=(child, self.seed, self.tmp), daemon=True)
+        self._proc.start()
+        child.close()
+        self._conn = parent
+
+    def kill(self) -> None:
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join()
+            self._proc = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def stop(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.send(None)
+            self._proc.join(5)
+        self.kill()
+
+    def run(self, kind: Kind, index: int, events: bool) -> Iterator[tuple[Any, ...]]:
+        """The worker's messages for one input; ('hang', stage, seconds) or ('crash', ...) ends it."""
+        if self._proc is None:
+            self._spawn()
+        assert self._conn is not None
+        self._conn.send((kind.name, index, events))
+        stages = ["size", "read"] + (["events"] if events and kind.target == "tlog" else [])
+        timeout = 120.0
+        for stage in stages:
+            t0 = time.perf_counter()
+            try:
+                ready = self._conn.poll(timeout)
+                msg = self._conn.recv() if ready else None
+            except (EOFError, OSError):
+                self.kill()
+                yield ("crash", stage, "the worker process died")
+                return
+            if msg is None:
+                self.kill()
+                yield ("hang", stage, time.perf_counter() - t0)
+                return
+            yield msg
+            if msg[0] == "crash":
+                return
+            if msg[0] == "size":
+                timeout = (TLOG_SLACK_S + TLOG_S_PER_MIB * msg[1] / 2**20 if kind.target == "tlog"
+                           else LIVE_TIMEOUT_S)
+            elif msg[0] == "read":
+                timeout = EVENTS_TIMEOUT_S
+
+
+# --------------------------------------------------------------------------- the run
+
+@dataclass
+class Row:
+    kind: Kind
+    inputs: int = 0
+    packets: int = 0
+    damaged: int = 0
+    junk_bytes: int = 0
+    nbytes: int = 0
+    crashes: int = 0
+    hangs: int = 0
+    lost: int = 0
+    extra: int = 0
+    refused: int = 0
+    sock_drops: int = 0
+    events_checked: int = 0
+    events_differ: int = 0
+    seconds: float = 0.0  # reading (tlog) or sending and delivery (live)
+    wall_s: float = 0.0  # everything: mutating, reading, replays, the watchdog
+    failures: list[str] = field(default_factory=list)
+
+    def junk_us_per_byte(self) -> float | None:
+        """Reading time per junk byte, beyond the clean records' (tlog kinds with 64 KiB of junk or more)."""
+        if self.kind.target != "tlog" or self.junk_bytes < 65536:
+            return None
+        clean_s = CLEAN_S_PER_BYTE * (self.nbytes - self.junk_bytes)
+        return max(0.0, self.seconds - clean_s) / self.junk_bytes * 1e6
+
+    @property
+    def ok(self) -> bool:
+        return not (self.crashes or self.hangs or self.lost or self.events_differ)
+
+
+def _budget(packets: int, kinds: Sequence[Kind]) -> dict[str, int]:
+    live = [k for k in kinds if k.target != "tlog"]
+    tlog = [k for k in kinds if k.target == "tlog"]
+    share_live = LIVE_SHARE if live and tlog else (1.0 if live else 0.0)
+    out = {k.name: max(1, int(packets * share_live / len(live))) for k in live}
+    out.update({k.name: max(1, int(packets * (1 - share_live) / len(tlog))) for k in tlog})
+    return out
+
+
+def run(packets: int, seed: int, events_per_kind: int, only: Sequence[str] = (),
+        repro_dir: Path | None = None, findings: Path | None = None,
+        progress: Callable[[str], None] | None = None, max_inputs: int = 2000) -> list[Row]:
+    global _BASES, CLEAN_S_PER_BYTE
+    if not _BASES:
+        _BASES = load_bases()
+    t0 = time.perf_counter()
+    read_records(BUSY_TLOG)
+    CLEAN_S_PER_BYTE = (time.perf_counter() - t0) / BUSY_TLOG.stat().st_size
+    kinds = [KINDS[n] for n in only] if only else list(KINDS.values())
+    budget = _budget(packets, kinds)
+    rows: list[Row] = []
+    tmp_root = "/dev/shm" if os.path.isdir("/dev/shm") else None
+    with tempfile.TemporaryDirectory(prefix="gcs-fuzz-", dir=tmp_root) as tmp:
+        dog = Watchdog(seed, tmp)
+        try:
+            for kind in kinds:
+                row = Row(kind)
+                rows.append(row)
+                index = 0
+                t0 = time.perf_counter()
+                while row.packets < budget[kind.name] and index < max_inputs:
+                    _one(dog, row, kind, seed, index, index < events_per_kind, repro_dir)
+                    index += 1
+                row.wall_s = time.perf_counter() - t0
+                if progress is not None:
+                    progress(format_row(row))
+        finally:
+            dog.stop()
+    if repro_dir is not None:
+        logging.disable(logging.WARNING)
+        try:
+            _minimise(rows, seed, repro_dir)
+        finally:
+            logging.disable(logging.NOTSET)
+    if findings is not None:
+        write_findings(rows, findings, repro_dir)
+    return rows
+
+
+def _one(dog: Watchdog, row: Row, kind: Kind, seed: int, index: int, events: bool,
+         repro_dir: Path | None) -> None:
+    row.inputs += 1
+    problem = ""
+    for msg in dog.run(kind, index, events):
+        tag = msg[0]
+        if tag == "size":
+            row.packets += msg[2]
+            row.damaged += msg[3]
+            row.junk_bytes += msg[4]
+            row.nbytes += msg[1]
+        elif tag == "read":
+            out: Outcome = msg[1]
+            row.seconds += out.seconds
+            row.lost += out.lost
+            row.extra += out.extra
+            row.sock_drops += out.sock_drops
+            row.refused += bool(out.refused)
+            row.crashes += out.link_errors > 0
+            if out.link_errors:
+                problem = f"the link logged {out.link_errors} unexpected error(s) or its thread died"
+            elif out.lost or out.refused:
+                problem = (f"{out.lost} valid records lost" + (f" (refused: {out.refused})" if out.refused else "")
+                           + f"; counters {out.problems}")
+            elif out.extra:
+                problem = f"{out.extra} records yielded that are not clean ones; counters {out.problems}"
+        elif tag == "events":
+            row.events_checked += 1
+            if msg[1]:
+                row.events_differ += 1
+                problem = problem or f"events differ from the clean records': {msg[1]}"
+        elif tag == "hang":
+            row.hangs += 1
+            row.seconds += msg[2]
+            problem = f"hang in {msg[1]} (killed after {msg[2]:.1f} s)"
+        elif tag == "crash":
+            row.crashes += 1
+            problem = f"crash in {msg[1]}: {msg[2].strip().splitlines()[-1]}"
+    if problem:
+        row.failures.append(f"input {index}: {problem}")
+        if repro_dir is not None and len(row.failures) == 1:
+            save_repro(kind, seed, index, repro_dir)
+
+
+def save_repro(kind: Kind, seed: int, index: int, repro_dir: Path, m: Mutated | None = None,
+               suffix: str = "") -> Path:
+    """Write the input (a tlog; live: the datagrams or the stream) and its description."""
+    repro_dir.mkdir(parents=True, exist_ok=True)
+    m = m or mutate(kind, seed, index)
+    stem = f"{kind.target}_{kind.name}_s{seed}_i{index}{suffix}"
+    if kind.target == "tlog":
+        path = repro_dir / f"{stem}.tlog"
+        path.write_bytes(m.data)
+    elif kind.target == "udp":
+        path = repro_dir / f"{stem}.udp"  # each datagram: 4-byte big-endian length, then its bytes
+        path.write_bytes(b"".join(struct.pack(">I", len(u)) + u for u, _ in m.units))
+    else:
+        path = repro_dir / f"{stem}.tcp"  # the stream as sent
+        path.write_bytes(b"".join(u for u, _ in m.units))
+    (repro_dir / f"{stem}.clean").write_bytes(b"".join(m.clean))  # what must come out
+    return path
+
+
+def _minimise(rows: list[Row], seed: int, repro_dir: Path) -> None:
+    """For a tlog kind that lost or added records: one mutation on a 30-record slice that does too."""
+    for row in rows:
+        kind = row.kind
+        if kind.target != "tlog" or not row.failures or row.hangs or row.crashes or kind.name == "magic_flood":
+            continue
+        size = (1, 3) if kind.name == "short_stray" else (30, 30)
+        want_lost = row.lost > 0
+        for t in range(300):
+            m = mutate(kind, seed, t, size=size, ops=1, tag=":min")
+            path = repro_dir / "_probe.tlog"
+            out = judge_tlog(m, path)
+            path.unlink()
+            if (out.lost if want_lost else out.extra):
+                p = save_repro(kind, seed, t, repro_dir, m, suffix="_min")
+                row.failures.insert(0, f"minimal: {p.name}: {len(m.clean)} clean records, {m.damaged} damaged, "
+                                       f"lost {out.lost}, extra {out.extra}, counters {out.problems}")
+                break
+
+
+# --------------------------------------------------------------------------- output
+
+HEADER = ("| kind | class | target | inputs | packets | damaged | crashes | hangs | valid records lost "
+          "| extra records | events differ / checked | junk µs/B | read s | wall s |")
+
+
+def format_row(r: Row) -> str:
+    k = r.kind
+    lost = f"{r.lost}" + (f" ({r.refused} files refused)" if r.refused else "") + (
+        f" ({r.sock_drops} sock drops)" if r.sock_drops else "")
+    ev = f"{r.events_differ} / {r.events_checked}" if k.target == "tlog" else "-"
+    cost = r.junk_us_per_byte()
+    junk = "-" if cost is None else f"{cost:.2f}"
+    return (f"| {k.name} | {'preserving' if k.preserving else 'destructive'} | {k.target} | {r.inputs} | "
+            f"{r.packets:,} | {r.damaged:,} | {r.crashes} | {r.hangs} | {lost} | {r.extra} | {ev} | {junk} | {r.seconds:.1f} "
+            f"| {r.wall_s:.1f} |")
+
+
+def table(rows: Sequence[Row]) -> str:
+    lines = [HEADER, "|" + "---|" * 14]
+    lines += [format_row(r) for r in rows]
+    tot = Row(Kind("**total**", "", True, "", ""))
+    for r in rows:
+        for f in ("inputs", "packets", "damaged", "crashes", "hangs", "lost", "extra", "refused", "sock_drops",
+                  "events_checked", "events_differ", "seconds", "wall_s"):
+            setattr(tot, f, getattr(tot, f) + getattr(r, f))
+    lines.append(f"| **total** | | | {tot.inputs} | {tot.packets:,} | {tot.damaged:,} | {tot.crashes} | {tot.hangs} "
+                 f"| {tot.lost} | {tot.extra} | {tot.events_differ} / {tot.events_checked} | | {tot.seconds:.1f} "
+                 f"| {tot.wall_s:.1f} |")
+    return "\n".join(lines)
+
+
+def write_findings(rows: Sequence[Row], path: Path, repro_dir: Path | None) -> None:
+    lines = [f"# Fuzz findings (bench/fuzz.py, {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC)", ""]
+    for r in rows:
+        if r.failures:
+            area = "adapters/tlog.py (reader)" if r.kind.target == "tlog" else "adapters/framing.py, adapters/links.py"
+            lines.append(f"- {r.kind.target} `{r.kind.name}` [{area}] ({r.kind.doc}): {len(r.failures)} of {r.inputs} "
+                         f"inputs fail; lost {r.lost}, extra {r.extra}, crashes {r.crashes}, hangs {r.hangs}, "
+                         f"events differ {r.events_differ}/{r.events_checked}. {r.failures[0]}")
+    if len(lines) == 2:
+        lines.append("- none: every kind passed")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def kinds_doc() -> str:
+    return "\n".join(f"- `{k.name}` ({k.target}, {'preserving' if k.preserving else 'destructive'}): {k.doc}"
+                     for k in KINDS.values())
+
+
+def write_doc(rows: Sequence[Row], command: str, elapsed_s: float, load: str) -> None:
+    sys.path.insert(0, str(ROOT / "bench"))
+    from benchdoc import machine
+
+    failing = [r for r in rows if r.failures]
+    text = f"""# Fuzz run: hostile and damaged input
+
+`bench/fuzz.py` (issue 7): a seeded fuzz run over tlogs and live links.  How it mutates and how it
+judges is in the script's docstring; in short:
+
+- **preserving** kinds only add garbage around the valid records, which stay byte for byte intact:
+  the reader must yield exactly the clean records, and the replay's events (all but the summary)
+  must equal those of the clean records, on the first inputs of each kind;
+- **destructive** kinds damage records: every record not damaged must still be read, and the events
+  must equal those of the clean records without the damaged ones;
+- **live** kinds send the same junk to a real `MavlinkLink` over loopback UDP (`udpin`) and TCP
+  (`tcpin`) from a raw socket, paced so that no socket buffer overflows: every valid packet must be
+  delivered, the link's thread alive and free of unexpected errors;
+- *packets*: valid records (packets) in the mutated inputs; *valid records lost*: clean records
+  (packets) not delivered (for a destructive kind: records not damaged, not delivered); *extra
+  records*: records delivered that are not clean ones (a far-stamped record that is yielded, a
+  fake record of an unknown id); a *crash* is an exception or a dead worker, a *hang* a tlog read
+  slower than {TLOG_SLACK_S:.0f} s + {TLOG_S_PER_MIB:.0f} s/MiB or a live input unfinished after
+  {LIVE_TIMEOUT_S:.0f} s (the worker is killed, the run goes on).
+
+Same seed, same inputs, same table (but the times).  The test `tests/test_fuzz.py` runs the same
+harness, smaller.
+
+## Latest run
+
+    {command}
+
+Machine: {machine("pymavlink")}, shared with other jobs (load {load} at the start).  Date 2026-12-15.
+Wall time {elapsed_s:.0f} s.
+
+{table(rows)}
+
+Done when every preserving kind shows 0 crashes, 0 hangs, 0 valid records lost (and 0 events
+differ), and every destructive kind 0 crashes, 0 hangs and no record lost beside the damaged ones.
+
+## Kinds
+
+{kinds_doc()}
+
+## What failed in this run
+
+""" + ("\n".join(f"- `{r.kind.name}` ({r.kind.target}): " + "; ".join(r.failures[:3]) for r in failing)
+       if failing else "Nothing.") + "\n"
+    DOC.write_text(text)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--packets", type=int, default=1_000_000, help="valid packets in all the mutated inputs")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--events-per-kind", type=int, default=3, help="inputs per tlog kind whose events are compared")
+    ap.add_argument("--only", action="append", choices=sorted(KINDS), default=[], help="only this kind (repeatable)")
+    ap.add_argument("--repro-dir", type=Path, help="save failing inputs here")
+    ap.add_argument("--findings", type=Path, help="write a line per failing kind here")
+    ap.add_argument("--write", action="store_true", help="replace docs/fuzz.md")
+    args = ap.parse_args(argv)
+    import benchdoc
+
+    load = benchdoc.load()
+    t0 = time.perf_counter()
+    print(HEADER, flush=True)
+    rows = run(args.packets, args.seed, args.events_per_kind, args.only, args.repro_dir, args.findings,
+               progress=lambda line: print(line, flush=True))
+    elapsed = time.perf_counter() - t0
+    print()
+    print(table(rows))
+    for r in rows:
+        for f in r.failures[:3]:
+            print(f"{r.kind.name}: {f}")
+    if args.write:
+        cmd = f"python bench/fuzz.py --packets {args.packets} --seed {args.seed} --events-per-kind {args.events_per_kind}"
+        write_doc(rows, cmd, elapsed, load)
+    return 0 if all(r.ok for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT / "bench"))
+    raise SystemExit(main())

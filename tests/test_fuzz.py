@@ -1,0 +1,78 @@
+"""A small seeded run of the fuzz harness (``bench/fuzz.py``): tlogs and live links under hostile input.
+
+The bench runs it over 10^6 packets (docs/fuzz.md); here each kind gets one or a few inputs, with
+the events of its first input compared against the clean records'.  Done when, for every kind,
+nothing crashes or hangs, no valid record is lost (for a destructive kind: none beside the damaged
+ones), and the replay's events equal the clean records'.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+BENCH = Path(__file__).resolve().parent.parent / "bench"
+
+
+def _load() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("gcs_bench_fuzz", BENCH / "fuzz.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+fuzz = _load()
+SEED = 1
+PACKETS = 40_000
+
+
+@pytest.fixture(scope="module")
+def rows() -> dict[str, Any]:
+    return {r.kind.name: r for r in fuzz.run(PACKETS, SEED, events_per_kind=1, max_inputs=20)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(fuzz.KINDS))
+def test_kind_costs_no_valid_record(rows: dict[str, Any], name: str) -> None:
+    row = rows[name]
+    assert row.inputs > 0 and row.packets > 0
+    detail = "; ".join(row.failures[:3])
+    assert row.crashes == 0, detail
+    assert row.hangs == 0, detail
+    assert row.lost == 0, detail
+    assert row.events_differ == 0, detail
+    if row.kind.preserving:
+        assert row.extra == 0, detail  # nothing but the clean records comes out
+
+
+def test_same_seed_same_inputs() -> None:
+    if not fuzz._BASES:
+        fuzz._BASES = fuzz.load_bases()
+    for kind in fuzz.KINDS.values():
+        a, b = fuzz.mutate(kind, 5, 3), fuzz.mutate(kind, 5, 3)
+        assert (a.data, a.units, a.clean) == (b.data, b.units, b.clean), kind.name
+        c = fuzz.mutate(kind, 6, 3)
+        assert (a.data, a.units) != (c.data, c.units), kind.name
+        if kind.preserving and kind.target == "tlog" and kind.name != "concat":
+            assert a.data != b"".join(a.clean), kind.name  # it did mutate
+
+
+def test_the_judge_sees_a_lost_record(tmp_path: Path) -> None:
+    """A file missing one clean record, and one with a record of its own, are caught."""
+    if not fuzz._BASES:
+        fuzz._BASES = fuzz.load_bases()
+    base = fuzz._BASES[0]
+    clean = list(base.records[:50])
+    m = fuzz.Mutated("t", 0, base.name, base.config_text, 50, clean, data=b"".join(clean[:20] + clean[21:]))
+    out = fuzz.judge_tlog(m, tmp_path / "x.tlog")
+    assert (out.lost, out.extra) == (1, 0)
+    m.data = b"".join([*clean[:20], fuzz.restamp(clean[20], fuzz.ts_of(clean[20]) + 1), *clean[20:]])
+    out = fuzz.judge_tlog(m, tmp_path / "x.tlog")
+    assert (out.lost, out.extra) == (0, 1)
