@@ -77,6 +77,7 @@ class _Tables:
     extra: npt.NDArray[np.int64]  # [msgid] CRC_EXTRA
     v1_len_ok: npt.NDArray[np.bool_]  # [msgid * 256 + payload length], msgid < 256
     crc: npt.NDArray[np.int64]  # [byte]: the CRC register step, (c >> 8) ^ crc[(c ^ byte) & 0xFF]
+    crc2: npt.NDArray[np.int64]  # [16 bits]: two bytes at once, crc2[c ^ (b0 | b1 << 8)]
     zlo: npt.NDArray[np.int64]  # [k * 256 + low byte]: k zero bytes through the register
     zhi: npt.NDArray[np.int64]  # [k * 256 + high byte]
 
@@ -101,6 +102,9 @@ def _tables() -> _Tables:
         for _ in range(8):
             c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
         crc[b] = c
+    words = np.arange(1 << 16, dtype=np.int64)
+    first = crc[words & 0xFF]
+    crc2 = (first >> 8) ^ crc[(first ^ (words >> 8)) & 0xFF]
     zlo = np.empty((_MAX_SPAN + 1, 256), dtype=np.int64)
     zhi = np.empty((_MAX_SPAN + 1, 256), dtype=np.int64)
     zlo[0] = np.arange(256)
@@ -108,7 +112,7 @@ def _tables() -> _Tables:
     for k in range(_MAX_SPAN):
         zlo[k + 1] = (zlo[k] >> 8) ^ crc[zlo[k] & 0xFF]
         zhi[k + 1] = (zhi[k] >> 8) ^ crc[zhi[k] & 0xFF]
-    return _Tables(known, extra, v1_len_ok.reshape(-1), crc, zlo.reshape(-1), zhi.reshape(-1))
+    return _Tables(known, extra, v1_len_ok.reshape(-1), crc, crc2, zlo.reshape(-1), zhi.reshape(-1))
 
 
 # --------------------------------------------------------------------------- one packet
@@ -208,23 +212,24 @@ def header_candidates(buf: bytes | bytearray, start: int, end: int, offset: int 
 def _prefix_crc(seg: npt.NDArray[np.uint8]) -> npt.NDArray[np.int64]:
     """``S[i]`` = the CRC register after ``seg[:i]`` from 0 (``S[0]`` = 0), for i in 0..len(seg).
 
-    In blocks: the registers from 0 within every block at once (one numpy step per byte
-    of a block), then each block's start register (one Python step per block), then the
-    two combined (the register is linear: S[b + i] = Z^i(S[b]) ^ local[b, i]).
+    In blocks: the registers from 0 within every block at once (one numpy step per two
+    bytes of a block), then each block's start register (one Python step per block),
+    then the two combined (the register is linear: S[b + i] = Z^i(S[b]) ^ local[b, i]),
+    and the odd positions one byte on from the even ones.
     """
     t = _tables()
     n = len(seg)
-    block = 32 if n < 1 << 13 else 64 if n < 1 << 16 else 128
+    block = 16 if n < 1 << 11 else 32 if n < 1 << 14 else 64 if n < 1 << 17 else 128
     rows = -(-n // block) or 1
     padded = np.zeros(rows * block, dtype=np.uint8)
     padded[:n] = seg
-    cols = padded.reshape(rows, block).T.astype(np.int64)  # cols[i] = byte i of every block
-    local = np.empty((block, rows), dtype=np.int64)
+    words = padded.view("<u2").reshape(rows, block // 2).T.astype(np.int64)  # words[i]: bytes 2i, 2i+1 of each block
+    local = np.empty((block // 2, rows), dtype=np.int64)
     c = np.zeros(rows, dtype=np.int64)
-    crc = t.crc
-    for i in range(block):
+    crc2 = t.crc2
+    for i in range(block // 2):
         local[i] = c
-        c = (c >> 8) ^ crc[(c ^ cols[i]) & 0xFF]
+        c = crc2[c ^ words[i]]
     ends = c.tolist()  # each block's register from 0 over the whole block
     zlo_b = t.zlo[block * 256:(block + 1) * 256].tolist()
     zhi_b = t.zhi[block * 256:(block + 1) * 256].tolist()
@@ -234,15 +239,32 @@ def _prefix_crc(seg: npt.NDArray[np.uint8]) -> npt.NDArray[np.int64]:
         starts[r] = g
         g = zlo_b[g & 0xFF] ^ zhi_b[g >> 8] ^ ends[r]
     st = np.array(starts, dtype=np.int64)
-    k = (np.arange(block, dtype=np.int64) * 256)[:, None]
-    full = (t.zlo[k + (st & 0xFF)] ^ t.zhi[k + (st >> 8)] ^ local).T.reshape(-1)
-    out = np.empty(n + 1, dtype=np.int64)
-    out[:n] = full[:n]
-    out[n] = g if n == rows * block else full[n]
-    return out
+    k = (np.arange(0, block, 2, dtype=np.int64) * 256)[:, None]
+    even = (t.zlo[k + (st & 0xFF)] ^ t.zhi[k + (st >> 8)] ^ local).T.reshape(-1)
+    out = np.empty(rows * block + 1, dtype=np.int64)
+    out[0:-1:2] = even
+    out[1::2] = (even >> 8) ^ t.crc[(even ^ padded[0::2]) & 0xFF]
+    out[-1] = g
+    return out[:n + 1]
 
 
 _LONGEST = 12 + 255 + _SIG_LEN  # the longest packet
+
+
+def _lengths(a: npt.NDArray[np.uint8], p: npt.NDArray[np.int64]) -> tuple[Any, Any, Any]:
+    """(packet length, CRC span, msgid) of the plausible headers at ``p`` (each with 10 bytes in ``a``)."""
+    v2 = a[p] == _V2
+    n2 = int(np.count_nonzero(v2))
+    if n2 == 0:  # all MAVLink 1 (crafted junk is mostly one kind)
+        span = a[p + 1].astype(np.int64) + 5  # the CRC covers a[p + 1:p + 1 + span], then CRC_EXTRA
+        return span + 3, span, a[p + 5].astype(np.int64)
+    msgid2 = (a[p + 9].astype(np.int64) << 16) | (a[p + 8].astype(np.int64) << 8) | a[p + 7]
+    if n2 == len(p):
+        span = a[p + 1].astype(np.int64) + 9
+        return span + 3 + _SIG_LEN * (a[p + 2] == _SIGNED), span, msgid2
+    span = a[p + 1].astype(np.int64) + np.where(v2, 9, 5)
+    length = span + np.where(v2 & (a[p + 2] == _SIGNED), 3 + _SIG_LEN, 3)
+    return length, span, np.where(v2, msgid2, a[p + 5])
 
 
 def crc_ok(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
@@ -255,31 +277,45 @@ def crc_ok(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np
     n = len(buf)
     pos = np.asarray(pos, dtype=np.int64)
     result = np.zeros(len(pos), dtype=bool)
-    safe = int(np.searchsorted(pos, n - _LONGEST, side="right"))  # pos[:safe]: whole packets
-    for j in range(safe, len(pos)):
+    near_end = int(np.searchsorted(pos, n - 10, side="right"))  # pos[:near_end]: 10 header bytes in buf
+    for j in range(near_end, len(pos)):
         result[j] = packet_status(buf, int(pos[j]))[0] == OK
-    if safe == 0:
+    if near_end == 0:
         return result
-    p = pos[:safe]
-    if safe < 24 or safe * 40 < int(p[-1] - p[0]):  # sparse: one C CRC call each
-        result[:safe] = [packet_status(buf, q)[0] == OK for q in p.tolist()]
+    a = np.frombuffer(buf, dtype=np.uint8)
+    p = pos[:near_end]
+    length, span, msgid = _lengths(a, p)
+    whole = np.flatnonzero(p + length <= n)
+    if len(whole) < len(p):
+        p, length, span, msgid = p[whole], length[whole], span[whole], msgid[whole]
+    if len(p) == 0:
+        return result
+    if len(p) < 20 + (int(p[-1]) - int(p[0])) // 60:  # sparse: one C CRC call each
+        result[whole] = [packet_status(buf, q)[0] == OK for q in p.tolist()]
         return result
     t = _tables()
-    a = np.frombuffer(buf, dtype=np.uint8)
-    v2 = a[p] == _V2
-    plen = a[p + 1].astype(np.int64)
-    span = plen + np.where(v2, 9, 5)  # the CRC covers a[p + 1:p + 1 + span], then CRC_EXTRA
-    last = p + 1 + span
-    msgid = np.where(v2, (a[p + 9].astype(np.int64) << 16) | (a[p + 8].astype(np.int64) << 8) | a[p + 7],
-                     a[p + 5])
+    last = p + 1 + span  # where the CRC is
     lo = int(p[0])
     s = _prefix_crc(a[lo:int(last.max())])
     init = s[p + 1 - lo] ^ 0xFFFF
     k = span * 256
     reg = t.zlo[k + (init & 0xFF)] ^ t.zhi[k + (init >> 8)] ^ s[last - lo]
     reg = (reg >> 8) ^ t.crc[(reg ^ t.extra[msgid]) & 0xFF]
-    result[:safe] = reg == (a[last].astype(np.int64) | a[last + 1].astype(np.int64) << 8)
+    result[whole] = reg == (a[last].astype(np.int64) | a[last + 1].astype(np.int64) << 8)
     return result
+
+
+def _cut_off(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """Whether the packet at each candidate ``pos`` (ascending) runs past the end of ``buf`` (SHORT)."""
+    n = len(buf)
+    cut = np.ones(len(pos), dtype=bool)  # a header cut off is SHORT
+    near_end = int(np.searchsorted(pos, n - 10, side="right"))
+    for j in range(near_end, len(pos)):
+        cut[j] = packet_status(buf, int(pos[j]))[0] == SHORT
+    if near_end:
+        p = pos[:near_end]
+        cut[:near_end] = p + _lengths(np.frombuffer(buf, dtype=np.uint8), p)[0] > n
+    return cut
 
 
 # --------------------------------------------------------------------------- the live framer
@@ -351,9 +387,9 @@ class MavlinkFramer:
             if status == OK or (status == SHORT and not datagram):
                 return q
             pos = q + 1
-        width = 512
+        width = 256
         while pos < n:
-            hi = min(n, pos + width)
+            hi = n if n - pos <= 4096 else min(n, pos + width)
             cands = header_candidates(buf, pos, hi)
             if len(cands):
                 good = crc_ok(buf, cands)
@@ -399,12 +435,3 @@ class MavlinkFramer:
         if not self._in_bad_run:
             self._in_bad_run = True
             self._report(kind, problem)
-
-
-def _cut_off(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
-    """Whether the packet at each candidate ``pos`` runs past the end of ``buf`` (status SHORT)."""
-    n = len(buf)
-    cut = np.zeros(len(pos), dtype=bool)
-    for j in range(int(np.searchsorted(pos, n - _LONGEST, side="right")), len(pos)):
-        cut[j] = packet_status(buf, int(pos[j]))[0] == SHORT
-    return cut
