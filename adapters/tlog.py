@@ -7,9 +7,10 @@ The reader opens the file itself: ``mavutil.mavlink_connection`` is never used f
 files, because it takes a missing path for a serial port and *executes* a path that
 contains ``/bin/``.  Nor does it feed a bare ``MAVLink`` parser, which raises on a bad
 CRC and loses what it had already decoded in that call: it frames each record from its
-header and decodes one packet at a time, so that one bad byte costs one record at most.
+header (the packet with :func:`adapters.framing.packet_status`, the one MAVLink framer)
+and decodes one packet at a time, so that one bad byte costs one record at most.
 
-A record is an 8-byte big-endian µs timestamp and one packet::
+A record is an 8-byte big-endian µs timestamp (2000..2100) and one packet::
 
     v2: 0xFD len incompat compat seq sys comp msgid(3, LE) payload crc(2) [signature(13) if incompat & 1]
     v1: 0xFE len seq sys comp msgid payload crc(2)
@@ -17,13 +18,25 @@ A record is an 8-byte big-endian µs timestamp and one packet::
 Bad input is counted through :meth:`Counters.problem` and never costs a valid record:
 
 - ``tlog_garbage``: bytes between records, one count per run (with its size).  The
-  reader resynchronises on the next position where a plausible timestamp (within a day
-  of the last good one; 2000..2100 for the first) is followed by a packet with a good
-  CRC, or by a packet with a good CRC chained to another one;
+  reader resynchronises on the next position where a plausible timestamp is followed
+  by a packet of a known id with a good CRC (candidates found with
+  :func:`adapters.framing.header_candidates`, vectorised: linear whatever the bytes).
+  A record of an unknown id (no CRC to check) is trusted only where it is expected,
+  when a record header follows it, and never when a valid record of a known id starts
+  inside it: then it is garbage, and the valid record is read;
 - ``bad_crc`` / ``bad_packet``: a framed packet that does not check out (skipped);
 - ``tlog_truncated``: a cut-off last record;
-- ``tlog_time_backwards``: a timestamp earlier than the previous one (the record is
-  kept; the consumer's clock must not follow it back);
+- ``tlog_bad_timestamp``: a record whose time jumps (ahead, or back by more than
+  1 s) from the previous record's, where most of the next records (up to 4) do not
+  follow it: skipped.  The last record of the file, with no record after it, is judged
+  bad when it jumps.  The first record is judged bad when most of its followers are
+  more than 1 s before it or more than 60 s after it;
+- ``tlog_time_gap``: a jump that most of the next records follow: a real gap (e.g. two
+  logs concatenated), kept.  Forward gaps are reported from 60 s (a shorter pause is
+  normal, and silent); a backward gap starts a new *segment* (``TlogRecord.segment``
+  + 1), so that a consumer can restart its clock there rather than find the rest stale;
+- ``tlog_time_backwards``: a timestamp up to 1 s before the previous one (the clocks of
+  two threads of the recorder): kept; the consumer's clock must not follow it back;
 - ``tlog_read_error``: the file could not be read further (taken as its end).
 """
 
@@ -40,93 +53,64 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
 
+import numpy as np
+
+from adapters.framing import BAD_CRC, NOT_A_HEADER, OK, SHORT, UNKNOWN_ID, header_candidates, packet_status
 from adapters.mav import mavlink
 from gcs.counters import Counters
 from gcs.errors import LogFileError
 
 _TS = struct.Struct(">Q")
 
-
 _V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
 _V2 = mavlink.PROTOCOL_MARKER_V2  # 0xFD
-_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
 _SIG_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _MAX_RECORD = 8 + 10 + 255 + 2 + _SIG_LEN  # timestamp + the longest (signed v2) packet
-_LOOKAHEAD = 2 * _MAX_RECORD  # a record and its successor, for resynchronisation
+_FOLLOWERS = 4  # records after a time jump that judge it
+_LOOKAHEAD = (_FOLLOWERS + 2) * _MAX_RECORD  # a record and its followers, whole in the buffer
 _MIN_US = 946_684_800_000_000  # 2000-01-01T00:00Z
 _MAX_US = 4_102_444_800_000_000  # 2100-01-01T00:00Z
+_TS_HI = (_MIN_US >> 48, _MAX_US >> 48)  # the range of a plausible timestamp's 2nd byte (its 1st is 0)
 _DAY_US = 86_400_000_000
+_STEP_US = 1_000_000  # a step of more than this (ahead or back) is a jump, judged by the next records
+_GAP_REPORT_US = 60_000_000  # confirmed forward gaps from this size on are reported
 _CHUNK = 1 << 20
-_SNIFF = 4096  # "not a tlog" = no valid record starting in the first _SNIFF bytes
+_WINDOW = 1 << 16  # bytes searched for resynchronisation candidates at a time
+_SNIFF = _CHUNK  # "not a tlog" = no chained records in the first _SNIFF bytes ...
+_SAMPLES, _SAMPLE = 8, 1 << 16  # ... nor in _SAMPLES windows of _SAMPLE bytes across the file (and its tail)
+_STRAY = 16  # a valid record followed by fewer stray bytes at the end of the file shows a tlog
 
-_OK, _BAD, _BAD_CRC, _SHORT = range(4)
-_Frame = tuple[int, int, int, int, int, int]  # status, timestamp µs, record length, msgid, sysid, compid
-_NOT_A_RECORD: _Frame = (_BAD, 0, 0, 0, 0, 0)
-_CUT_OFF: _Frame = (_SHORT, 0, 0, 0, 0, 0)
-
-
-
-def _crc16_python(data: bytes, initial: int | None = None) -> int:
-    acc = mavlink.x25crc()
-    acc.crc = 0xFFFF if initial is None else initial
-    acc.accumulate(data)
-    return int(acc.crc)
+_KEEP, _SKIP, _STOP = range(3)  # what the reader does with a record that is not on the fast path
 
 
-# CRC-16/MCRF4XX (MAVLink's X.25): fastcrc's, as pymavlink uses it when installed.
-_crc16: Callable[[bytes, int | None], int] = mavlink.mcrf4xx or _crc16_python
-# The CRC_EXTRA byte of every message id of the dialect (a constant table, as the dialect's own).
-_CRC_EXTRA: dict[int, bytes] = {msgid: bytes((mtype.crc_extra,)) for msgid, mtype in mavlink.mavlink_map.items()}
+def _record_candidates(buf: bytes, start: int, end: int) -> list[int]:
+    """Positions in ``[start, end)`` where a record may start: a plausible packet header
+    8 bytes on (:func:`header_candidates`) after a plausible timestamp's first two bytes.
+    Vectorised; no CRC computed."""
+    cands = header_candidates(buf, start, end, offset=8)
+    if not len(cands):
+        return []
+    arr = np.frombuffer(buf, dtype=np.uint8)
+    hi = arr[cands + 1]
+    keep = (arr[cands] == 0) & (hi >= _TS_HI[0]) & (hi <= _TS_HI[1])
+    return cands[keep].tolist()
 
 
-def _frame(buf: bytes, pos: int) -> _Frame:
-    """Frame the record that would start at ``buf[pos]``, without decoding it.
-
-    Status ``_SHORT``: the buffer ends inside it; ``_BAD``: no record starts here (no
-    plausible timestamp, no magic, bad flags); ``_BAD_CRC``: a framed packet of a known
-    id whose CRC does not check out (an unknown id has no CRC_EXTRA to check it with).
-    """
-    left = len(buf) - pos
-    if left < 9:
-        return _NOT_A_RECORD if left == 8 and not _MIN_US <= _TS.unpack_from(buf, pos)[0] <= _MAX_US else _CUT_OFF
-    ts_us = _TS.unpack_from(buf, pos)[0]
-    if not _MIN_US <= ts_us <= _MAX_US:
-        return _NOT_A_RECORD
-    magic = buf[pos + 8]
-    if left < 10 and magic in (_V1, _V2):
-        return _CUT_OFF
-    if magic == _V2:
-        if left < 18:
-            return _CUT_OFF
-        incompat = buf[pos + 10]
-        if incompat & ~_SIGNED:
-            return _NOT_A_RECORD
-        sig = _SIG_LEN if incompat else 0
-        length = 20 + buf[pos + 9] + sig
-        msgid = buf[pos + 15] | buf[pos + 16] << 8 | buf[pos + 17] << 16
-        sysid, compid = buf[pos + 13], buf[pos + 14]
-    elif magic == _V1:
-        if left < 14:
-            return _CUT_OFF
-        sig = 0
-        length = 16 + buf[pos + 9]
-        msgid, sysid, compid = buf[pos + 13], buf[pos + 11], buf[pos + 12]
-    else:
-        return _NOT_A_RECORD
-    if left < length:
-        return _CUT_OFF
-    extra = _CRC_EXTRA.get(msgid)
-    if extra is not None:
-        end = pos + length - sig  # just after the CRC
-        if _crc16(extra, _crc16(buf[pos + 9:end - 2], None)) != buf[end - 2] | buf[end - 1] << 8:
-            return (_BAD_CRC, ts_us, length, msgid, sysid, compid)
-    return (_OK, ts_us, length, msgid, sysid, compid)
+def _valid_at(buf: bytes, pos: int) -> int:
+    """Length of the record at ``pos`` if it is valid (timestamp 2000..2100, a known id, a
+    good CRC), else 0."""
+    if len(buf) - pos < 9 or not _MIN_US <= _TS.unpack_from(buf, pos)[0] <= _MAX_US:
+        return 0
+    status, length, _, _, _ = packet_status(buf, pos + 8)
+    return 8 + length if status == OK else 0
 
 
-def _next_magic(buf: bytes, start: int) -> int:
-    """Index of the first MAVLink magic byte at or after ``start``, or -1."""
-    v2, v1 = buf.find(b"\xfd", start), buf.find(b"\xfe", start)
-    return v1 if v2 < 0 else v2 if v1 < 0 else min(v1, v2)
+def _next_valid(buf: bytes, start: int, end: int) -> int:
+    """The first position in ``[start, end)`` where a valid record starts, or -1."""
+    for cand in _record_candidates(buf, start, end):
+        if _valid_at(buf, cand):
+            return cand
+    return -1
 
 
 def _looks_like_start(buf: bytes, pos: int, near_us: int) -> bool:
@@ -137,45 +121,29 @@ def _looks_like_start(buf: bytes, pos: int, near_us: int) -> bool:
     return abs(ts_us - near_us) <= _DAY_US and buf[pos + 8] in (_V1, _V2)
 
 
-def _valid_at(buf: bytes, pos: int, last_us: int | None, at_eof: bool) -> bool:
-    """Resynchronisation test: does a valid record start at ``pos``?
-
-    Valid = a packet of a known id with a good CRC and a timestamp within a day of
-    ``last_us`` (any year 2000..2100 if None); or, whatever its id and timestamp (in
-    2000..2100), one followed by such a record within a day of it; or the last record of
-    the file, of a known id with a good CRC.  A lone record of an unknown id (no CRC
-    can be checked) cannot be told from noise and is not accepted.
-    """
-    status, ts_us, length, msgid, _, _ = _frame(buf, pos)
-    if status != _OK:
-        return False
-    is_known = msgid in mavlink.mavlink_map
-    if is_known and (last_us is None or abs(ts_us - last_us) <= _DAY_US):
-        return True
-    nxt = pos + length
-    if at_eof and nxt == len(buf):
-        return is_known
-    status, ts2_us, _, msgid2, _, _ = _frame(buf, nxt)
-    return status == _OK and msgid2 in mavlink.mavlink_map and abs(ts2_us - ts_us) <= _DAY_US
-
-
-def _has_records(head: bytes, at_eof: bool) -> bool:
-    """Does a valid record start in the first _SNIFF bytes, chained to a second one (or
-    ending the file)?  The chain tells a tlog from a raw MAVLink stream in which the tail
-    of a packet happens to read as a plausible timestamp."""
-    for pos in range(min(_SNIFF, len(head))):
-        if head[pos + 8:pos + 9] not in (b"\xfd", b"\xfe"):
+def _has_records(buf: bytes, at_eof: bool, file_head: bool) -> bool:
+    """Does ``buf`` show a tlog: a valid record chained to a second one, or a valid record
+    at the start of the file, or one followed by fewer than _STRAY bytes at its end?  The
+    chain tells a tlog from a raw MAVLink stream, in which the tail of a packet may read
+    as a plausible timestamp, but the next packet's magic byte never can."""
+    for pos in _record_candidates(buf, 0, len(buf) - 8):
+        length = _valid_at(buf, pos)
+        if not length:
             continue
-        status, ts_us, length, msgid, _, _ = _frame(head, pos)
-        if status == _OK and msgid in mavlink.mavlink_map and (
-                (at_eof and pos + length == len(head)) or _valid_at(head, pos + length, ts_us, at_eof)):
+        if (file_head and pos == 0) or (at_eof and len(buf) - pos - length < _STRAY) or _valid_at(buf, pos + length):
             return True
     return False
 
 
+def _next_magic(buf: bytes, start: int) -> int:
+    """Index of the first MAVLink magic byte at or after ``start``, or -1."""
+    v2, v1 = buf.find(b"\xfd", start), buf.find(b"\xfe", start)
+    return v1 if v2 < 0 else v2 if v1 < 0 else min(v1, v2)
+
+
 def _describe(head: bytes) -> str:
     """What a file that is not a tlog looks like, for the error message."""
-    if head[:1] in (b"\xfd", b"\xfe") and _next_magic(head, 1) > 0:
+    if head[:1] in (b"\xfd", b"\xfe") and _next_magic(head[:4096], 1) > 0:
         return "a MAVLink stream without timestamps?"
     sample = head[:512]
     if all(32 <= b < 127 or b in b"\t\r\n" for b in sample):
@@ -257,6 +225,14 @@ class TlogRecord:
     compid: int
     packet: bytes  # the raw MAVLink packet (for re-recording)
     msg: Any | None  # the decoded pymavlink message, or None when msgid is not in want_ids
+    segment: int = 0  # 0 at the start; +1 at each confirmed backward gap (the log clock restarts there)
+
+
+# Building a record on the reader's fast path: the slots set through their descriptors, without the
+# frozen dataclass's generated __init__ (one object.__setattr__ call per field), which costs twice as
+# much.  The same object (tested equal to the constructor's).
+_NEW_RECORD = object.__new__
+_SET_RECORD = tuple(TlogRecord.__dict__[name].__set__ for name in TlogRecord.__slots__)
 
 
 class TlogReader:
@@ -279,7 +255,8 @@ class TlogReader:
         self._pos = 0  # index in _buf of the next byte to read
         self._base = 0  # file offset of _buf[0]
         self._eof = False
-        self._last_us: int | None = None
+        self._last_us: int | None = None  # the timestamp of the last record yielded
+        self._segment = 0
         self.records = 0
 
     # -- opening -------------------------------------------------------------------------
@@ -306,8 +283,9 @@ class TlogReader:
             head = fh.read(_CHUNK)
             if not head:
                 raise LogFileError(op, "empty")
-            if not _has_records(head, at_eof=len(head) < _CHUNK):
-                raise LogFileError(op, f"not a tlog: no timestamped MAVLink record in the first {_SNIFF} bytes "
+            if not _has_records(head, len(head) < _CHUNK, file_head=True) and not self._sampled(fh, len(head)):
+                raise LogFileError(op, f"not a tlog: no timestamped MAVLink record chained to another in the first "
+                                       f"{_SNIFF >> 20} MiB nor in {_SAMPLES + 1} samples across the file "
                                        f"({_describe(head)})")
         except OSError as exc:
             fh.close()
@@ -317,8 +295,28 @@ class TlogReader:
             raise
         # the head read is the first buffer: iteration starts at offset 0
         self._fh, self._buf, self._pos, self._base, self._eof = fh, head, 0, 0, False
-        self._last_us = None
+        self._last_us, self._segment = None, 0
         return self
+
+    @staticmethod
+    def _sampled(fh: BinaryIO, head_len: int) -> bool:
+        """Beyond a head without records: do _SAMPLES windows spread over the rest of the file,
+        or its tail, show records?  (A log behind a long run of garbage, or zeros.)"""
+        size = os.fstat(fh.fileno()).st_size
+        if size <= head_len:
+            return False
+        span = size - head_len
+        offsets = sorted({max(head_len, size - _SAMPLE)} | {head_len + k * span // (_SAMPLES + 1)
+                                                              for k in range(1, _SAMPLES + 1)})
+        try:
+            for offset in offsets:
+                fh.seek(offset)
+                sample = fh.read(_SAMPLE)
+                if _has_records(sample, offset + len(sample) >= size, file_head=False):
+                    return True
+            return False
+        finally:
+            fh.seek(head_len)
 
     def stop(self) -> None:
         if self._fh is not None:
@@ -364,49 +362,162 @@ class TlogReader:
             raise RuntimeError("TlogReader iterated before start()")
         want = self._want
         decode = self._decoder.decode
-        known = mavlink.mavlink_map
+        status_of = packet_status
+        unpack_ts = _TS.unpack_from
         mav_error = mavlink.MAVError
+        record = TlogRecord
+        new_record = _NEW_RECORD
+        set_time, set_msgid, set_sysid, set_compid, set_packet, set_msg, set_segment = _SET_RECORD
+        step_us = _STEP_US
         while True:
             self._fill()
             buf, pos, end = self._buf, self._pos, len(self._buf)
             if pos >= end:
                 return
-            # Records that are whole in the buffer, with their successor's header: no refill needed.
+            segment = self._segment
+            last_us = self._last_us
+            lo_us, hi_us = (-1, -1) if last_us is None else (last_us, last_us + step_us)
+            # Records that are whole in the buffer, with their followers: no refill needed.
             stop_at = end if self._eof else end - _LOOKAHEAD
             while pos <= stop_at and pos < end:
-                status, ts_us, length, msgid, sysid, compid = _frame(buf, pos)
+                if end - pos >= 9:
+                    ts_us = unpack_ts(buf, pos)[0]
+                    status, length, msgid, sysid, compid = status_of(buf, pos + 8)
+                else:
+                    ts_us, status, length, msgid, sysid, compid = -1, SHORT, 0, 0, 0, 0
+                # the fast path: a known id, a good CRC, at most one step after the last record
+                if status != OK or not lo_us <= ts_us <= hi_us:
+                    self._last_us = None if lo_us < 0 else lo_us
+                    action = self._check(buf, pos, ts_us, status, length, msgid, sysid)
+                    if action == _STOP:  # resynchronised: _pos is set
+                        break
+                    if action == _SKIP:
+                        pos += 8 + length
+                        continue
+                    segment = self._segment
+                nxt = pos + 8 + length
+                packet = buf[pos + 8:nxt]
                 msg = None
-                if status == _OK:
-                    nxt = pos + length
-                    packet = buf[pos + 8:nxt]
-                    if msgid not in known and not _looks_like_start(buf, nxt, ts_us):
-                        status = _BAD  # an unknown id has no CRC: trust its length only if a record follows
-                    elif want is None or msgid in want:
-                        try:
-                            msg = decode(packet, msgid)
-                        except mav_error as exc:
-                            self._pos = pos
-                            self._bad_packet(str(exc), length, msgid, sysid)
-                            break
-                if status != _OK:
-                    self._pos = pos
-                    if status == _BAD_CRC:
-                        self._bad_packet("bad CRC", length, msgid, sysid)
-                    else:
-                        self._resync("garbage" if status == _BAD else "short", 0)
-                    break
-                last_us = self._last_us
-                if last_us is not None and ts_us < last_us:
-                    self._counters.problem(
-                        "tlog_time_backwards",
-                        f"log {self.path}: record at offset {self._base + pos} goes back in time by "
-                        f"{(last_us - ts_us) / 1e6:.6f} s; kept")
-                self._last_us = ts_us
+                if want is None or msgid in want:
+                    try:
+                        msg = decode(packet, msgid)
+                    except mav_error as exc:
+                        self._last_us = None if lo_us < 0 else lo_us
+                        self._pos = pos
+                        self._bad_packet(str(exc), 8 + length, msgid, sysid)
+                        break
+                lo_us = ts_us
+                hi_us = ts_us + step_us
                 self.records += 1
-                yield TlogRecord(ts_us / 1e6, msgid, sysid, compid, packet, msg)
+                rec = new_record(record)
+                set_time(rec, ts_us / 1e6)
+                set_msgid(rec, msgid)
+                set_sysid(rec, sysid)
+                set_compid(rec, compid)
+                set_packet(rec, packet)
+                set_msg(rec, msg)
+                set_segment(rec, segment)
+                yield rec
                 pos = nxt
             else:
                 self._pos = pos
+            self._last_us = None if lo_us < 0 else lo_us
+
+    def _check(self, buf: bytes, pos: int, ts_us: int, status: int, length: int, msgid: int, sysid: int) -> int:
+        """The slow path, for a record that is not a known, CRC-checked packet one step after
+        the last record: _KEEP it (yield it), _SKIP it (counted), or _STOP (not a record:
+        counted, and _pos moved to the next valid record)."""
+        left = len(buf) - pos
+        if left < 9:
+            short = left < 8 or _MIN_US <= _TS.unpack_from(buf, pos)[0] <= _MAX_US
+            return self._stop(pos, "short" if short else "garbage")
+        if not _MIN_US <= ts_us <= _MAX_US or status == NOT_A_HEADER:
+            return self._stop(pos, "garbage")
+        if status == SHORT:
+            return self._stop(pos, "short")
+        if status == BAD_CRC:
+            self._pos = pos
+            self._bad_packet("bad CRC", 8 + length, msgid, sysid)
+            return _STOP
+        nxt = pos + 8 + length
+        if status == UNKNOWN_ID:  # no CRC: its length is trusted only if it hides no valid record, and one follows
+            if nxt > len(buf):
+                return self._stop(pos, "short")
+            hidden = _next_valid(buf, pos + 1, nxt)
+            if hidden >= 0:
+                return self._stop(pos, "garbage", f"they read as a record of unknown msgid {msgid} whose length "
+                                                  f"would hide the valid record at offset {self._base + hidden}")
+            if not _looks_like_start(buf, nxt, ts_us):
+                return self._stop(pos, "garbage")
+        last_us = self._last_us
+        if last_us is None or not last_us <= ts_us <= last_us + _STEP_US:
+            return _KEEP if self._judge_time(buf, pos, nxt, ts_us, msgid, sysid) else _SKIP
+        return _KEEP
+
+    def _stop(self, pos: int, reason: str, why: str = "") -> int:
+        self._pos = pos
+        self._resync(reason, 0, why)
+        return _STOP
+
+    # -- time ----------------------------------------------------------------------------
+
+    def _followers(self, buf: bytes, start: int, limit: int) -> list[int]:
+        """The timestamps of the next (up to) _FOLLOWERS valid records from ``start``, found
+        within ``buf[start:limit]`` (chained, or after a resynchronisation)."""
+        out: list[int] = []
+        pos, limit = start, min(limit, len(buf))
+        while len(out) < _FOLLOWERS and pos < limit:
+            length = _valid_at(buf, pos)
+            if not length:
+                pos = _next_valid(buf, pos + 1, limit)
+                if pos < 0:
+                    break
+                length = _valid_at(buf, pos)
+            out.append(_TS.unpack_from(buf, pos)[0])
+            pos += length
+        return out
+
+    def _judge_time(self, buf: bytes, pos: int, nxt: int, ts_us: int, msgid: int, sysid: int) -> bool:
+        """A record whose time is not within a step after the last record's: keep it or not?"""
+        last_us = self._last_us
+        where = f"log {self.path}: record at offset {self._base + pos} (msgid {msgid}, sys {sysid})"
+        if last_us is not None and last_us - _STEP_US <= ts_us < last_us:  # two clocks: kept
+            self._counters.problem("tlog_time_backwards",
+                                   f"{where} goes back in time by {(last_us - ts_us) / 1e6:.6f} s; kept")
+            return True
+        after = self._followers(buf, nxt, pos + _LOOKAHEAD)
+        n = len(after)
+        if last_us is None:  # the first record: judged by its followers alone
+            against = sum(1 for f in after if f < ts_us - _STEP_US or f > ts_us + _GAP_REPORT_US)
+            if 2 * against > n:
+                self._counters.problem(
+                    "tlog_bad_timestamp",
+                    f"{where}, the first: {against} of the {n} records after it are more than "
+                    f"{_STEP_US / 1e6:g} s before it or {_GAP_REPORT_US / 1e6:g} s after it; a bad timestamp, "
+                    "skipped")
+                return False
+            return True
+        jump_s = (ts_us - last_us) / 1e6
+        confirm = sum(1 for f in after if abs(f - ts_us) < abs(f - last_us))
+        if 2 * confirm <= n:
+            followers = f"{n - confirm} of the {n} records after it stay" if n else "no record follows it"
+            self._counters.problem(
+                "tlog_bad_timestamp",
+                f"{where}: its time jumps {jump_s:+.6f} s from the previous record's, and {followers} "
+                "with the previous; a bad timestamp, skipped")
+            return False
+        confirmed = f"{confirm} of the {n} records after it follow it"
+        if ts_us < last_us:
+            self._segment += 1
+            self._counters.problem(
+                "tlog_time_gap",
+                f"{where}: time goes back {-jump_s:.6f} s, and {confirmed}: a gap (logs concatenated out of "
+                f"order?); kept, segment {self._segment} starts here")
+        elif ts_us - last_us >= _GAP_REPORT_US:
+            self._counters.problem(
+                "tlog_time_gap",
+                f"{where}: time jumps ahead {jump_s:.6f} s, and {confirmed}: a gap in the log; kept")
+        return True
 
     # -- recovery ------------------------------------------------------------------------
 
@@ -416,31 +527,28 @@ class TlogReader:
                                      f"(msgid {msgid}, sys {sysid}): {problem}; skipped")
         self._resync("bad_crc", length)
 
-    def _resync(self, reason: str, bad_length: int) -> None:
+    def _resync(self, reason: str, bad_length: int, why: str = "") -> None:
         """Skip from _pos (where no valid record starts) to the next valid record or the end.
 
-        ``reason``: "garbage" (no record header at _pos), "short" (a header whose record
-        runs past the end of the file) or "bad_crc" (a framed record of ``bad_length``
-        bytes that did not check out, already reported).
+        ``reason``: "garbage" (no record at _pos; ``why`` says more, if given), "short" (a
+        header whose record runs past the end of the file) or "bad_crc" (a framed record of
+        ``bad_length`` bytes that did not check out, already reported).  The search starts
+        one byte on, so a record inside a damaged one is found again; its candidates are
+        found vectorised, _WINDOW bytes at a time: linear whatever the bytes.
         """
         run_start = self._base + self._pos
         i = self._pos + 1
         found = False
         while True:
             buf = self._buf
-            while True:
-                j = _next_magic(buf, i + 8)
-                if j < 0:
-                    i = max(i, len(buf) - 8)
-                    break
-                cand = j - 8
-                if len(buf) - cand < _LOOKAHEAD and not self._eof:
-                    i = cand
-                    break
-                if _valid_at(buf, cand, self._last_us, self._eof):
+            horizon = len(buf) - 8 if self._eof else len(buf) - _LOOKAHEAD + 1
+            while i < horizon:
+                window_end = min(horizon, i + _WINDOW)
+                cand = _next_valid(buf, i, window_end)
+                if cand >= 0:
                     i, found = cand, True
                     break
-                i = cand + 1
+                i = window_end
             if found or self._eof:
                 break
             self._pos = i  # the bytes before i are garbage, already accounted for in run_start
@@ -458,4 +566,4 @@ class TlogReader:
         else:
             where = f"resynchronised at offset {self._base + self._pos}" if found else "up to the end of the file"
             self._counters.problem("tlog_garbage", f"log {self.path}: {skipped} bytes of garbage at offset "
-                                                   f"{run_start} skipped ({where})")
+                                                   f"{run_start} skipped ({why + '; ' if why else ''}{where})")

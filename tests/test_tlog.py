@@ -373,21 +373,37 @@ def test_length_corrupted_to_run_past_the_end(tmp_path: Path) -> None:
     assert counters.total() >= 1
 
 
-def test_time_going_backwards_is_kept_and_counted(tmp_path: Path, caplog_warn: pytest.LogCaptureFixture) -> None:
+def test_time_going_back_a_little_is_kept_and_counted(tmp_path: Path, caplog_warn: pytest.LogCaptureFixture) -> None:
+    """Up to 1 s back (the clocks of two threads of the recorder): kept, counted."""
     recs = records(10)
-    recs[5] = (recs[5][0] - 2.5, recs[5][1])
+    recs[5] = (recs[5][0] - 0.5, recs[5][1])
     got, counters = read(write(tmp_path / "back.tlog", recs))
     same_records(got, recs)
     assert counters.as_dict() == {"tlog_time_backwards": 1}
-    logged(caplog_warn, "tlog_time_backwards", "offset 219", "back in time by 2.490000 s")
+    logged(caplog_warn, "tlog_time_backwards", "offset 219", "back in time by 0.490000 s")
 
 
-def test_a_jump_of_days_between_sound_records_is_kept(tmp_path: Path) -> None:
+def test_one_record_far_back_in_time_is_a_bad_timestamp(tmp_path: Path,
+                                                        caplog_warn: pytest.LogCaptureFixture) -> None:
+    """More than 1 s back, and the next records do not follow it: skipped, counted."""
+    recs = records(10)
+    recs[5] = (recs[5][0] - 2.5, recs[5][1])
+    got, counters = read(write(tmp_path / "back.tlog", recs))
+    same_records(got, recs[:5] + recs[6:])
+    assert counters.as_dict() == {"tlog_bad_timestamp": 1}
+    logged(caplog_warn, "tlog_bad_timestamp", "offset 219", "jumps -2.490000 s", "4 of the 4 records after it stay")
+    assert {r.segment for r in got} == {0}
+
+
+def test_a_jump_of_days_between_sound_records_is_kept(tmp_path: Path, caplog_warn: pytest.LogCaptureFixture) -> None:
     recs = records(10)
     recs[5:] = [(t + 30 * 86400, p) for t, p in recs[5:]]
     got, counters = read(write(tmp_path / "jump.tlog", recs))
     same_records(got, recs)
-    assert counters.total() == 0
+    assert counters.as_dict() == {"tlog_time_gap": 1}
+    logged(caplog_warn, "tlog_time_gap", "offset 219", "jumps ahead 2592000.010000 s", "4 of the 4 records after it",
+           "a gap in the log; kept")
+    assert {r.segment for r in got} == {0}
 
 
 def test_resync_onto_a_record_days_away(tmp_path: Path) -> None:
@@ -395,7 +411,7 @@ def test_resync_onto_a_record_days_away(tmp_path: Path) -> None:
     recs[5:] = [(t + 30 * 86400, p) for t, p in recs[5:]]
     got, counters = read(write_raw(tmp_path / "jump.tlog", recs[:5], random.Random(1).randbytes(77), recs[5:]))
     same_records(got, recs)
-    assert counters.as_dict() == {"tlog_garbage": 1}
+    assert counters.as_dict() == {"tlog_garbage": 1, "tlog_time_gap": 1}
 
 
 def test_single_record_file(tmp_path: Path) -> None:
@@ -495,9 +511,12 @@ def test_raw_mavlink_stream_without_timestamps(tmp_path: Path) -> None:
     not_a_tlog(path, "not a tlog", "without timestamps")
 
 
-def test_tlog_behind_more_than_the_sniffed_head_of_garbage(tmp_path: Path) -> None:
-    path = write_raw(tmp_path / "late.tlog", random.Random(3).randbytes(tlog._SNIFF + 10), records(5))
-    not_a_tlog(path, "not a tlog")
+def test_tlog_behind_more_than_4k_of_garbage_is_read(tmp_path: Path) -> None:
+    recs = records(5)
+    path = write_raw(tmp_path / "late.tlog", random.Random(3).randbytes(4096 + 10), recs)
+    got, counters = read(path)
+    same_records(got, recs)
+    assert counters.as_dict() == {"tlog_garbage": 1}
 
 
 def test_path_with_bin_is_never_executed(script_under_bin: tuple[Path, Path]) -> None:
@@ -521,12 +540,6 @@ def test_stop_closes_and_start_reopens(tmp_path: Path) -> None:
     reader.stop()
     assert len(list(reader.start())) == 5
     reader.stop()
-
-
-def test_python_crc_fallback_matches_fastcrc() -> None:
-    data = bytes(range(256)) * 3
-    assert tlog._crc16_python(data) == mavlink.mcrf4xx(data)
-    assert tlog._crc16_python(b"\x42", 0x1234) == mavlink.mcrf4xx(b"\x42", 0x1234)
 
 
 def test_read_error_mid_file_keeps_what_was_read(tmp_path: Path, caplog_warn: pytest.LogCaptureFixture) -> None:
