@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="watch live MAVLink links",
                        description="Connect to one or more MAVLink links and run detection every cycle on the "
-                       "wall clock.  Stop with Ctrl-C or SIGTERM.")
+                       "wall clock.  Stop with Ctrl-C or SIGTERM; SIGHUP re-opens --record (log rotation).")
     p.add_argument("--connect", metavar="URL", action="append", required=True,
                    help="connection string: udpin:HOST:PORT (or udp:), udpout:HOST:PORT, tcp:HOST:PORT, "
                    "tcpin:HOST:PORT, serial:/dev/ttyX:BAUD or /dev/ttyX:BAUD (repeatable; each link is read "
@@ -136,15 +136,27 @@ def _consumers(args: argparse.Namespace) -> list[EventConsumer]:
     return [HumanSink(sys.stdout, quiet_tracks=args.quiet_tracks)]
 
 
-def _stop_on_signals() -> threading.Event:
+def _stop_on_signals(reopen: threading.Event | None = None) -> threading.Event:
+    """SIGINT and SIGTERM stop the run cleanly (the summary, every vehicle handed back); the
+    returned event is set.  SIGHUP is log rotation: it sets ``reopen``, and the run re-opens its
+    ``--record`` between two packets (or logs that there is none); with no ``reopen`` (the
+    closed-loop demo) it is logged and ignored.  No signal loses a packet of the record."""
     stop = threading.Event()
 
     def handler(signum: int, frame: Any) -> None:
         _log.info("signal %d: stopping", signum)
         stop.set()
 
+    def hangup(signum: int, frame: Any) -> None:
+        if reopen is None:
+            _log.info("SIGHUP: nothing to re-open; ignored")
+        else:
+            reopen.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, hangup)
     return stop
 
 
@@ -171,16 +183,17 @@ def _run(args: argparse.Namespace) -> int:
             sys.stdout.write(describe(config))
             return 0
     counters = Counters()
-    stop = _stop_on_signals()
+    reopen = threading.Event()
+    stop = _stop_on_signals(reopen)
     consumers = _consumers(args)
     if args.command in ("replay", "demo"):
         if args.command == "replay":
             log_path = args.log
         runner.replay(log_path, config, counters, consumers, speed=args.speed,
-                      record=getattr(args, "record", None), stop=stop)
+                      record=getattr(args, "record", None), stop=stop, reopen=reopen)
     else:
         runner.run_live(args.connect, config, counters, consumers, record=args.record,
-                        duration_s=args.duration_s, stop=stop, time_scale=args.time_scale)
+                        duration_s=args.duration_s, stop=stop, time_scale=args.time_scale, reopen=reopen)
     if counters.total():
         _log.info("input counters: %s", ", ".join(f"{k}={v}" for k, v in counters.as_dict().items()))
     return 0

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -22,9 +23,9 @@ from typing import Any, Protocol, Self
 
 from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
-from adapters.links import GCS_COMPID, GCS_SYSID, LinkSet
+from adapters.links import GCS_COMPID, GCS_SYSID, LinkSet, tlog_time
 from adapters.output import Consumer, EventConsumer
-from adapters.recording import TlogWriter
+from adapters.recording import Recorder, TlogWriter, reopen_record
 from adapters.signing import load_signing_key
 from adapters.tlog import TlogReader
 from adapters.uplink import ArduPilotUplink
@@ -40,8 +41,8 @@ from gcs.view import CycleView
 
 _log = logging.getLogger("gcs.runner")
 # Live, a cycle at T runs once the clock is this far (wall seconds) past T, so that a packet stamped just
-# before T, on its way from a link thread to the queue, is in it: the cycle then sees exactly what a
-# replay of the recording would.
+# before T, on its way from a link thread to the recorder, is in it.  One later than that is stamped after
+# the cycle (Recorder.advance): either way a replay of the recording sees exactly what the cycle saw.
 LIVE_GRACE_S = 0.02
 
 
@@ -81,22 +82,34 @@ class Pipeline:
                  handler: ConfirmedConflictHandler | None = None,
                  solve_clock: Callable[[], float] | None = None, *,
                  recorder: Callable[[float, bytes], None] | None = None) -> None:
+        self.config = config
         self.counters = counters
-        if handler is None:
-            handler = ResolutionHandler(config, now_s=solve_clock)
-        self.translator = Translator(config.input, counters)
-        self.monitor = Monitor(config, counters, handler)
-        self.loop: ClosedLoop | None = None
-        if config.resolution.command and config.resolution.enabled and config.fleet.sysids:
-            planner = handler if isinstance(handler, ResolutionHandler) else ResolutionHandler(config, now_s=solve_clock)
-            self.loop = ClosedLoop(config, self.monitor.vehicles, planner)
-            self.monitor.controller = self.loop
-        self.scheduler = Scheduler(self.monitor, config.detection.cycle_s)
+        self._handler = handler
+        self._solve_clock = solve_clock
         self.consumers = tuple(consumers)
         self.recorder = recorder
         self.stats = RunStats()
-        self._last: CycleResult | None = None
+        self.segment = 0  # segments ended so far (new_segment)
+        self._ended_reports = 0  # the reports and cycles of the segments ended
+        self._ended_cycles = 0
         self._stack: contextlib.ExitStack | None = None
+        self._new_core()
+
+    def _new_core(self) -> None:
+        """A fresh core (translator, monitor, closed loop, scheduler) on a clock that has not started."""
+        config, handler = self.config, self._handler
+        if handler is None:
+            handler = ResolutionHandler(config, now_s=self._solve_clock)
+        self.translator = Translator(config.input, self.counters)
+        self.monitor = Monitor(config, self.counters, handler)
+        self.loop: ClosedLoop | None = None
+        if config.resolution.command and config.resolution.enabled and config.fleet.sysids:
+            planner = handler if isinstance(handler, ResolutionHandler) else ResolutionHandler(
+                config, now_s=self._solve_clock)
+            self.loop = ClosedLoop(config, self.monitor.vehicles, planner)
+            self.monitor.controller = self.loop
+        self.scheduler = Scheduler(self.monitor, config.detection.cycle_s)
+        self._last: CycleResult | None = None
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -151,10 +164,21 @@ class Pipeline:
             self._advance(now_s)
 
     def finish(self, end_s: float | None = None) -> dict[str, Any]:
-        """The source has ended: run the cycle due at ``end_s`` if given (replay: the log's
-        last time), then publish the summary in a last view.  Returns the summary (its JSON
-        form without the ``event`` key)."""
-        if end_s is not None:
+        """The source has ended: end the segment (:meth:`end_segment`), then publish the
+        summary in a last view.  Returns the summary (its JSON form without the ``event`` key)."""
+        self.end_segment(end_s)
+        summary = SummaryEvent(self.stats.last_s, self.stats.records, self._ended_reports + self.monitor.reports,
+                               self._ended_cycles + self.monitor.cycles, len(self.monitor.store),
+                               len(self.monitor.lifecycle.active), tuple(self.counters.as_dict().items()))
+        self._publish(self.monitor.view(self._last, events=(summary,), time_s=summary.time_s))
+        out = summary.to_dict()
+        del out["event"]
+        return out
+
+    def end_segment(self, end_s: float | None = None) -> None:
+        """Run the cycle due at ``end_s`` if given (replay: the segment's last time), then, if the
+        closed loop commands anything, its shutdown: every vehicle handed back."""
+        if end_s is not None and math.isfinite(end_s):
             self._advance(end_s, inclusive=True)
         if self.loop is not None and self.loop.commanded:
             t_s = self._last.time_s if self._last is not None else (self.stats.last_s or 0.0)
@@ -162,13 +186,18 @@ class Pipeline:
             if self._last is not None:  # hand every vehicle back: the uplinks act on these orders
                 self._last = dataclasses.replace(self._last, events=tuple(events), orders=orders)
                 self._publish(self.monitor.view(self._last))
-        summary = SummaryEvent(self.stats.last_s, self.stats.records, self.monitor.reports, self.monitor.cycles,
-                               len(self.monitor.store), len(self.monitor.lifecycle.active),
-                               tuple(self.counters.as_dict().items()))
-        self._publish(self.monitor.view(self._last, events=(summary,), time_s=summary.time_s))
-        out = summary.to_dict()
-        del out["event"]
-        return out
+
+    def new_segment(self, end_s: float | None = None) -> None:
+        """The source's clock has started again (a log concatenated after a later one): end the
+        current segment at ``end_s`` (:meth:`end_segment`) and go on with a fresh core on the new
+        clock.  The consumers, counters and packet count carry on; the summary adds the segments'
+        reports and cycles up, and its time is the last segment's."""
+        self.end_segment(end_s)
+        self._ended_reports += self.monitor.reports
+        self._ended_cycles += self.monitor.cycles
+        self.segment += 1
+        self.stats.last_s = None
+        self._new_core()
 
     def _advance(self, now_s: float, inclusive: bool = False) -> None:
         for res in self.scheduler.advance(now_s, inclusive):
@@ -183,12 +212,19 @@ class Pipeline:
 def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequence[EventConsumer], *,
            speed: float | None = None, record: str | Path | None = None,
            handler: ConfirmedConflictHandler | None = None,
-           stop: threading.Event | None = None) -> dict[str, Any]:
-    """Replay a tlog; ``speed`` None = as fast as possible, else x``speed`` real time."""
+           stop: threading.Event | None = None, reopen: threading.Event | None = None) -> dict[str, Any]:
+    """Replay a tlog; ``speed`` None = as fast as possible, else x``speed`` real time.
+
+    A log whose clock starts again (the reader's ``segment`` moves on: two logs concatenated
+    out of order) is replayed segment by segment, each on its own clock with a fresh core
+    (:meth:`Pipeline.new_segment`), so each gives the events it gives alone.  ``reopen``
+    set (SIGHUP): the ``record`` is re-opened (:func:`~adapters.recording.reopen_record`).
+    """
     clock = ManualClock(float("-inf"))
     want = None if record is not None else Translator.WANTED_IDS
     wall0: float | None = None
     log0 = 0.0
+    segment = 0
     with contextlib.ExitStack() as stack:
         reader = stack.enter_context(TlogReader(path, counters, want_ids=want))
         writer = stack.enter_context(TlogWriter(record)) if record is not None else None
@@ -197,10 +233,19 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
         for rec in reader:
             if stop is not None and stop.is_set():
                 break
+            if reopen is not None and reopen.is_set():
+                reopen.clear()
+                reopen_record(writer)
+            seg = getattr(rec, "segment", 0)
+            if seg != segment:
+                _log.info("log %s: its clock starts again at %.6f (segment %d, after %.6f): ending the segment, "
+                          "replaying the next on its own clock", path, rec.time_s, seg, clock.now_s())
+                pipe.new_segment(clock.now_s())
+                segment, clock, wall0 = seg, ManualClock(float("-inf")), None
             if (rec.sysid, rec.compid) != (GCS_SYSID, GCS_COMPID):
                 clock.set(rec.time_s)  # the log clock never runs backwards; gcs's own packets do not move it
             now = clock.now_s()
-            if speed is not None:
+            if speed is not None and math.isfinite(now):
                 if wall0 is None:
                     wall0, log0 = time.monotonic(), now
                 delay = wall0 + (now - log0) / speed - time.monotonic()
@@ -210,14 +255,16 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
                 pipe.step(None, rec)  # what gcs itself sent (a recorded live session): kept, never a clock tick
             else:
                 pipe.step(now, rec)
-        return pipe.finish(clock.now_s() if pipe.stats.records else None)
+            if writer is not None:
+                writer.tick()
+        return pipe.finish(clock.now_s())
 
 
 def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers: Sequence[EventConsumer], *,
              record: str | Path | None = None, duration_s: float | None = None,
              handler: ConfirmedConflictHandler | None = None,
              stop: threading.Event | None = None, link_kwargs: dict[str, Any] | None = None,
-             time_scale: float = 1.0) -> dict[str, Any]:
+             time_scale: float = 1.0, reopen: threading.Event | None = None) -> dict[str, Any]:
     """Run on live links until ``stop`` is set (or ``duration_s`` of wall time has passed).
 
     ``time_scale``: the daemon's clock runs that many times faster than the wall (to follow
@@ -225,19 +272,20 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
     command uplinks (ArduPilot on these links; PX4 through MAVSDK on
     ``fleet.px4_connections``) are consumers of the pipeline, so they get every cycle's
     orders and hand the vehicles back when it stops.
+
+    The ``record``: a :class:`~adapters.recording.Recorder` records every packet when it is
+    received (on its link's thread) or sent, in one order on a clock that never goes back,
+    and hands the received ones to the loop in that order at those times, so a replay of
+    the record makes the live run's decisions.  It is flushed at least every second (the
+    loop wakes at least every 0.5 s); ``reopen`` set (SIGHUP) re-opens it for log rotation.
     """
     clock: WallClock | ScaledClock = WallClock() if time_scale == 1.0 else ScaledClock(time_scale)
     stop = stop or threading.Event()
     end_s = None if duration_s is None else clock.now_s() + duration_s
     with contextlib.ExitStack() as stack:
+        # The writer closes last: what the uplinks send as they hand the vehicles back is in the record.
         writer = stack.enter_context(TlogWriter(record)) if record is not None else None
-        lock = threading.Lock()
-
-        def on_sent(t_s: float, packet: bytes) -> None:  # link threads (sent) and the loop (received)
-            if writer is not None:
-                with lock:
-                    writer.write(t_s, packet)
-
+        recorder = Recorder(writer, counters)
         lk = config.links
         kwargs: dict[str, Any] = {"limits_for": frozenset(config.fleet.sysids), "peer_timeout_s": lk.peer_timeout_s,
                                   "max_peers": lk.max_peers, "max_vehicles": lk.max_vehicles,
@@ -246,28 +294,43 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
         if config.fleet.signing_key_file:
             kwargs["signing_key"] = load_signing_key(config.fleet.signing_key_file)
             _log.info("signing every packet sent (key from %s)", config.fleet.signing_key_file)
-        links = stack.enter_context(LinkSet(list(urls), clock, counters, on_sent=on_sent, **kwargs))
-        uplinks = list(_uplinks(config, links, clock, counters))
+        links = LinkSet(list(urls), clock, counters, on_sent=recorder.sent, **kwargs)
+        links.add_listener(recorder.received)  # before the links start: every packet is recorded at receipt
+        stack.enter_context(links)
+        uplinks = list(_uplinks(config, links, clock, counters, recorder))
         if uplinks and config.resolution.lead_s < config.resolution.deadline_s * time_scale:
             _log.warning("resolution.lead_s (%g s) is shorter than a solve may take (deadline_s %g s x time scale "
                          "%g): plans may start before their setpoints reach the vehicles", config.resolution.lead_s,
                          config.resolution.deadline_s, time_scale)
         # Entered after the links, so consumers stop while the links are still open.
         pipe = stack.enter_context(Pipeline(config, counters, [*consumers, *uplinks], handler,
-                                            solve_clock=time.perf_counter,
-                                            recorder=on_sent if writer is not None else None))
+                                            solve_clock=time.perf_counter))
         _log.info("listening on %s", ", ".join(urls))
         while not stop.is_set():
             now = clock.now_s()
             if end_s is not None and now >= end_s:
                 break
+            if reopen is not None and reopen.is_set():
+                reopen.clear()
+                recorder.reopen()
+            recorder.tick()
             nxt = pipe.scheduler.next_cycle_s
             wait = 0.5 if nxt is None else min(0.5, max(0.0, nxt - now))
-            pkt = links.get(wait)
+            # The link queue only wakes the loop: the packets come from the recorder, in the record's order.
+            woken = links.get(wait)
             # A backlog (after a long cycle) is taken first, each packet at its own time: a cycle then
             # sees every report stamped before it, as in replay.  The clock moves the cycles on only
-            # once the queue is empty.
-            pipe.step(clock.now_s() - LIVE_GRACE_S * time_scale if pkt is None else pkt.time_s, pkt)
+            # once the queue is empty, and the recorder stamps every later packet after them.
+            tick_s = None if woken is not None else tlog_time(clock.now_s() - LIVE_GRACE_S * time_scale)
+            for pkt in recorder.take() if tick_s is None else recorder.advance(tick_s):
+                pipe.step(pkt.time_s, pkt)
+            if tick_s is not None:
+                pipe.step(tick_s, None)
+        for pkt in recorder.take():  # what was recorded before the stop is processed, as a replay will
+            pipe.step(pkt.time_s, pkt)
+        if recorder.clamped:
+            _log.info("record: %d packets stamped a little later than their own time, to keep the record "
+                      "in order (and the run saw them at that time)", recorder.clamped)
         return pipe.finish()
 
 
@@ -288,7 +351,8 @@ class UplinkConsumer(Consumer):
             self.uplink.apply(view.orders)
 
 
-def _uplinks(config: Config, links: LinkSet, clock: Any, counters: Counters) -> list[UplinkConsumer]:
+def _uplinks(config: Config, links: LinkSet, clock: Any, counters: Counters,
+             recorder: Recorder) -> list[UplinkConsumer]:
     if not (config.resolution.command and config.resolution.enabled and config.fleet.sysids):
         return []
     out = [UplinkConsumer(ArduPilotUplink(links, config.fleet.sysids, clock, counters,
@@ -299,5 +363,5 @@ def _uplinks(config: Config, links: LinkSet, clock: Any, counters: Counters) -> 
         out.append(UplinkConsumer(Px4Uplink(config.fleet.sysids, list(config.fleet.px4_connections), clock,
                                             command_rate_hz=config.fleet.command_rate_hz, counters=counters,
                                             takeover_modes=config.fleet.takeover_modes_px4,
-                                            on_ack=lambda frame: links.inject(frame, "mavsdk", clock.now_s()))))
+                                            on_ack=lambda frame: recorder.injected(frame, "mavsdk", clock.now_s()))))
     return out
