@@ -185,8 +185,8 @@ def j_near_packet(rng: random.Random) -> bytes:
 
 
 def fake_header(rng: random.Random, covered: int) -> bytes:
-    """A v2 (or v1) packet header of an unknown message id whose length makes the frame end
-    exactly ``covered`` bytes after the header (so that it swallows what follows)."""
+    """A v2 (or v1, or signed v2) packet header of an unknown message id whose length makes the
+    frame end exactly ``covered`` bytes after the header (so that it swallows what follows)."""
     mlen = covered - 2
     if not 0 <= mlen <= 255:
         mlen = rng.randint(0, 255)
@@ -197,8 +197,38 @@ def fake_header(rng: random.Random, covered: int) -> bytes:
         msgid = rng.randrange(1 << 24)
         if msgid not in mavlink.mavlink_map:
             break
-    return bytes((0xFD, mlen, 0, 0, rng.randrange(256), rng.randrange(256), rng.randrange(256),
+    incompat = 0
+    if rng.random() < 0.25 and 0 <= covered - 2 - 13 <= 255:  # signed: the 13-byte signature covers more
+        incompat, mlen = mavlink.MAVLINK_IFLAG_SIGNED, covered - 2 - 13
+    return bytes((0xFD, mlen, incompat, 0, rng.randrange(256), rng.randrange(256), rng.randrange(256),
                   msgid & 0xFF, msgid >> 8 & 0xFF, msgid >> 16))
+
+
+def unknown_packet(rng: random.Random) -> bytes:
+    """A whole, well-formed v2 packet of an unknown message id (no CRC can check it)."""
+    while True:
+        msgid = rng.randrange(1 << 24)
+        if msgid not in mavlink.mavlink_map:
+            break
+    mlen = rng.randint(0, 40)
+    return bytes((0xFD, mlen, 0, 0, rng.randrange(256), rng.randrange(256), rng.randrange(256),
+                  msgid & 0xFF, msgid >> 8 & 0xFF, msgid >> 16)) + rng.randbytes(mlen + 2)
+
+
+def crafted_headers(rng: random.Random, n_bytes: int, ts_us: int | None) -> bytes:
+    """Back-to-back headers of known ids claiming the longest payload (each one's CRC must be
+    computed over ~265 bytes to refute it), each behind a plausible timestamp for a tlog."""
+    units = []
+    for _ in range(64):
+        msgid = rng.choice(_KNOWN)
+        head = (bytes((0xFE, 255, rng.randrange(256), rng.randint(150, 199), 1, msgid)) if msgid < 256 and rng.random() < 0.3 else
+                bytes((0xFD, 255, 0, 0, rng.randrange(256), rng.randint(150, 199), 1,
+                       msgid & 0xFF, msgid >> 8 & 0xFF, msgid >> 16)))
+        units.append(head if ts_us is None else _TS.pack(ts_us + rng.randint(0, 1000)) + head)
+    out = bytearray()
+    while len(out) < n_bytes:
+        out += rng.choice(units)
+    return bytes(out)
 
 
 _FOREIGN_CACHE: list[bytes] = []
@@ -239,7 +269,7 @@ class Mutated:
     damaged: int = 0  # records (packets) damaged by a destructive kind
     data: bytes = b""  # tlog
     units: list[tuple[bytes, int]] = field(default_factory=list)  # live: (datagram or chunk, clean packets done)
-    valid: set[bytes] = field(default_factory=set)  # live: every valid packet sent (clean or not)
+    valid: set[bytes] = field(default_factory=set)  # every valid packet in the input (clean or not)
     junk_bytes: int = 0
 
     @property
@@ -312,6 +342,10 @@ def tlog_junk(what: str, rng: random.Random, records: list[bytes], gap: int) -> 
     if what == "far_copy":
         src = records[gap]
         return restamp(src, far_ts(rng, t_us))
+    if what == "unknown_far":
+        return _TS.pack(far_ts(rng, t_us)) + unknown_packet(rng)
+    if what == "crafted_resync":
+        return crafted_headers(rng, rng.randint(64 * 1024, 512 * 1024), t_us)
     raise ValueError(what)
 
 
@@ -320,8 +354,10 @@ _SIMPLE_JUNK = ("random_bytes", "magic_runs", "near_headers", "fake_unknown", "t
 
 def gen_insert(what: str) -> Gen:
     def gen(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
-        far = what in ("foreign_far", "far_copy")
+        far = what in ("foreign_far", "far_copy", "unknown_far")
         inserts: dict[int, bytes] = {}
+        if what == "crafted_resync":
+            ops = min(ops, 4)
         for gap in _gaps(rng, len(records), ops, inner=far, spaced=far):
             inserts[gap] = tlog_junk(rng.choice(_SIMPLE_JUNK) if what == "mixed" else what, rng, records, gap)
         return _insert(records, inserts), records, 0
@@ -332,12 +368,20 @@ def gen_mixed(rng: random.Random, base: Base, records: list[bytes], ops: int) ->
     inserts: dict[int, bytes] = {}
     gaps = _gaps(rng, len(records), ops, inner=True)
     for gap in gaps:
-        what = rng.choice((*_SIMPLE_JUNK, "foreign_far", "far_copy"))
-        if what in ("foreign_far", "far_copy") and (gap - 1 in inserts or gap + 1 in gaps or gap < 2
+        what = rng.choice((*_SIMPLE_JUNK, "foreign_far", "far_copy", "unknown_far"))
+        if what in ("foreign_far", "far_copy", "unknown_far") and (gap - 1 in inserts or gap + 1 in gaps or gap < 2
                                                      or gap > len(records) - 2):
             what = "random_bytes"  # far jumps stay isolated between clean records
         inserts[gap] = tlog_junk(what, rng, records, gap)
     return _insert(records, inserts), records, 0
+
+
+def gen_far_edge(first: bool) -> Gen:
+    def gen(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+        edge = records[0] if first else records[-1]
+        bad = _TS.pack(far_ts(rng, ts_of(edge))) + rng.choice(foreign_packets())
+        return (bad + b"".join(records)) if first else (b"".join(records) + bad), records, 0
+    return gen
 
 
 def gen_prefix(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
@@ -374,6 +418,14 @@ def gen_magic_flood(rng: random.Random, base: Base, records: list[bytes], ops: i
 
 
 def _damage(what: str, rng: random.Random, rec: bytes, tlog: bool) -> bytes:
+    """``rec`` damaged (never left as it was: flips that cancel out are drawn again)."""
+    while True:
+        out = _damage_once(what, rng, rec, tlog)
+        if out != rec:
+            return out
+
+
+def _damage_once(what: str, rng: random.Random, rec: bytes, tlog: bool) -> bytes:
     lo = 8 if tlog else 0
     b = bytearray(rec)
     if what == "bitflip":
@@ -425,6 +477,8 @@ def live_junk(what: str, rng: random.Random, packets: list[bytes], i: int) -> by
     if what == "truncated_copy":
         src = packets[min(i, len(packets) - 1)]
         return src[:rng.randint(1, len(src) - 1)]
+    if what == "crafted_headers":
+        return crafted_headers(rng, rng.randint(1024, 32 * 1024), None)
     raise ValueError(what)
 
 
@@ -441,7 +495,7 @@ def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], 
     junk_at: dict[int, bytes] = {}
     hit: set[int] = set()
     if kind.preserving:
-        for gap in _gaps(rng, n, min(ops, 12) if what == "magic_flood" else ops):
+        for gap in _gaps(rng, n, min(ops, 12) if what in ("magic_flood", "crafted_headers") else ops):
             if what == "magic_flood":
                 junk_at[gap] = bytes((rng.choice((0xFD, 0xFE)),)) * 65_000
             else:
@@ -519,6 +573,16 @@ def _tlog_kinds() -> list[Kind]:
         Kind("far_copy", "tlog", p, "far_copy",
              "a copy of the next record stamped 1 h..20 y away from its neighbours (isolated)",
              gen=gen_insert("far_copy")),
+        Kind("unknown_far", "tlog", p, "unknown_far",
+             "a whole record of an unknown id stamped 1 h..20 y away from its neighbours (isolated)",
+             gen=gen_insert("unknown_far")),
+        Kind("far_first", "tlog", p, "far_first",
+             "a valid packet of an unrelated system stamped 1 h..20 y away, as the first record", gen=gen_far_edge(True)),
+        Kind("far_last", "tlog", p, "far_last",
+             "a valid packet of an unrelated system stamped 1 h..20 y away, as the last record", gen=gen_far_edge(False)),
+        Kind("crafted_resync", "tlog", p, "crafted_resync",
+             "64..512 KiB of plausible timestamps and headers of known ids claiming 255-byte payloads",
+             gen=gen_insert("crafted_resync")),
         Kind("mixed", "tlog", p, "mixed", "all of the above, mixed in one file", gen=gen_mixed),
         Kind("prefix", "tlog", p, "prefix", "1 B..64 KiB of random bytes or magic bytes before the first record",
              gen=gen_prefix),
@@ -549,6 +613,7 @@ def _live_kinds() -> list[Kind]:
                           ("near_headers", "packets of known ids with a bad CRC or cut short"),
                           ("fake_unknown", "a header of an unknown id whose length covers the next packet"),
                           ("truncated_copy", "a cut-off copy of a neighbouring packet"),
+                          ("crafted_headers", "1..32 KiB of headers of known ids claiming 255-byte payloads"),
                           ("mixed", "all of the above, mixed")):
             out.append(Kind(f"{target}_{what}", target, True, what, doc, sizes=(500, 3000)))
         out.append(Kind(f"{target}_damage", target, False, "damage",
@@ -560,6 +625,14 @@ def _live_kinds() -> list[Kind]:
 
 KINDS: dict[str, Kind] = {k.name: k for k in (*_tlog_kinds(), *_live_kinds())}
 _BASES: tuple[Base, ...] = ()
+
+
+def ensure_bases() -> tuple[Base, ...]:
+    """The clean bases, loaded once per process (the workers inherit them)."""
+    global _BASES
+    if not _BASES:
+        _BASES = load_bases()
+    return _BASES
 
 
 def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | None = None,
@@ -574,6 +647,7 @@ def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | 
     if kind.target == "tlog":
         assert kind.gen is not None
         m.data, m.clean, m.damaged = kind.gen(rng, base, records, n_ops)
+        m.valid = {r[8:] for r in (*records, *m.clean)} | set(foreign_packets())
         m.packets = len(m.clean) + m.damaged
         m.junk_bytes = len(m.data) - sum(len(r) for r in records) if kind.preserving else 0
         if kind.name == "concat":
@@ -589,7 +663,8 @@ def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | 
 @dataclass
 class Outcome:
     lost: int = 0  # clean records (packets) not delivered
-    extra: int = 0  # delivered records that are not clean ones (tlog) / not valid ones sent (live)
+    extra: int = 0  # tlog: valid packets yielded where they do not belong (a far-stamped record kept)
+    phantoms: int = 0  # records (packets) made of junk: an unknown id, or a CRC-16 that checks by chance
     refused: str = ""  # the reader refused the whole file (LogFileError)
     sock_drops: int = 0  # live UDP: datagrams the kernel dropped
     link_errors: int = 0  # live: unexpected errors logged by the link (counted as crashes)
@@ -624,7 +699,9 @@ def judge_tlog(m: Mutated, path: Path) -> Outcome:
         return Outcome(lost=len(m.clean), refused=str(exc), seconds=time.perf_counter() - t0)
     seconds = time.perf_counter() - t0
     lost, left = _multiset_diff(m.clean, got)
-    return Outcome(lost=lost, extra=sum(left.values()), problems=counters.as_dict(), seconds=seconds)
+    extra = sum(n for rec, n in left.items() if rec[8:] in m.valid)
+    return Outcome(lost=lost, extra=extra, phantoms=sum(left.values()) - extra, problems=counters.as_dict(),
+                   seconds=seconds)
 
 
 def replay_events(path: Path, config_text: str) -> list[dict[str, Any]]:
@@ -727,8 +804,7 @@ def judge_live(m: Mutated, target: str) -> Outcome:
     with lock:
         got = list(delivered)
     lost, _ = _multiset_diff(m.clean, got)
-    extra = sum(1 for p in got if p not in m.valid)
-    return Outcome(lost=lost, extra=extra, sock_drops=drops,
+    return Outcome(lost=lost, phantoms=sum(1 for p in got if p not in m.valid), sock_drops=drops,
                    link_errors=errors.n + (0 if alive else 1), problems=counters.as_dict(), seconds=seconds)
 
 
@@ -846,6 +922,7 @@ class Row:
     hangs: int = 0
     lost: int = 0
     extra: int = 0
+    phantoms: int = 0
     refused: int = 0
     sock_drops: int = 0
     events_checked: int = 0
@@ -863,7 +940,7 @@ class Row:
 
     @property
     def ok(self) -> bool:
-        return not (self.crashes or self.hangs or self.lost or self.events_differ)
+        return not (self.crashes or self.hangs or self.lost or self.extra or self.events_differ)
 
 
 def _budget(packets: int, kinds: Sequence[Kind]) -> dict[str, int]:
@@ -878,9 +955,8 @@ def _budget(packets: int, kinds: Sequence[Kind]) -> dict[str, int]:
 def run(packets: int, seed: int, events_per_kind: int, only: Sequence[str] = (),
         repro_dir: Path | None = None, findings: Path | None = None,
         progress: Callable[[str], None] | None = None, max_inputs: int = 2000) -> list[Row]:
-    global _BASES, CLEAN_S_PER_BYTE
-    if not _BASES:
-        _BASES = load_bases()
+    global CLEAN_S_PER_BYTE
+    ensure_bases()
     t0 = time.perf_counter()
     read_records(BUSY_TLOG)
     CLEAN_S_PER_BYTE = (time.perf_counter() - t0) / BUSY_TLOG.stat().st_size
@@ -931,6 +1007,7 @@ def _one(dog: Watchdog, row: Row, kind: Kind, seed: int, index: int, events: boo
             row.seconds += out.seconds
             row.lost += out.lost
             row.extra += out.extra
+            row.phantoms += out.phantoms
             row.sock_drops += out.sock_drops
             row.refused += bool(out.refused)
             row.crashes += out.link_errors > 0
@@ -940,7 +1017,7 @@ def _one(dog: Watchdog, row: Row, kind: Kind, seed: int, index: int, events: boo
                 problem = (f"{out.lost} valid records lost" + (f" (refused: {out.refused})" if out.refused else "")
                            + f"; counters {out.problems}")
             elif out.extra:
-                problem = f"{out.extra} records yielded that are not clean ones; counters {out.problems}"
+                problem = f"{out.extra} valid packets yielded where they do not belong; counters {out.problems}"
         elif tag == "events":
             row.events_checked += 1
             if msg[1]:
@@ -982,7 +1059,8 @@ def _minimise(rows: list[Row], seed: int, repro_dir: Path) -> None:
     """For a tlog kind that lost or added records: one mutation on a 30-record slice that does too."""
     for row in rows:
         kind = row.kind
-        if kind.target != "tlog" or not row.failures or row.hangs or row.crashes or kind.name == "magic_flood":
+        if (kind.target != "tlog" or not (row.lost or row.extra) or row.hangs or row.crashes
+                or kind.name == "magic_flood"):
             continue
         size = (1, 3) if kind.name == "short_stray" else (30, 30)
         want_lost = row.lost > 0
@@ -991,17 +1069,17 @@ def _minimise(rows: list[Row], seed: int, repro_dir: Path) -> None:
             path = repro_dir / "_probe.tlog"
             out = judge_tlog(m, path)
             path.unlink()
-            if (out.lost if want_lost else out.extra):
+            if out.lost if want_lost else out.extra:
                 p = save_repro(kind, seed, t, repro_dir, m, suffix="_min")
                 row.failures.insert(0, f"minimal: {p.name}: {len(m.clean)} clean records, {m.damaged} damaged, "
-                                       f"lost {out.lost}, extra {out.extra}, counters {out.problems}")
+                                       f"lost {out.lost}, misplaced {out.extra}, counters {out.problems}")
                 break
 
 
 # --------------------------------------------------------------------------- output
 
 HEADER = ("| kind | class | target | inputs | packets | damaged | crashes | hangs | valid records lost "
-          "| extra records | events differ / checked | junk µs/B | read s | wall s |")
+          "| misplaced | phantoms | events differ / checked | junk µs/B | read s | wall s |")
 
 
 def format_row(r: Row) -> str:
@@ -1012,20 +1090,21 @@ def format_row(r: Row) -> str:
     cost = r.junk_us_per_byte()
     junk = "-" if cost is None else f"{cost:.2f}"
     return (f"| {k.name} | {'preserving' if k.preserving else 'destructive'} | {k.target} | {r.inputs} | "
-            f"{r.packets:,} | {r.damaged:,} | {r.crashes} | {r.hangs} | {lost} | {r.extra} | {ev} | {junk} | {r.seconds:.1f} "
+            f"{r.packets:,} | {r.damaged:,} | {r.crashes} | {r.hangs} | {lost} | {r.extra} | {r.phantoms} | {ev} | {junk} | {r.seconds:.1f} "
             f"| {r.wall_s:.1f} |")
 
 
 def table(rows: Sequence[Row]) -> str:
-    lines = [HEADER, "|" + "---|" * 14]
+    lines = [HEADER, "|" + "---|" * 15]
     lines += [format_row(r) for r in rows]
     tot = Row(Kind("**total**", "", True, "", ""))
     for r in rows:
-        for f in ("inputs", "packets", "damaged", "crashes", "hangs", "lost", "extra", "refused", "sock_drops",
+        for f in ("inputs", "packets", "damaged", "crashes", "hangs", "lost", "extra", "phantoms", "refused",
+                  "sock_drops",
                   "events_checked", "events_differ", "seconds", "wall_s"):
             setattr(tot, f, getattr(tot, f) + getattr(r, f))
     lines.append(f"| **total** | | | {tot.inputs} | {tot.packets:,} | {tot.damaged:,} | {tot.crashes} | {tot.hangs} "
-                 f"| {tot.lost} | {tot.extra} | {tot.events_differ} / {tot.events_checked} | | {tot.seconds:.1f} "
+                 f"| {tot.lost} | {tot.extra} | {tot.phantoms} | {tot.events_differ} / {tot.events_checked} | | {tot.seconds:.1f} "
                  f"| {tot.wall_s:.1f} |")
     return "\n".join(lines)
 
@@ -1036,7 +1115,7 @@ def write_findings(rows: Sequence[Row], path: Path, repro_dir: Path | None) -> N
         if r.failures:
             area = "adapters/tlog.py (reader)" if r.kind.target == "tlog" else "adapters/framing.py, adapters/links.py"
             lines.append(f"- {r.kind.target} `{r.kind.name}` [{area}] ({r.kind.doc}): {len(r.failures)} of {r.inputs} "
-                         f"inputs fail; lost {r.lost}, extra {r.extra}, crashes {r.crashes}, hangs {r.hangs}, "
+                         f"inputs fail; lost {r.lost}, misplaced {r.extra}, crashes {r.crashes}, hangs {r.hangs}, "
                          f"events differ {r.events_differ}/{r.events_checked}. {r.failures[0]}")
     if len(lines) == 2:
         lines.append("- none: every kind passed")

@@ -47,14 +47,12 @@ def test_kind_costs_no_valid_record(rows: dict[str, Any], name: str) -> None:
     assert row.crashes == 0, detail
     assert row.hangs == 0, detail
     assert row.lost == 0, detail
+    assert row.extra == 0, detail  # no valid packet where it does not belong (a far-stamped record kept)
     assert row.events_differ == 0, detail
-    if row.kind.preserving:
-        assert row.extra == 0, detail  # nothing but the clean records comes out
 
 
 def test_same_seed_same_inputs() -> None:
-    if not fuzz._BASES:
-        fuzz._BASES = fuzz.load_bases()
+    fuzz.ensure_bases()
     for kind in fuzz.KINDS.values():
         a, b = fuzz.mutate(kind, 5, 3), fuzz.mutate(kind, 5, 3)
         assert (a.data, a.units, a.clean) == (b.data, b.units, b.clean), kind.name
@@ -66,13 +64,12 @@ def test_same_seed_same_inputs() -> None:
 
 def test_the_judge_sees_a_lost_record(tmp_path: Path) -> None:
     """A file missing one clean record, and one with a record of its own, are caught."""
-    if not fuzz._BASES:
-        fuzz._BASES = fuzz.load_bases()
-    base = fuzz._BASES[0]
+    base = fuzz.ensure_bases()[0]
     clean = list(base.records[:50])
     m = fuzz.Mutated("t", 0, base.name, base.config_text, 50, clean, data=b"".join(clean[:20] + clean[21:]))
     out = fuzz.judge_tlog(m, tmp_path / "x.tlog")
     assert (out.lost, out.extra) == (1, 0)
+    m.valid = {r[8:] for r in clean}
     m.data = b"".join([*clean[:20], fuzz.restamp(clean[20], fuzz.ts_of(clean[20]) + 1), *clean[20:]])
     out = fuzz.judge_tlog(m, tmp_path / "x.tlog")
-    assert (out.lost, out.extra) == (0, 1)
+    assert (out.lost, out.extra, out.phantoms) == (0, 1, 0)
