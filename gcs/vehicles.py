@@ -7,7 +7,9 @@ vehicle", "may we command it", "where is it going" asks here.
 
 * **Is it a vehicle?** :func:`is_vehicle_heartbeat` is the one rule: a HEARTBEAT from
   an autopilot (not MAV_AUTOPILOT_INVALID) of a type that flies (not a ground station,
-  gimbal, ADS-B receiver or onboard computer), from a component other than a gimbal.
+  gimbal, ADS-B receiver or onboard computer), from a component that can be an autopilot:
+  1-99 (MAV_COMP_ID_AUTOPILOT1 and the user ids), never 0 (the broadcast id: no packet comes
+  from it) nor 100 and above (cameras, servos, gimbals, ground stations, bridges, ...).
   A heartbeat that fails it never replaces one that passed.
 * **Limits**, in SI: ArduPilot WPNAV_SPEED (cm/s) and WPNAV_ACCEL (cm/s²); PX4
   MPC_XY_VEL_MAX (m/s) and MPC_ACC_HOR (m/s²).
@@ -38,7 +40,7 @@ MAV_TYPE_GCS = 6
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_TYPE_GIMBAL = 26
 MAV_TYPE_ADSB = 27
-MAV_COMP_ID_GIMBAL = 154
+MAX_AUTOPILOT_COMPID = 99  # MAV_COMP_ID_USER75; 100 (MAV_COMP_ID_CAMERA) and above name other components
 _NOT_VEHICLE_TYPES = frozenset({MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER, MAV_TYPE_GIMBAL, MAV_TYPE_ADSB})
 
 # parameter name -> (limit field, scale to SI)
@@ -57,7 +59,7 @@ LIMIT_PARAMS: dict[Autopilot, tuple[str, ...]] = {
 def is_vehicle_heartbeat(vehicle_type: int, autopilot: int, compid: int) -> bool:
     """The one rule for "this HEARTBEAT is a vehicle's autopilot" (see the module docstring)."""
     return autopilot != MAV_AUTOPILOT_INVALID and vehicle_type not in _NOT_VEHICLE_TYPES \
-        and compid != MAV_COMP_ID_GIMBAL
+        and 1 <= compid <= MAX_AUTOPILOT_COMPID
 
 
 def autopilot_family(autopilot: int) -> Autopilot:
