@@ -29,6 +29,7 @@ import contextlib
 import errno
 import importlib
 import logging
+import math
 import os
 import queue
 import re
@@ -52,6 +53,7 @@ from gcs.vehicles import LIMIT_PARAMS, autopilot_family, is_vehicle_heartbeat
 _log = logging.getLogger("gcs.links")
 
 _READ_SIZE = 65536
+_DRAIN_DATAGRAMS = 64  # datagrams read per wake-up, at most (then the link ticks again)
 
 
 # --------------------------------------------------------------------------- URLs
@@ -94,6 +96,8 @@ def parse_link_url(url: str, baud: int = 57600) -> LinkAddress:
 # --------------------------------------------------------------------------- framing
 
 GCS_SYSID, GCS_COMPID = 255, 190  # gcs's own MAVLink ids on its links (MAV_COMP_ID_MISSIONPLANNER)
+MAVSDK_SYSID, MAVSDK_COMPID = 245, 190  # its MAVSDK instance's (the PX4 uplink)
+OWN_SYSTEMS = frozenset({GCS_SYSID, MAVSDK_SYSID})  # systems gcs never addresses: they are gcs
 
 
 def tlog_time(time_s: float) -> float:
@@ -139,8 +143,21 @@ class _Transport:
     def read(self) -> bytes:
         raise NotImplementedError
 
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes, target: int | None = None) -> int:
+        """Write one packet (to the peers that carry system ``target``, on udpin); the datagrams written."""
         raise NotImplementedError
+
+    def destinations(self, target: int | None) -> int:
+        """How many datagrams a packet for ``target`` (None: untargeted) would cost now."""
+        return 1 if self.can_send else 0
+
+    def heard(self, sysids: set[int], rank: int, now_s: float) -> tuple[bool, bool]:
+        """The last read held valid packets from ``sysids``: (its sender is a peer, it is a new one)."""
+        return True, False
+
+    def expire(self, now_s: float, timeout_s: float) -> list[Any]:
+        """Forget the peers silent for ``timeout_s``; those forgotten."""
+        return []
 
     def close(self) -> None:
         if self._sock is not None:
@@ -154,20 +171,43 @@ class _Transport:
         return family, socket.getaddrinfo(self.addr.host, self.addr.port, family, kind)[0][4]
 
 
+@dataclass(slots=True)
+class _Peer:
+    """A udpin peer: an address that sent at least one valid MAVLink packet."""
+
+    addr: Any
+    last_heard_s: float  # time.monotonic()
+    rank: int  # PEER_OTHER, PEER_AUTOPILOT or PEER_FLEET: who is kept when the table is full
+
+
+PEER_OTHER, PEER_AUTOPILOT, PEER_FLEET = 0, 1, 2
+
+
 class _Udp(_Transport):
-    """``udpin`` binds and sends to every peer it has heard from; ``udpout`` sends to
-    its destination and reads whatever comes back."""
+    """``udpin`` binds and sends to the peers it has heard valid MAVLink from (at most ``max_peers``,
+    each forgotten after ``peer_timeout_s`` of silence); a packet addressed to a system goes only to
+    the peers that system was heard from.  ``udpout`` sends to its destination and reads whatever
+    comes back."""
 
     datagrams = True
 
     def __init__(self, addr: LinkAddress, connect_timeout_s: float, write_timeout_s: float) -> None:
         super().__init__(addr, connect_timeout_s, write_timeout_s)
         self._listen = addr.scheme == "udpin"
-        self._peers: list[Any] = []
+        self.max_peers = 16
+        self.receive_buffer_bytes = 0  # SO_RCVBUF as the kernel granted it
+        self._dest: Any = None  # udpout's destination
+        self._peers: dict[Any, _Peer] = {}  # udpin: address -> peer
+        self._routes: dict[int, dict[Any, None]] = {}  # udpin: sysid -> the peers it was heard from
+        self.source: Any = None  # the sender of the last datagram read
 
     @property
     def can_send(self) -> bool:
-        return self.is_open and bool(self._peers)
+        return self.is_open and (self._dest is not None or bool(self._peers))
+
+    @property
+    def peers(self) -> list[Any]:
+        return [self._dest] if self._dest is not None else list(self._peers)
 
     def open(self, wait_writable: Callable[[socket.socket, float], bool]) -> None:
         family, sockaddr = self._resolve(socket.SOCK_DGRAM)
@@ -179,26 +219,92 @@ class _Udp(_Transport):
             sock.close()
             raise
         sock.setblocking(False)
+        self.receive_buffer_bytes = _enlarge_receive_buffer(sock)
         self._sock = sock
-        self._peers = [] if self._listen else [sockaddr]
+        self._peers.clear()
+        self._routes.clear()
+        self._dest = None if self._listen else sockaddr
         self.connections += 1
 
     def read(self) -> bytes:
         assert self._sock is not None
         try:
-            data, peer = self._sock.recvfrom(_READ_SIZE)
+            data, self.source = self._sock.recvfrom(_READ_SIZE)
         except (BlockingIOError, ConnectionRefusedError):
             return b""
-        if self._listen and peer not in self._peers:
-            _log.info("link udpin:%s:%d: new peer %s", self.addr.host, self.addr.port, peer)
-            self._peers.append(peer)
-            self.connections += 1  # perhaps a vehicle that restarted: greet it, ask it again
         return data
 
-    def write(self, data: bytes) -> None:
+    def heard(self, sysids: set[int], rank: int, now_s: float) -> tuple[bool, bool]:
+        if not self._listen:
+            return True, False
+        addr = self.source
+        peer = self._peers.get(addr)
+        new = peer is None
+        if peer is None:
+            if len(self._peers) >= self.max_peers:
+                # full: a peer that heartbeats as an autopilot (of the fleet) displaces the quietest lesser one
+                victim = min(self._peers.values(), key=lambda p: (p.rank, p.last_heard_s))
+                if victim.rank >= rank:
+                    return False, False
+                self._forget(victim.addr)
+            peer = self._peers[addr] = _Peer(addr, now_s, rank)
+        peer.last_heard_s = now_s
+        peer.rank = max(peer.rank, rank)
+        for sysid in sysids:
+            self._routes.setdefault(sysid, {})[addr] = None
+        return True, new
+
+    def expire(self, now_s: float, timeout_s: float) -> list[Any]:
+        silent = [p.addr for p in self._peers.values() if now_s - p.last_heard_s > timeout_s]
+        for addr in silent:
+            self._forget(addr)
+        return silent
+
+    def _forget(self, addr: Any) -> None:
+        del self._peers[addr]
+        for sysid in [s for s, peers in self._routes.items() if addr in peers]:
+            del self._routes[sysid][addr]
+            if not self._routes[sysid]:
+                del self._routes[sysid]
+
+    def _dests(self, target: int | None) -> list[Any]:
+        if self._dest is not None:
+            return [self._dest]
+        if target is None:
+            return list(self._peers)
+        return list(self._routes.get(target, ()))
+
+    def destinations(self, target: int | None) -> int:
+        return len(self._dests(target)) if self.is_open else 0
+
+    def write(self, data: bytes, target: int | None = None) -> int:
         assert self._sock is not None
-        for peer in self._peers:
-            self._sock.sendto(data, peer)
+        dests = self._dests(target)
+        for dest in dests:
+            self._sock.sendto(data, dest)
+        return len(dests)
+
+    def write_to(self, data: bytes, addr: Any) -> int:
+        assert self._sock is not None
+        self._sock.sendto(data, addr)
+        return 1
+
+
+UDP_RECEIVE_BUFFER_BYTES = 4 << 20  # asked for: a burst of junk must not overflow the kernel's buffer
+
+
+def _enlarge_receive_buffer(sock: socket.socket) -> int:
+    """Ask for a UDP receive buffer of ``UDP_RECEIVE_BUFFER_BYTES`` (SO_RCVBUFFORCE if allowed, else
+    SO_RCVBUF, which the kernel caps at net.core.rmem_max); what the kernel granted."""
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, UDP_RECEIVE_BUFFER_BYTES)
+            break
+        except OSError:
+            continue
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
 class _TcpClient(_Transport):
@@ -231,9 +337,10 @@ class _TcpClient(_Transport):
             raise ConnectionError("connection closed by the peer")
         return data
 
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes, target: int | None = None) -> int:
         assert self._sock is not None
         self._sock.sendall(data)
+        return 1
 
 
 class _TcpServer(_Transport):
@@ -287,9 +394,10 @@ class _TcpServer(_Transport):
             self._drop_client()
         return data
 
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes, target: int | None = None) -> int:
         assert self._client is not None
         self._client.sendall(data)
+        return 1
 
     def _drop_client(self) -> None:
         if self._client is not None:
@@ -324,8 +432,9 @@ class _Serial(_Transport):
         # after select() said readable: no data at all means the device went away (pyserial raises)
         return bytes(self._port.read(max(1, self._port.in_waiting)))
 
-    def write(self, data: bytes) -> None:
+    def write(self, data: bytes, target: int | None = None) -> int:
         self._port.write(data)
+        return 1
 
     def close(self) -> None:
         if self._port is not None:
@@ -354,14 +463,88 @@ class _Streams:
     """What was asked of one autopilot, and whether it answers."""
 
     compid: int
-    requests: int = 0
+    fleet: bool
+    last_heartbeat_s: float  # time.monotonic()
+    requests: int = 0  # rounds of stream requests sent since its last position
     last_request_s: float = 0.0  # time.monotonic()
     last_position_s: float | None = None
     gave_up: bool = False
+    due: bool = True  # a round of stream requests waits for the request budget
+    limits_due: bool = False  # its limit parameters wait to be read
+    autopilot: int = 0  # MAV_AUTOPILOT of its heartbeat
 
 
 def _is_autopilot(msg: Any) -> bool:
     return is_vehicle_heartbeat(msg.type, msg.autopilot, msg.get_srcComponent())
+
+
+def target_refusal(sysid: int, compid: int | None, own_systems: frozenset[int] = OWN_SYSTEMS) -> str | None:
+    """Why nothing may be addressed to system ``sysid``, component ``compid`` (None: the message names
+    no component); None if the ids themselves may be addressed.  The broadcast ids (system 0,
+    component 0) reach everyone on a link; ``own_systems`` are gcs's own (its links' and its MAVSDK
+    instance's)."""
+    if sysid == 0:
+        return "system 0 is the broadcast id"
+    if compid == 0:
+        return "component 0 is the broadcast id"
+    if sysid in own_systems:
+        return f"system {sysid} is gcs's own"
+    return None
+
+
+class _TokenBucket:
+    """At most ``rate_per_s`` on average, in bursts of at most ``rate_per_s`` (one second's worth)."""
+
+    def __init__(self, rate_per_s: float) -> None:
+        self.rate_per_s = rate_per_s
+        self.capacity = max(1.0, rate_per_s)
+        self._tokens = self.capacity
+        self._at_s: float | None = None
+
+    def take(self, cost: float, now_s: float) -> bool:
+        """Spend ``cost`` if it is there (or the bucket is full: one burst may overdraw it)."""
+        if self._at_s is not None:
+            self._tokens = min(self.capacity, self._tokens + (now_s - self._at_s) * self.rate_per_s)
+        self._at_s = now_s
+        if self._tokens < cost and self._tokens < self.capacity:
+            return False
+        self._tokens -= cost
+        return True
+
+    def wait_s(self, cost: float) -> float:
+        """How long until ``cost`` (capped at a full bucket) will be there."""
+        return max(0.0, (min(cost, self.capacity) - self._tokens) / self.rate_per_s)
+
+
+class _LogLimiter:
+    """A log line per event, at most ``burst`` per ``window_s``; beyond that, one summary line per window."""
+
+    def __init__(self, logger: logging.Logger, level: int, what: str, burst: int = 5, window_s: float = 10.0) -> None:
+        self._logger, self._level, self._what = logger, level, what
+        self._burst, self._window_s = burst, window_s
+        self._window_end_s = -math.inf
+        self._logged = 0
+        self.suppressed = 0  # in the current window
+        self.total = 0
+
+    def __call__(self, now_s: float, fmt: str, *args: Any) -> None:
+        self.flush(now_s)
+        self.total += 1
+        if self._logged < self._burst:
+            self._logged += 1
+            self._logger.log(self._level, fmt, *args)
+        else:
+            self.suppressed += 1
+
+    def flush(self, now_s: float) -> None:
+        """Close the window if it is over: the summary of the lines it did not log."""
+        if now_s < self._window_end_s:
+            return
+        if self.suppressed:
+            self._logger.log(self._level, "%s: %d more in the last %.0f s, not logged (%d in all)", self._what,
+                             self.suppressed, self._window_s, self.total)
+        self._window_end_s = now_s + self._window_s
+        self._logged = self.suppressed = 0
 
 
 class MavlinkLink:
@@ -370,6 +553,10 @@ class MavlinkLink:
     Times that schedule the link itself (heartbeats, backoff, stream retries) are on
     ``time.monotonic``; every timestamp handed out (packets received and sent) is from
     the injected ``clock``.  A URL that is not a link raises :class:`LinkError` here.
+
+    What it sends, and to whom, is bounded (see docs/links.md, "What gcs sends"): every message
+    that names a target goes only to a system and component that heartbeated as a vehicle's
+    autopilot on this link (:meth:`refusal`), never to a broadcast id or gcs's own.
     """
 
     def __init__(self, url: str, sink: Callable[[LinkPacket], None], clock: Clock, counters: Counters, *,
@@ -389,13 +576,15 @@ class MavlinkLink:
         self.mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         if signing_key is not None:
             sign_outgoing(self.mav, signing_key, link_id)
-        self.vehicles: dict[int, int] = {}  # sysid -> compid of the autopilots heard here
+        self.vehicles: dict[int, int] = {}  # sysid -> compid of the autopilots heard here (and addressable)
         self.received = 0
-        self.sent = 0
+        self.sent = 0  # messages sent
+        self.datagrams_sent = 0  # writes: a udpin message to several peers is several
         self._sink = sink
         self._clock = clock
         self._counters = counters
         self._on_sent = on_sent
+        self._own_systems = OWN_SYSTEMS | {source_system}
         stream_us, target_us = float(round(stream_interval_s * 1e6)), float(round(target_interval_s * 1e6))
         self._intervals_us = ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, stream_us),
                               (mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE, stream_us),
@@ -407,21 +596,27 @@ class MavlinkLink:
         self._heartbeat_period_s = heartbeat_period_s
         self._stream_retry_s = stream_retry_s
         self._stream_requests_max = stream_requests_max
-        self._peer_timeout_s = peer_timeout_s  # TODO(links helper): forget silent udpin peers
-        self._max_peers = max_peers
+        self._peer_timeout_s = peer_timeout_s  # a silent udpin peer, or a silent vehicle, is forgotten
         self._max_vehicles = max_vehicles
-        self._max_requests_per_s = max_requests_per_s
+        self._budget = _TokenBucket(max_requests_per_s)
         self._transport = _TRANSPORTS[self.address.scheme](self.address, connect_timeout_s, write_timeout_s)
+        if isinstance(self._transport, _Udp):
+            self._transport.max_peers = max_peers
         self._framer = MavlinkFramer(self._bad_data)
         self._streams: dict[int, _Streams] = {}
+        self._ignored: dict[int, float] = {}  # sysid given up on and replaced -> last heard (time.monotonic())
         self._send_lock = threading.Lock()
         self._stopping = threading.Event()
         self._drop = False  # set by a failed send: the link's thread reopens the connection
         self._connection = 0  # the transport's connection count last seen
         self._next_tick_s = 0.0  # time.monotonic() of the next heartbeat
+        self._next_request_s = math.inf  # time.monotonic() when a waiting request may go
         self._thread: threading.Thread | None = None
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
+        self._log_peers = _LogLimiter(_log, logging.INFO, f"link {self.name}: peer changes")
+        self._log_asks = _LogLimiter(_log, logging.INFO, f"link {self.name}: stream requests")
+        self._log_quiet = _LogLimiter(_log, logging.WARNING, f"link {self.name}: vehicles that sent no position")
 
     # ------------------------------------------------------------------ public
 
@@ -434,6 +629,30 @@ class MavlinkLink:
     def local_address(self) -> tuple[Any, ...] | None:
         """The local socket address (e.g. the port a ``udpin:HOST:0`` link bound)."""
         return self._transport.local_address
+
+    @property
+    def peers(self) -> list[Any]:
+        """The addresses a UDP link sends to (udpin: its current peers; udpout: its destination)."""
+        return self._transport.peers if isinstance(self._transport, _Udp) else []
+
+    @property
+    def receive_buffer_bytes(self) -> int:
+        """A UDP link's SO_RCVBUF as the kernel granted it (0: not UDP, or not open)."""
+        return self._transport.receive_buffer_bytes if isinstance(self._transport, _Udp) else 0
+
+    def refusal(self, sysid: int, compid: int | None) -> str | None:
+        """Why this link must not send a message addressed to ``sysid``/``compid`` (None: it may).
+        The one rule for every targeted message sent here: the ids are not broadcast or gcs's own
+        (:func:`target_refusal`), and they are an autopilot that heartbeated as a vehicle on this link."""
+        why = target_refusal(sysid, compid, self._own_systems)
+        if why is not None:
+            return why
+        known = self.vehicles.get(sysid)
+        if known is None:
+            return f"system {sysid} has not heartbeated as a vehicle's autopilot on this link"
+        if compid is not None and compid != known:
+            return f"component {compid} of system {sysid} is not its autopilot (component {known})"
+        return None
 
     def start(self) -> MavlinkLink:
         if self._thread is not None:
@@ -460,6 +679,9 @@ class MavlinkLink:
         with self._send_lock:
             self._transport.close()
         self._close_wake()
+        now_s = time.monotonic() + 3600.0  # every window is over: say what was not logged
+        for limiter in (self._log_peers, self._log_asks, self._log_quiet):
+            limiter.flush(now_s)
 
     def _close_wake(self) -> None:
         for sock in (self._wake_r, self._wake_w):
@@ -476,22 +698,41 @@ class MavlinkLink:
 
     def send(self, msg: Any) -> None:
         """Pack ``msg`` with this link's ids and sequence, write it, and hand the packet
-        to ``on_sent``.  Thread-safe.  :class:`LinkError` if it cannot be written."""
+        to ``on_sent``.  Thread-safe.  :class:`LinkError` if it cannot be written, or if it names
+        a target this link must not address (:meth:`refusal`; counted as ``link_refused_target``)."""
+        self._send(msg)
+
+    def _send(self, msg: Any, to: Any = None) -> int:
+        """:meth:`send`; ``to``: this one udpin peer only.  The datagrams written."""
         operation = f"sending {msg.get_type()} on link {self.name}"
+        target = getattr(msg, "target_system", None)
+        if target is not None:
+            why = self.refusal(target, getattr(msg, "target_component", None))
+            if why is not None:
+                self._counters.problem("link_refused_target", f"{self.name}: {msg.get_type()} to system {target} "
+                                       f"component {getattr(msg, 'target_component', '-')} not sent: {why}")
+                raise LinkError(operation, f"refused: {why}")
         with self._send_lock:
             if not self.connected:
                 raise LinkError(operation, "not connected")
             packet = bytes(msg.pack(self.mav))
             self.mav.seq = (self.mav.seq + 1) % 256
             try:
-                self._transport.write(packet)
+                if to is not None and isinstance(self._transport, _Udp):
+                    written = self._transport.write_to(packet, to)
+                else:
+                    written = self._transport.write(packet, target)
             except OSError as exc:
                 self._drop = not self._transport.datagrams
                 self._wake()
                 raise LinkError(operation, str(exc)) from exc
+            if written == 0:
+                raise LinkError(operation, f"no peer carries system {target}")
             self.sent += 1
+            self.datagrams_sent += written
             if self._on_sent is not None:
                 self._on_sent(self._clock.now_s(), packet)
+            return written
 
     # ------------------------------------------------------------------ the link's thread
 
@@ -520,13 +761,16 @@ class MavlinkLink:
                 self._wait(None, initial_s)
 
     def _serve(self) -> None:
-        """One turn of an open link: greet a new connection, tick, read what came."""
+        """One turn of an open link: greet a new connection, tick, send waiting requests, read what came."""
         self._check_connection()
         now_s = time.monotonic()
         if now_s >= self._next_tick_s:
             self._tick(now_s)
             self._next_tick_s = now_s + self._heartbeat_period_s
-        if self._wait(self._transport.fileno(), self._next_tick_s - now_s):
+        if now_s >= self._next_request_s:
+            self._send_requests(now_s)
+        wake_s = min(self._next_tick_s, self._next_request_s)
+        if self._wait(self._transport.fileno(), wake_s - now_s):
             self._read()
         if self._drop:
             self._close("a write failed")
@@ -534,6 +778,11 @@ class MavlinkLink:
     def _open(self) -> None:
         self._transport.open(self._wait_writable)
         self._drop = False
+        if isinstance(self._transport, _Udp):
+            got = self._transport.receive_buffer_bytes
+            _log.info("link %s: UDP receive buffer %d bytes (asked for %d%s)", self.name, got,
+                      UDP_RECEIVE_BUFFER_BYTES, "" if got >= UDP_RECEIVE_BUFFER_BYTES else
+                      "; the kernel caps it at net.core.rmem_max")
 
     def _close(self, why: str) -> None:
         _log.warning("link %s: %s; reconnecting", self.name, why)
@@ -560,22 +809,55 @@ class MavlinkLink:
                 self._wake_w.send(b"\0")
 
     def _read(self) -> None:
-        try:
-            data = self._transport.read()
-        except OSError as exc:
-            self._close(str(exc) or type(exc).__name__)
-            return
-        self._check_connection()  # before what the new peer said
-        if not data:
-            return
+        """What came: on UDP, up to ``_DRAIN_DATAGRAMS`` datagrams that are waiting."""
+        for _ in range(_DRAIN_DATAGRAMS if self._transport.datagrams else 1):
+            try:
+                data = self._transport.read()
+            except OSError as exc:
+                self._close(str(exc) or type(exc).__name__)
+                return
+            self._check_connection()  # before what the new connection said
+            if not data:
+                return
+            self._take(data)
+
+    def _take(self, data: bytes) -> None:
+        msgs = self._framer.feed(data, datagram=self._transport.datagrams)
+        if not msgs:
+            return  # junk makes nobody a peer
+        now_s = time.monotonic()
+        rank = PEER_OTHER
+        for msg in msgs:
+            if msg.get_type() == "HEARTBEAT" and _is_autopilot(msg):
+                rank = max(rank, PEER_FLEET if msg.get_srcSystem() in self._limits_for else PEER_AUTOPILOT)
+        accepted, new_peer = self._transport.heard({m.get_srcSystem() for m in msgs}, rank, now_s)
+        source = getattr(self._transport, "source", None)
+        if new_peer:
+            self._log_peers(now_s, "link %s: new peer %s", self.name, source)
+            self._greet(source)
+        elif not accepted:
+            self._counters.problem("link_peers_full", f"{self.name}: {source} not added as a peer: the table "
+                                   f"is full ({len(self.peers)} peers, [links] max_peers)")
         time_s = tlog_time(self._clock.now_s())  # as a recording stores it: a replay sees the same times
-        for msg in self._framer.feed(data, datagram=self._transport.datagrams):
+        for msg in msgs:
             self.received += 1
-            self._note(msg)
+            if accepted:
+                self._note(msg, now_s, new_peer)
             try:
                 self._sink(LinkPacket(time_s, self.name, msg, bytes(msg.get_msgbuf())))
             except Exception:  # a bug downstream must not kill the link
                 _log.exception("link %s: the packet sink failed", self.name)
+
+    def _greet(self, peer: Any) -> None:
+        """Our HEARTBEAT to a new udpin peer alone (mavsdk and MAVProxy wait for it)."""
+        try:
+            self._send(self._heartbeat(), to=peer)
+        except LinkError as exc:
+            _log.warning("%s", exc)
+
+    def _heartbeat(self) -> Any:
+        return self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         mavlink.MAV_STATE_ACTIVE)
 
     def _bad_data(self, kind: str, problem: str) -> None:
         self._counters.problem(kind, f"{self.name}: {problem}")
@@ -584,57 +866,137 @@ class MavlinkLink:
         if self._transport.connections != self._connection:
             self._connection = self._transport.connections
             _log.info("link %s: connected", self.name)
-            self._streams.clear()  # a new connection may be a rebooted vehicle: ask again
+            for streams in self._streams.values():  # a new connection may be a rebooted vehicle: ask again
+                self._ask_again(streams)
             self._next_tick_s = time.monotonic()  # and greet it now
 
-    def _note(self, msg: Any) -> None:
+    def _ask_again(self, streams: _Streams) -> None:
+        streams.requests, streams.gave_up, streams.due = 0, False, True
+        self._next_request_s = min(self._next_request_s, time.monotonic())
+
+    def _note(self, msg: Any, now_s: float, new_peer: bool) -> None:
         kind = msg.get_type()
         sysid = msg.get_srcSystem()
         if kind == "HEARTBEAT" and _is_autopilot(msg):
-            compid = msg.get_srcComponent()
-            self.vehicles[sysid] = compid
+            self._autopilot_heartbeat(msg, sysid, msg.get_srcComponent(), now_s, new_peer)
+        elif kind == "GLOBAL_POSITION_INT":
+            self._ignored.pop(sysid, None)  # it answers after all
             streams = self._streams.get(sysid)
-            if streams is None or streams.compid != compid:
-                self._streams[sysid] = streams = _Streams(compid)
-                self._request_streams(sysid, streams, time.monotonic())
-                if sysid in self._limits_for:
-                    self._request_limits(sysid, compid, msg.autopilot)
-        elif kind == "GLOBAL_POSITION_INT" and sysid in self._streams:
-            streams = self._streams[sysid]
-            streams.last_position_s = time.monotonic()
-            streams.requests = 0
-            streams.gave_up = False
+            if streams is not None:
+                streams.last_position_s = now_s
+                streams.requests = 0
+                streams.gave_up = False
+
+    def _autopilot_heartbeat(self, msg: Any, sysid: int, compid: int, now_s: float, new_peer: bool) -> None:
+        """A vehicle's autopilot heartbeated: admit it and ask it for its streams.  The fleet is always
+        admitted; other vehicles while fewer than [links] max_vehicles are known here, or in the place
+        of one that never answered (given up on: it is then ignored until it sends a position or falls
+        silent for ``peer_timeout_s``).  A system
+        has one autopilot: another component that heartbeats as one is ignored."""
+        streams = self._streams.get(sysid)
+        if streams is not None:
+            if streams.compid == compid:
+                streams.last_heartbeat_s = now_s
+                if new_peer:  # heard from a new address: perhaps it restarted; ask it (and only it) again
+                    self._ask_again(streams)
+            else:
+                self._counters.problem("link_second_autopilot", f"{self.name}: system {sysid} component {compid} "
+                                       f"heartbeats as its autopilot, but component {streams.compid} does; ignored")
+            return
+        why = target_refusal(sysid, compid, self._own_systems)
+        if why is not None:
+            self._counters.problem("link_heartbeat_refused", f"{self.name}: a HEARTBEAT of an autopilot from "
+                                   f"system {sysid} component {compid}: {why}; gcs will not address it")
+            return
+        fleet = sysid in self._limits_for
+        if not fleet:
+            if sysid in self._ignored:
+                self._ignored[sysid] = now_s  # ignored until silent for peer_timeout_s (or it sends a position)
+                return
+            others = [(s, st) for s, st in self._streams.items() if not st.fleet]
+            if len(others) >= self._max_vehicles:
+                quiet = [(st.last_request_s, s) for s, st in others if st.gave_up]
+                if not quiet:
+                    self._counters.problem("link_vehicles_full", f"{self.name}: system {sysid} heartbeats as a "
+                                           f"vehicle, but {len(others)} vehicles are known here already ([links] "
+                                           "max_vehicles); gcs will not ask it for its streams")
+                    return
+                _, victim = min(quiet)
+                self._forget_vehicle(victim)
+                self._ignored[victim] = now_s
+                self._counters.count("link_vehicles_replaced")
+        self._streams[sysid] = _Streams(compid, fleet, now_s, limits_due=fleet, autopilot=msg.autopilot)
+        self.vehicles[sysid] = compid
+        self._next_request_s = min(self._next_request_s, now_s)
+
+    def _forget_vehicle(self, sysid: int) -> None:
+        del self._streams[sysid]
+        self.vehicles.pop(sysid, None)
 
     def _tick(self, now_s: float) -> None:
-        """Once a heartbeat period: our HEARTBEAT, and stream requests not yet answered."""
-        self._send_quietly(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
-                                                     0, 0, mavlink.MAV_STATE_ACTIVE))
+        """Once a heartbeat period: our HEARTBEAT, forget what fell silent, and retry stream requests
+        not yet answered."""
+        self._send_quietly(self._heartbeat())
+        for addr in self._transport.expire(now_s, self._peer_timeout_s):
+            self._log_peers(now_s, "link %s: peer %s silent for %.0f s, forgotten", self.name, addr,
+                            self._peer_timeout_s)
+        for sysid in [s for s, t_s in self._ignored.items() if now_s - t_s > self._peer_timeout_s]:
+            del self._ignored[sysid]
+        for sysid in [s for s, st in self._streams.items() if now_s - st.last_heartbeat_s > self._peer_timeout_s]:
+            self._forget_vehicle(sysid)
+            self._log_peers(now_s, "link %s: vehicle %d silent for %.0f s, forgotten", self.name, sysid,
+                            self._peer_timeout_s)
         for sysid, streams in self._streams.items():
             quiet_since_s = max(streams.last_request_s, streams.last_position_s or 0.0)
-            if now_s - quiet_since_s < self._stream_retry_s or streams.gave_up:
+            if streams.due or now_s - quiet_since_s < self._stream_retry_s or streams.gave_up:
                 continue
             if streams.requests < self._stream_requests_max:
-                self._request_streams(sysid, streams, now_s)
+                streams.due = True
+                self._next_request_s = min(self._next_request_s, now_s)
             else:
                 streams.gave_up = True
-                _log.warning("link %s: vehicle %d sent no GLOBAL_POSITION_INT after %d requests",
-                             self.name, sysid, streams.requests)
+                self._log_quiet(now_s, "link %s: vehicle %d sent no GLOBAL_POSITION_INT after %d requests",
+                                self.name, sysid, streams.requests)
+        for limiter in (self._log_peers, self._log_asks, self._log_quiet):
+            limiter.flush(now_s)
 
-    def _request_streams(self, sysid: int, streams: _Streams, now_s: float) -> None:
-        streams.requests += 1
-        streams.last_request_s = now_s
-        _log.info("link %s: asking vehicle %d (component %d) for %s (request %d)", self.name, sysid,
-                  streams.compid, ", ".join(f"{mavlink.mavlink_map[msgid].msgname} every {us:.0f} us"
-                                            for msgid, us in self._intervals_us), streams.requests)
-        for msgid, interval_us in self._intervals_us:
-            self._send_quietly(self.mav.command_long_encode(
-                sysid, streams.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                msgid, interval_us, 0, 0, 0, 0, 0))
+    def _send_requests(self, now_s: float) -> None:
+        """The requests that wait, as far as the budget ([links] max_requests_per_s) allows: the fleet's first,
+        then first requests, then retries (a vehicle that does not answer waits behind one not yet asked)."""
+        self._next_request_s = math.inf
+        waiting = sorted((s for s in self._streams.items() if s[1].due or s[1].limits_due),
+                         key=lambda s: (not s[1].fleet, s[1].requests > 0))  # the fleet, then first requests
+        for sysid, streams in waiting:
+            if not self._transport.can_send:
+                self._next_request_s = now_s + self._heartbeat_period_s  # nobody to hear yet
+                return
+            msgs = (self._stream_requests(sysid, streams) if streams.due else []) + \
+                (self._limit_requests(sysid, streams) if streams.limits_due else [])
+            cost = len(msgs) * self._transport.destinations(sysid)
+            if not self._budget.take(cost, now_s):
+                self._next_request_s = now_s + self._budget.wait_s(cost)
+                return
+            if streams.due:
+                streams.due = False
+                streams.requests += 1
+                streams.last_request_s = now_s
+                self._log_asks(now_s, "link %s: asking vehicle %d (component %d) for %s (request %d)", self.name,
+                               sysid, streams.compid, ", ".join(
+                                   f"{mavlink.mavlink_map[msgid].msgname} every {us:.0f} us"
+                                   for msgid, us in self._intervals_us), streams.requests)
+            streams.limits_due = False
+            for msg in msgs:
+                self._send_quietly(msg)
 
-    def _request_limits(self, sysid: int, compid: int, autopilot: int) -> None:
+    def _stream_requests(self, sysid: int, streams: _Streams) -> list[Any]:
+        return [self.mav.command_long_encode(sysid, streams.compid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                             msgid, interval_us, 0, 0, 0, 0, 0)
+                for msgid, interval_us in self._intervals_us]
+
+    def _limit_requests(self, sysid: int, streams: _Streams) -> list[Any]:
         """PARAM_REQUEST_READ of the parameters that bound what a fleet vehicle can fly."""
-        for name in LIMIT_PARAMS.get(autopilot_family(autopilot), ()):
-            self._send_quietly(self.mav.param_request_read_encode(sysid, compid, name.encode(), -1))
+        return [self.mav.param_request_read_encode(sysid, streams.compid, name.encode(), -1)
+                for name in LIMIT_PARAMS.get(autopilot_family(streams.autopilot), ())]
 
     def _send_quietly(self, msg: Any) -> None:
         """Send from the link's own thread: nobody to hear yet is not an error."""
@@ -717,11 +1079,15 @@ class LinkSet:
             return None
 
     def link_for(self, sysid: int) -> MavlinkLink | None:
-        """The link system ``sysid`` was last heard on."""
+        """The link system ``sysid`` was last heard on, among those it heartbeated on as a vehicle's
+        autopilot (the only links that will address it)."""
         return self._last_link.get(sysid)
 
     def _deliver(self, packet: LinkPacket) -> None:  # on the link's own thread
-        self._last_link[packet.msg.get_srcSystem()] = self._by_name[packet.link]
+        link = self._by_name[packet.link]
+        sysid = packet.msg.get_srcSystem()
+        if sysid in link.vehicles:
+            self._last_link[sysid] = link
         for listener in self._listeners:
             try:
                 listener(packet)

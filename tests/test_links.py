@@ -410,8 +410,18 @@ def test_link_for_follows_the_link_a_vehicle_was_last_heard_on() -> None:
             wait_until(lambda: links.link_for(1) is a and links.link_for(2) is b, "both heartbeats")
             assert a.vehicles == {1: 1} and b.vehicles == {2: 1} and links.link_for(3) is None
             assert b.local_address is not None
+            # a position alone does not make b a link that will address vehicle 1: only a heartbeat does
             sock.sendto(position(v1, 5), b.local_address)
+            got: list[LinkPacket] = []
+            links.add_listener(got.append)
+            sock.sendto(position(v1, 6), b.local_address)
+            wait_until(lambda: any(p.link == b.name and p.msg.get_type() == "GLOBAL_POSITION_INT" for p in got),
+                       "vehicle 1's position on the second link")
+            assert links.link_for(1) is a
+            sock.sendto(heartbeat(v1), b.local_address)
             wait_until(lambda: links.link_for(1) is b, "vehicle 1 heard on the second link")
+            sock.sendto(position(v1, 7), a.local_address)
+            wait_until(lambda: links.link_for(1) is a, "vehicle 1 heard on the first link again")
 
 
 def test_the_same_link_twice_is_an_error() -> None:
