@@ -290,18 +290,21 @@ def crc_ok(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np
         p, length, span, msgid = p[whole], length[whole], span[whole], msgid[whole]
     if len(p) == 0:
         return result
-    if len(p) < 20 + (int(p[-1]) - int(p[0])) // 60:  # sparse: one C CRC call each
-        result[whole] = [packet_status(buf, q)[0] == OK for q in p.tolist()]
-        return result
-    t = _tables()
     last = p + 1 + span  # where the CRC is
-    lo = int(p[0])
-    s = _prefix_crc(a[lo:int(last.max())])
-    init = s[p + 1 - lo] ^ 0xFFFF
-    k = span * 256
-    reg = t.zlo[k + (init & 0xFF)] ^ t.zhi[k + (init >> 8)] ^ s[last - lo]
-    reg = (reg >> 8) ^ t.crc[(reg ^ t.extra[msgid]) & 0xFF]
-    result[whole] = reg == (a[last].astype(np.int64) | a[last + 1].astype(np.int64) << 8)
+    stored = a[last].astype(np.int64) | a[last + 1].astype(np.int64) << 8
+    t = _tables()
+    if len(p) < 80 + (int(p[-1]) - int(p[0])) // 25:  # not too dense: one C CRC call each is cheaper
+        view, crc16 = memoryview(buf), _crc16
+        reg = np.array([crc16(view[q:e], None) for q, e in zip((p + 1).tolist(), last.tolist(), strict=True)],
+                       dtype=np.int64)
+    else:
+        lo = int(p[0])
+        s = _prefix_crc(a[lo:int(last.max())])
+        init = s[p + 1 - lo] ^ 0xFFFF
+        k = span * 256
+        reg = t.zlo[k + (init & 0xFF)] ^ t.zhi[k + (init >> 8)] ^ s[last - lo]
+    reg = (reg >> 8) ^ t.crc[(reg ^ t.extra[msgid]) & 0xFF]  # then the CRC_EXTRA byte
+    result[whole] = reg == stored
     return result
 
 

@@ -331,3 +331,28 @@ def test_the_tables_are_the_dialects() -> None:
     gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
     assert t.extra[gpi] == mavlink.MAVLink_global_position_int_message.crc_extra
     assert np.flatnonzero(t.v1_len_ok.reshape(256, 256)[gpi]).tolist() == list(range(1, 29))
+
+
+@pytest.mark.parametrize("size", [0, 1, 2, 15, 16, 17, 1400, 5000, 20_000, 70_000])
+def test_the_prefix_crcs_are_the_crcs_of_every_prefix(size: int) -> None:
+    data = random.Random(size).randbytes(size)
+    prefix = framing._prefix_crc(np.frombuffer(data, dtype=np.uint8))
+    assert len(prefix) == size + 1
+    ends = sorted({0, size, *random.Random(1).sample(range(size + 1), min(size + 1, 300))})
+    assert [int(prefix[i]) for i in ends] == [framing._crc16(data[:i], 0) if i else 0 for i in ends]
+
+
+def test_candidates_one_in_two_bytes_take_the_vectorised_crc_path_and_agree() -> None:
+    # 0xFE 0x01 repeated is a MAVLink 1 SYS_STATUS header at every other byte: the densest
+    # plausible headers there are; valid packets among them must be found all the same
+    mav = sender()
+    buf = b"".join(b"\xfe\x01" * 150 + position(mav, n, v1=n % 2 == 1) for n in range(30))
+    cands = header_candidates(buf, 0, len(buf))
+    assert len(cands) > 80 + len(buf) // 25  # over crc_ok's threshold for its prefix-CRC path
+    want = [p for p in cands.tolist() if packet_status(buf, p)[0] == OK]
+    assert len(want) >= 30
+    assert cands[crc_ok(buf, cands)].tolist() == want
+    counters = Counters()
+    got = MavlinkFramer(counters.problem).feed(buf, datagram=True)
+    assert [m.time_boot_ms for m in got] == list(range(30))
+    assert counters.total() == 30
