@@ -28,13 +28,14 @@ Rules (see ``docs/tracks.md``):
   and sentinel checks are the adapters' job.)
 * Auto origin (station lat/lon unset): reports are HELD, not lost, until
   ``station.auto_origin_reports`` of them lie within ``input.max_range_m`` of one of
-  them (the earliest such report, in arrival order: deterministic, so a replay
-  reproduces it).  That report's lat/lon becomes the origin (logged, with how many
-  agreed and how many were out of range), then every held report is ingested in
-  arrival order under the rules above.  One vehicle reporting that many times agrees
-  with itself.  At most ``HOLD_MAX_REPORTS`` are held: when full, the held report
-  that agrees with the fewest others (the oldest among them) is let go,
-  ``origin_hold_full``.
+  them (the earliest such report, in arrival order).  The medoid of that agreeing
+  group (the member with the least sum of distances to the others; the earliest on a
+  tie) becomes the origin, at the station's altitude: deterministic, so a replay
+  reproduces it.  It is logged, with how many agreed and how many were out of range;
+  then every held report is ingested in arrival order under the rules above.  One
+  vehicle reporting that many times agrees with itself.  At most ``HOLD_MAX_REPORTS``
+  are held: when full, the held report that agrees with the fewest others (the oldest
+  among them) is let go, ``origin_hold_full``.
 * At most ``max_tracks`` tracks (``MAX_TRACKS``): a report that would start one more
   is refused, ``track_limit``; tracks already held keep being updated, and MAVLink
   systems (``sys:*``, at most 256, the fleet among them) are always admitted.
@@ -167,8 +168,21 @@ class _OriginVote:
         agreed = np.flatnonzero(self._votes[:n + 1] >= self.needed)
         return (int(agreed[0]) if agreed.size else None), evicted
 
-    def votes(self, k: int) -> int:
-        return int(self._votes[k])
+    def origin(self, centre: int) -> tuple[int, int, int]:
+        """(origin, agreeing, in range of it): the medoid of the reports within range of ``centre``.
+
+        The medoid (least sum of angular distances to the others; the earliest on a tie) of
+        the agreeing group, so that one stray report that happens to lie within range of
+        the group, held before it, does not become the origin at the group's edge.
+        """
+        n = len(self.held)
+        xyz = self._xyz[:n]
+        group = np.flatnonzero(xyz @ xyz[centre] >= self._cos_range)
+        g = xyz[group]
+        angles = np.arccos(np.clip(g @ g.T, -1.0, 1.0))
+        origin = int(group[int(np.argmin(angles.sum(axis=1)))])
+        in_range = int(np.count_nonzero(xyz @ xyz[origin] >= self._cos_range))
+        return origin, len(group), in_range
 
     def _evict(self) -> PositionReport:
         """Let go of the held report with the fewest votes (the oldest among them)."""
@@ -217,9 +231,10 @@ class TrackStore:
         self._range_m = limits.max_range_m
         self._max_tracks = max_tracks
         self._last_cycle_s = -math.inf  # the latest snapshot's time
-        self.accepted = 0  # reports taken into a track (held ones count once ingested)
+        self._accepted_dropped = 0  # reports taken into tracks since dropped
         self.frame: LocalFrame | None = None
-        self._box = (math.inf, -math.inf, math.inf, -math.inf)  # lat_lo, lat_hi, lon_lo, lon_hi: surely in range
+        # A lat/lon box surely in range (empty until the frame is set): see _inner_box.
+        self._lat_lo, self._lat_hi, self._lon_lo, self._lon_hi = math.inf, -math.inf, math.inf, -math.inf
         self._vote: _OriginVote | None = None
         if station.lat_deg is not None and station.lon_deg is not None:
             self._set_frame(LocalFrame(station.lat_deg, station.lon_deg, station.alt_m))
@@ -253,6 +268,11 @@ class TrackStore:
         return track_id in self._rows
 
     @property
+    def accepted(self) -> int:
+        """Reports taken into tracks so far (held ones counted once ingested); O(tracks)."""
+        return self._accepted_dropped + sum(self._n)
+
+    @property
     def held(self) -> int:
         """Reports held for the auto origin (0 once it is set)."""
         return 0 if self._vote is None else len(self._vote.held)
@@ -278,8 +298,8 @@ class TrackStore:
             return False
         lat = report.lat_deg
         lon = report.lon_deg
-        lat_lo, lat_hi, lon_lo, lon_hi = self._box
-        if not (lat_lo <= lat <= lat_hi and lon_lo <= lon <= lon_hi) and not self._plausible(report):
+        if not (self._lat_lo <= lat <= self._lat_hi and self._lon_lo <= lon <= self._lon_hi) \
+                and not self._plausible(report):
             return False  # (nan fails the box, and _plausible counts it)
         vn = report.vel_north_mps
         ve = report.vel_east_mps
@@ -304,14 +324,14 @@ class TrackStore:
         self._last[row] = report
         if report.callsign is not None:
             self._callsigns[track_id] = report.callsign
-        self.accepted += 1
         return True
 
     # -- ingest: the slow paths -----------------------------------------------------
 
     def _set_frame(self, frame: LocalFrame) -> None:
         self.frame = frame
-        self._box = _inner_box(frame.lat_deg, frame.lon_deg, self._range_m)
+        self._lat_lo, self._lat_hi, self._lon_lo, self._lon_hi = _inner_box(frame.lat_deg, frame.lon_deg,
+                                                                             self._range_m)
 
     def _admit(self, report: PositionReport) -> bool:
         """Checks for the first report of a track (the frame is set)."""
@@ -361,15 +381,15 @@ class TrackStore:
                                    f"{evicted.lon_deg:.6f} deg (the least agreed, oldest)")
         if centre is None:
             return True
-        c = vote.held[centre]
-        agreed = vote.votes(centre)
+        origin, agreed, in_range = vote.origin(centre)
+        c = vote.held[origin]
         held = vote.held
         self._vote = None
         self._set_frame(LocalFrame(c.lat_deg, c.lon_deg, self._station.alt_m))
-        _log.info("station origin (auto) set at the report of %s: lat %.7f deg, lon %.7f deg, alt %.1f m; "
-                  "%d of the %d reports held lie within input.max_range_m (%g km) of it, %d out of range",
-                  c.track_id, c.lat_deg, c.lon_deg, self._station.alt_m, agreed, len(held),
-                  self._range_m / 1000.0, len(held) - agreed)
+        _log.info("station origin (auto) set at the report of %s: lat %.7f deg, lon %.7f deg, alt %.1f m, the medoid "
+                  "of %d agreeing reports; %d of the %d reports held lie within input.max_range_m (%g km) of it, "
+                  "%d out of range", c.track_id, c.lat_deg, c.lon_deg, self._station.alt_m, agreed, in_range,
+                  len(held), self._range_m / 1000.0, len(held) - in_range)
         for r in held:
             self.ingest(r)
         return True
@@ -519,6 +539,7 @@ class TrackStore:
         """Remove the rows not ``alive``, keeping the others' order; the ids of those that had an altitude."""
         dead = np.flatnonzero(~alive).tolist()
         dropped = tuple(self._ids[row] for row in dead if isfinite(self._alt[row]))
+        self._accepted_dropped += sum(self._n[row] for row in dead)
         for track_id in (self._ids[row] for row in dead):
             self._callsigns.pop(track_id, None)
             self._windows.pop(track_id, None)
