@@ -1,7 +1,7 @@
 """Seeded fuzz run of hostile and damaged input: tlogs and live links (issue 7).
 
-    python bench/fuzz.py [--packets 1000000] [--seed 0] [--events-per-kind 3] [--only KIND]
-                         [--repro-dir DIR] [--findings FILE] [--write]
+    python bench/fuzz.py [--packets 1000000] [--seed 0] [--events-per-kind 5] [--only KIND]
+                         [--repro-dir DIR] [--findings FILE] [--write] [--tree LABEL]
 
 The clean base is the canned logs (``adapters/demo/seed4.tlog``, ``sitl_fixtures/logs/busy.tlog``),
 read with :class:`adapters.tlog.TlogReader` (``want_ids=None``) into their records.  Each input is
@@ -683,23 +683,38 @@ def _multiset_diff(want: Sequence[bytes], got: Sequence[bytes]) -> tuple[int, Co
     return lost, +have
 
 
-def read_records(path: Path) -> tuple[list[bytes], Counters]:
+def read_records(path: Path, segments: bool = False) -> tuple[list[bytes], Counters]:
+    """The records the reader yields (timestamp + packet), each behind its 2-byte segment number
+    if ``segments`` (the reader's count of confirmed backward gaps, where the replay restarts)."""
     counters = Counters()
     with TlogReader(path, counters, want_ids=None) as reader:
-        out = [_TS.pack(round(r.time_s * 1e6)) + r.packet for r in reader]
+        if segments:
+            out = [getattr(r, "segment", 0).to_bytes(2, "big") + _TS.pack(round(r.time_s * 1e6)) + r.packet
+                   for r in reader]
+        else:
+            out = [_TS.pack(round(r.time_s * 1e6)) + r.packet for r in reader]
     return out, counters
 
 
 def judge_tlog(m: Mutated, path: Path) -> Outcome:
+    """Read the mutated file; compare with the clean records, segment numbers included (those the
+    reader gives the clean records' own file)."""
+    path.write_bytes(b"".join(m.clean))
+    try:
+        want, _ = read_records(path, segments=True)
+    except LogFileError:
+        want = []
+    if [w[2:] for w in want] != m.clean:  # the clean file itself misread: judge the records alone
+        want = [bytes(2) + r for r in m.clean]
     path.write_bytes(m.data)
     t0 = time.perf_counter()
     try:
-        got, counters = read_records(path)
+        got, counters = read_records(path, segments=True)
     except LogFileError as exc:
         return Outcome(lost=len(m.clean), refused=str(exc), seconds=time.perf_counter() - t0)
     seconds = time.perf_counter() - t0
-    lost, left = _multiset_diff(m.clean, got)
-    extra = sum(n for rec, n in left.items() if rec[8:] in m.valid)
+    lost, left = _multiset_diff(want, got)
+    extra = sum(n for rec, n in left.items() if rec[10:] in m.valid)
     return Outcome(lost=lost, extra=extra, phantoms=sum(left.values()) - extra, problems=counters.as_dict(),
                    seconds=seconds)
 
@@ -1128,45 +1143,71 @@ def kinds_doc() -> str:
                      for k in KINDS.values())
 
 
-def write_doc(rows: Sequence[Row], command: str, elapsed_s: float, load: str) -> None:
+def tree_label() -> str:
+    """The commit the harness runs on (and whether the work tree differs from it)."""
+    import subprocess
+
+    try:
+        rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "?"
+    return f"commit {rev}" + (" with uncommitted changes" if dirty else "")
+
+
+def write_doc(rows: Sequence[Row], command: str, elapsed_s: float, load: str, tree: str) -> None:
     sys.path.insert(0, str(ROOT / "bench"))
     from benchdoc import machine
 
     failing = [r for r in rows if r.failures]
     text = f"""# Fuzz run: hostile and damaged input
 
-`bench/fuzz.py` (issue 7): a seeded fuzz run over tlogs and live links.  How it mutates and how it
-judges is in the script's docstring; in short:
+`bench/fuzz.py` (issue 7) is a seeded fuzz run over tlogs and live links.  How it mutates and how
+it judges is in the script's docstring; in short:
 
-- **preserving** kinds only add garbage around the valid records, which stay byte for byte intact:
-  the reader must yield exactly the clean records, and the replay's events (all but the summary)
-  must equal those of the clean records, on the first inputs of each kind;
-- **destructive** kinds damage records: every record not damaged must still be read, and the events
-  must equal those of the clean records without the damaged ones;
-- **live** kinds send the same junk to a real `MavlinkLink` over loopback UDP (`udpin`) and TCP
-  (`tcpin`) from a raw socket, paced so that no socket buffer overflows: every valid packet must be
-  delivered, the link's thread alive and free of unexpected errors;
-- *packets*: valid records (packets) in the mutated inputs; *valid records lost*: clean records
-  (packets) not delivered (for a destructive kind: records not damaged, not delivered); *extra
-  records*: records delivered that are not clean ones (a far-stamped record that is yielded, a
-  fake record of an unknown id); a *crash* is an exception or a dead worker, a *hang* a tlog read
-  slower than {TLOG_SLACK_S:.0f} s + {TLOG_S_PER_MIB:.0f} s/MiB or a live input unfinished after
-  {LIVE_TIMEOUT_S:.0f} s (the worker is killed, the run goes on).
+- **inputs**: slices (1,000..8,000 records, or whole) of the canned logs `adapters/demo/seed4.tlog`
+  and `sitl_fixtures/logs/busy.tlog`, each mutated by one kind from a `random.Random` seeded by
+  (seed, kind, input): same seed, same inputs, same table (but the times);
+- **preserving** kinds only add bytes around the valid records, which stay byte for byte intact:
+  the reader must yield exactly the clean records, with the segment numbers it gives them in the
+  clean file, and the replay's events (every event but the summary, `adapters.runner.replay` with
+  the log's config) must equal the clean file's, on the first inputs of each kind;
+- **destructive** kinds damage records: every record not damaged must still be read, and the
+  events must equal those of the clean file without the damaged records;
+- **live** kinds send the same junk to a real `MavlinkLink` over loopback UDP (`udpin`, a datagram
+  per packet, junk in datagrams of its own or glued before a packet) and TCP (`tcpin`, one stream
+  cut into chunks of 1..4,096 bytes) from a raw socket, paced so that no socket buffer overflows:
+  every valid packet (preserving) or undamaged one (destructive) must be delivered byte for byte,
+  and the link's thread must be alive, with no unexpected error logged.
 
-Same seed, same inputs, same table (but the times).  The test `tests/test_fuzz.py` runs the same
-harness, smaller.
+Columns: *packets*: valid records (packets) in the mutated inputs; *damaged*: records damaged by a
+destructive kind; *valid records lost*: clean records not delivered as they should be (for a
+destructive kind: records not damaged), with files refused as "not a tlog" and UDP datagrams
+dropped by the kernel (`/proc/net/udp`) counted apart; *misplaced*: valid packets delivered where
+they do not belong (a far-stamped record kept, a damaged timestamp accepted): a failure;
+*phantoms*: records made of junk, of an unknown id (a damaged id, or bytes that frame as one:
+yielded with no message, harmless) or whose CRC-16 checks by chance (about 1 in 65,536 framed
+candidates, a limit of MAVLink 1/2 without signing, not of the reader): counted, not a failure;
+*events differ / checked*: inputs whose replay events differ from the clean file's, of those
+compared; *junk µs/B*: reading time per byte of junk beyond the clean records' (tlog kinds with
+64 KiB of junk or more; the clean logs read at ~0.15 µs/B); a *crash* is an exception or a dead
+worker process, a *hang* a tlog read slower than {TLOG_SLACK_S:.0f} s + {TLOG_S_PER_MIB:.0f} s/MiB or a
+live input unfinished after {LIVE_TIMEOUT_S:.0f} s (the worker is killed, the run goes on).
+
+Done when every kind shows 0 crashes, 0 hangs, 0 valid records lost, 0 misplaced and 0 events
+differ.  `tests/test_fuzz.py` runs the same harness on a smaller budget (seed 1, 40,000 packets)
+and asserts exactly that for every kind.
 
 ## Latest run
 
     {command}
 
 Machine: {machine("pymavlink")}, shared with other jobs (load {load} at the start).  Date 2026-12-15.
-Wall time {elapsed_s:.0f} s.
+Code: {tree}.  Wall time {elapsed_s:.0f} s.
 
 {table(rows)}
-
-Done when every preserving kind shows 0 crashes, 0 hangs, 0 valid records lost (and 0 events
-differ), and every destructive kind 0 crashes, 0 hangs and no record lost beside the damaged ones.
 
 ## Kinds
 
@@ -1175,7 +1216,23 @@ differ), and every destructive kind 0 crashes, 0 hangs and no record lost beside
 ## What failed in this run
 
 """ + ("\n".join(f"- `{r.kind.name}` ({r.kind.target}): " + "; ".join(r.failures[:3]) for r in failing)
-       if failing else "Nothing.") + "\n"
+       if failing else "Nothing.") + """
+
+Failing inputs are saved with `--repro-dir DIR` (a tlog, or the datagrams / stream sent, and the
+clean records beside it as `.clean`), with a minimal one per tlog kind (one mutation on a
+30-record slice) and a line per kind in `--findings FILE`.
+
+## What it does not cover
+
+- Timing of the live links under load: the sender waits for the link to deliver what it sent, so
+  no loss comes from a full socket buffer here; loss beside 10 MB/s of junk and the framing cost
+  per junk byte belong to docs/benchmarks.md (`bench/bench_framing.py`).
+- What gcs sends back (stream requests, heartbeats to spoofed peers), the record under SIGKILL and
+  SIGHUP, the auto origin and lagging vehicles: their own tests (tests/test_links_hostile.py,
+  tests/test_record.py, tests/test_tracks_hostile.py).
+- Timestamp policy at the edges of what a reader can tell: jumps under an hour, and a far jump
+  that two or more consecutive records share, are not mutated here (either reading is defensible).
+"""
     DOC.write_text(text)
 
 
@@ -1183,11 +1240,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--packets", type=int, default=1_000_000, help="valid packets in all the mutated inputs")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--events-per-kind", type=int, default=3, help="inputs per tlog kind whose events are compared")
+    ap.add_argument("--events-per-kind", type=int, default=5, help="inputs per tlog kind whose events are compared")
     ap.add_argument("--only", action="append", choices=sorted(KINDS), default=[], help="only this kind (repeatable)")
     ap.add_argument("--repro-dir", type=Path, help="save failing inputs here")
     ap.add_argument("--findings", type=Path, help="write a line per failing kind here")
     ap.add_argument("--write", action="store_true", help="replace docs/fuzz.md")
+    ap.add_argument("--tree", help="what code the run is on, for docs/fuzz.md (default: git's HEAD here)")
     args = ap.parse_args(argv)
     import benchdoc
 
@@ -1204,7 +1262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{r.kind.name}: {f}")
     if args.write:
         cmd = f"python bench/fuzz.py --packets {args.packets} --seed {args.seed} --events-per-kind {args.events_per_kind}"
-        write_doc(rows, cmd, elapsed, load)
+        write_doc(rows, cmd, elapsed, load, args.tree or tree_label())
     return 0 if all(r.ok for r in rows) else 1
 
 
