@@ -15,12 +15,23 @@ data so that no intact packet is lost to a damaged one.
 Each link, on its own thread: delivers every valid packet to its sink as a
 :class:`LinkPacket` stamped with the injected clock; sends the ground station's
 HEARTBEAT (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID) every ``heartbeat_period_s``; asks
-each autopilot it hears for GLOBAL_POSITION_INT and ADSB_VEHICLE (every
-``stream_interval_s``) and POSITION_TARGET_GLOBAL_INT (its goal, every
-``target_interval_s``) with MAV_CMD_SET_MESSAGE_INTERVAL on its first HEARTBEAT, after every reconnect, and again
-(a bounded number of times) while no GLOBAL_POSITION_INT comes; and reopens a
-connection that failed (a TCP link that drops, a serial device unplugged) with
+each vehicle's autopilot it hears for GLOBAL_POSITION_INT and ADSB_VEHICLE (every
+``stream_interval_s``), POSITION_TARGET_GLOBAL_INT (its goal, every ``target_interval_s``),
+MISSION_CURRENT and EXTENDED_SYS_STATE with MAV_CMD_SET_MESSAGE_INTERVAL on its first HEARTBEAT,
+after every reconnect, and again (a bounded number of times) while no GLOBAL_POSITION_INT comes;
+and reopens a connection that failed (a TCP link that drops, a serial device unplugged) with
 exponential backoff, without ever blocking the caller or another link.
+
+Against a hostile peer (docs/links.md, "What gcs sends"): a message that names a target is sent
+only to a system and component that heartbeated on this link as a vehicle's autopilot
+(:func:`gcs.vehicles.is_vehicle_heartbeat`), never to a broadcast id (system 0, component 0) or
+gcs's own (:meth:`MavlinkLink.refusal`, checked in :meth:`MavlinkLink.send` itself); at most
+``max_vehicles`` vehicles per link are asked (the fleet always), each at most
+``stream_requests_max`` times without an answer, and all requests together at most
+``max_requests_per_s`` datagrams a second (a token bucket).  A ``udpin`` link sends to a sender only
+once it has sent valid MAVLink, keeps at most ``max_peers`` (autopilots first), forgets one silent for
+``peer_timeout_s``, and sends a packet addressed to a system only to the peers that system was heard
+from.  Log lines about peers and requests are rate-limited.
 """
 
 from __future__ import annotations
@@ -604,6 +615,7 @@ class MavlinkLink:
             self._transport.max_peers = max_peers
         self._framer = MavlinkFramer(self._bad_data)
         self._streams: dict[int, _Streams] = {}
+        self._reported: set[tuple[str, int]] = set()  # (problem kind, sysid) already logged: at most 3 x 256
         self._ignored: dict[int, float] = {}  # sysid given up on and replaced -> last heard (time.monotonic())
         self._send_lock = threading.Lock()
         self._stopping = threading.Event()
@@ -900,13 +912,13 @@ class MavlinkLink:
                 if new_peer:  # heard from a new address: perhaps it restarted; ask it (and only it) again
                     self._ask_again(streams)
             else:
-                self._counters.problem("link_second_autopilot", f"{self.name}: system {sysid} component {compid} "
-                                       f"heartbeats as its autopilot, but component {streams.compid} does; ignored")
+                self._problem_once("link_second_autopilot", sysid, lambda: f"system {sysid} component {compid} "
+                                   f"heartbeats as its autopilot, but component {streams.compid} does; ignored")
             return
         why = target_refusal(sysid, compid, self._own_systems)
         if why is not None:
-            self._counters.problem("link_heartbeat_refused", f"{self.name}: a HEARTBEAT of an autopilot from "
-                                   f"system {sysid} component {compid}: {why}; gcs will not address it")
+            self._problem_once("link_heartbeat_refused", sysid, lambda: f"a HEARTBEAT of an autopilot from "
+                               f"system {sysid} component {compid}: {why}; gcs will not address it")
             return
         fleet = sysid in self._limits_for
         if not fleet:
@@ -917,9 +929,9 @@ class MavlinkLink:
             if len(others) >= self._max_vehicles:
                 quiet = [(st.last_request_s, s) for s, st in others if st.gave_up]
                 if not quiet:
-                    self._counters.problem("link_vehicles_full", f"{self.name}: system {sysid} heartbeats as a "
-                                           f"vehicle, but {len(others)} vehicles are known here already ([links] "
-                                           "max_vehicles); gcs will not ask it for its streams")
+                    self._problem_once("link_vehicles_full", sysid, lambda: f"system {sysid} heartbeats as a "
+                                       f"vehicle, but {len(others)} vehicles are known here already ([links] "
+                                       "max_vehicles); gcs will not ask it for its streams")
                     return
                 _, victim = min(quiet)
                 self._forget_vehicle(victim)
@@ -928,6 +940,15 @@ class MavlinkLink:
         self._streams[sysid] = _Streams(compid, fleet, now_s, limits_due=fleet, autopilot=msg.autopilot)
         self.vehicles[sysid] = compid
         self._next_request_s = min(self._next_request_s, now_s)
+
+    def _problem_once(self, kind: str, sysid: int, message: Callable[[], str]) -> None:
+        """Count a problem with system ``sysid``'s heartbeats; its message only the first time (a flood
+        repeats the same heartbeats: counting them must stay cheap)."""
+        if (kind, sysid) in self._reported:
+            self._counters.count(kind)
+        else:
+            self._reported.add((kind, sysid))
+            self._counters.problem(kind, f"{self.name}: {message()} (reported once per system)")
 
     def _forget_vehicle(self, sysid: int) -> None:
         del self._streams[sysid]
