@@ -321,6 +321,65 @@ def _cut_off(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[
     return cut
 
 
+def next_packet(buf: bytes | bytearray, start: int, *, datagram: bool) -> int:
+    """The first position at or after ``start`` where ``packet_status`` is OK (or, unless
+    ``datagram``, SHORT: a stream waits there for the rest), else ``len(buf)``.
+
+    Linear and cheap whatever the bytes: a plain search over the first few bytes, then
+    :func:`header_candidates` and :func:`crc_ok` over windows that double in size (so that
+    many short runs of junk in a big buffer cost no more than one long one).
+    """
+    n = len(buf)
+    # a few bytes of junk: a plain search is cheaper than setting numpy up
+    pos, limit = start, min(n, start + 48)
+    for _ in range(4):
+        found = _MAGIC.search(buf, pos, limit)
+        if found is None:
+            pos = limit
+            break
+        q = found.start()
+        status = packet_status(buf, q)[0]
+        if status == OK or (status == SHORT and not datagram):
+            return q
+        pos = q + 1
+    width = 256
+    while pos < n:
+        hi = n if n - pos <= 4096 else min(n, pos + width)
+        cands = header_candidates(buf, pos, hi)
+        if len(cands):
+            good = crc_ok(buf, cands)
+            if not datagram:
+                good |= _cut_off(buf, cands)  # a stream waits at the first one cut off
+            hits = np.flatnonzero(good)
+            if len(hits):
+                return int(cands[hits[0]])
+        pos = hi
+        width *= 2
+    return n
+
+
+def split_datagram(data: bytes | bytearray) -> tuple[list[Status], int]:
+    """The packets of a datagram that check out (CRC), without decoding them, and the number
+    of bytes in none of them.
+
+    Each item is ``(start, length, msgid, sysid, compid)``: the packet is
+    ``data[start:start + length]``.  Bad data is skipped as :class:`MavlinkFramer` skips it
+    (a packet of an id the dialect does not know is bad data: its CRC cannot be checked).
+    """
+    packets: list[Status] = []
+    pos, n, junk = 0, len(data), 0
+    while pos < n:
+        status, length, msgid, sysid, compid = packet_status(data, pos)
+        if status == OK:
+            packets.append((pos, length, msgid, sysid, compid))
+            pos += length
+            continue
+        nxt = next_packet(data, pos + 1, datagram=True)
+        junk += nxt - pos
+        pos = nxt
+    return packets, junk
+
+
 # --------------------------------------------------------------------------- the live framer
 
 class MavlinkFramer:
@@ -337,8 +396,8 @@ class MavlinkFramer:
     datagram) or ``link_unknown_message``.
 
     The next packet after bad data is the first position whose :func:`packet_status` is
-    OK (or, on a stream, SHORT: it waits for the rest).  It is found with
-    :func:`header_candidates` and :func:`crc_ok`, so junk costs a few ns per byte.
+    OK (or, on a stream, SHORT: it waits for the rest): :func:`next_packet`, which costs
+    a few ns to a few tens of ns per junk byte, whatever the bytes.
     """
 
     def __init__(self, report: Callable[[str, str], None]) -> None:
@@ -367,43 +426,11 @@ class MavlinkFramer:
                 break  # wait for the rest
             else:
                 self._fault_at(buf, pos, status, length, msgid)
-            pos = self._resync(buf, pos + 1, datagram)
+            pos = next_packet(buf, pos + 1, datagram=datagram)
         del buf[:pos]
         if datagram:
             self._in_bad_run = False
         return msgs
-
-    @staticmethod
-    def _resync(buf: bytearray, start: int, datagram: bool) -> int:
-        """The first position at or after ``start`` where a packet is (or, on a stream, may
-        be: SHORT) , else ``len(buf)``."""
-        n = len(buf)
-        # a few bytes of junk: a plain search is cheaper than setting numpy up
-        pos, limit = start, min(n, start + 48)
-        for _ in range(4):
-            found = _MAGIC.search(buf, pos, limit)
-            if found is None:
-                pos = limit
-                break
-            q = found.start()
-            status = packet_status(buf, q)[0]
-            if status == OK or (status == SHORT and not datagram):
-                return q
-            pos = q + 1
-        width = 256
-        while pos < n:
-            hi = n if n - pos <= 4096 else min(n, pos + width)
-            cands = header_candidates(buf, pos, hi)
-            if len(cands):
-                good = crc_ok(buf, cands)
-                if not datagram:
-                    good |= _cut_off(buf, cands)  # a stream waits at the first one cut off
-                hits = np.flatnonzero(good)
-                if len(hits):
-                    return int(cands[hits[0]])
-            pos = hi
-            width *= 2
-        return n
 
     def _decode(self, frame: bytearray) -> Any | None:
         try:
@@ -427,8 +454,9 @@ class MavlinkFramer:
             if buf[pos] == _V2 and buf[pos + 2] & ~_SIGNED:
                 self._fault("bad_crc", f"bad MAVLink packet: unknown incompat_flags 0x{buf[pos + 2]:02x}")
             else:
-                self._fault("bad_crc", f"bad MAVLink packet: a payload of {buf[pos + 1]} bytes, "
-                                       "which its message id cannot have")
+                msgid = buf[pos + 5] if buf[pos] == _V1 else buf[pos + 7] | buf[pos + 8] << 8 | buf[pos + 9] << 16
+                self._fault("bad_crc", f"bad MAVLink packet: a payload of {buf[pos + 1]} bytes, which a "
+                                       f"{mavlink.mavlink_map[msgid].msgname} (id {msgid}) cannot have")
         else:
             found = _MAGIC.search(buf, pos)
             run = (len(buf) if found is None else found.start()) - pos

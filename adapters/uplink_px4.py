@@ -73,6 +73,7 @@ from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkMessage
 from mavsdk.plugins.mission import Mission
 from mavsdk.plugins.offboard import Offboard, VelocityNedYaw
 
+from adapters.framing import split_datagram
 from adapters.links import LinkAddress, parse_link_url
 from adapters.mav import mavlink
 from adapters.modes import custom_mode, mode_name
@@ -85,7 +86,7 @@ from gcs.orders import Autopilot, OrderKind, Orders, Setpoint, VehicleOrder
 
 _log = logging.getLogger("gcs.uplink.px4")
 
-_V1, _V2 = 0xFE, 0xFD
+_V2 = 0xFD  # MAVLink 2 magic
 _MAV_COMP_ID_AUTOPILOT1 = 1
 _MAV_AUTOPILOT_PX4 = 12
 _MODE_FLAG_CUSTOM = 1
@@ -126,28 +127,13 @@ def parse_mavsdk_url(url: str) -> LinkAddress:
 
 def split_frames(data: bytes) -> tuple[list[tuple[int, int, int, bytes]], int]:
     """Cut a datagram into MAVLink frames without decoding them: ``[(sysid, compid, msgid, frame)]``
-    and the number of bytes that were not a whole frame.  CRCs are MAVSDK's to check."""
-    frames: list[tuple[int, int, int, bytes]] = []
-    junk = 0
-    pos, n = 0, len(data)
-    while pos < n:
-        b = data[pos]
-        if b == _V2 and pos + 10 <= n:
-            size = 12 + data[pos + 1] + (13 if data[pos + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
-            if pos + size <= n:
-                msgid = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
-                frames.append((data[pos + 5], data[pos + 6], msgid, data[pos:pos + size]))
-                pos += size
-                continue
-        elif b == _V1 and pos + 6 <= n:
-            size = 8 + data[pos + 1]
-            if pos + size <= n:
-                frames.append((data[pos + 3], data[pos + 4], data[pos + 5], data[pos:pos + size]))
-                pos += size
-                continue
-        junk += 1
-        pos += 1
-    return frames, junk
+    and the number of bytes that were not a whole frame.  The one framer's
+    (:func:`adapters.framing.split_datagram`): each frame's CRC is checked, and a frame of an id
+    the dialect does not know is bad data (its CRC cannot be checked), so a fake or damaged
+    header never swallows the fleet frame behind it; junk costs a few ns a byte."""
+    packets, junk = split_datagram(data)
+    return [(sysid, compid, msgid, data[start:start + length])
+            for start, length, msgid, sysid, compid in packets], junk
 
 
 def _heartbeat_fields(frame: bytes) -> tuple[int, int, int]:

@@ -356,3 +356,29 @@ def test_candidates_one_in_two_bytes_take_the_vectorised_crc_path_and_agree() ->
     got = MavlinkFramer(counters.problem).feed(buf, datagram=True)
     assert [m.time_boot_ms for m in got] == list(range(30))
     assert counters.total() == 30
+
+
+@pytest.mark.parametrize("kind", JUNK)
+def test_split_datagram_keeps_every_packet_behind_and_before_junk(kind: str) -> None:
+    rng = random.Random(kind)
+    mav = sender()
+    p = [position(mav, n, v1=n % 2 == 1) for n in range(3)]
+    j = [JUNK[kind](rng) for _ in range(3)]
+    data = j[0] + p[0] + p[1] + j[1] + p[2] + j[2]
+    packets, junk_bytes = framing.split_datagram(data)
+    assert [data[s:s + ln] for s, ln, *_ in packets] == p
+    assert [(msgid, sysid, compid) for _, _, msgid, sysid, compid in packets] == [(33, 3, 7)] * 3
+    assert junk_bytes == sum(map(len, j))
+
+
+def test_the_px4_gate_splitter_is_the_framers_a_fake_header_swallows_no_fleet_frame() -> None:
+    from adapters.uplink_px4 import split_frames
+
+    mav = sender(sysid=1, compid=1)
+    hb = bytes(mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0).pack(mav))
+    fake = bytes([0xFD, 200, 0, 0, 0, 1, 1, 0, 0, 0])  # a HEARTBEAT header 200 bytes long: covers the real one
+    frames, junk_bytes = split_frames(fake + hb + b"\xfe" * 3000 + hb)
+    assert frames == [(1, 1, 0, hb), (1, 1, 0, hb)]
+    assert junk_bytes == len(fake) + 3000
+    frames, junk_bytes = split_frames(hb[:-1] + bytes([hb[-1] ^ 1]))  # a bad CRC reaches no one
+    assert (frames, junk_bytes) == ([], len(hb))
