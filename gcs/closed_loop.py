@@ -271,7 +271,10 @@ class ClosedLoop:
         self._recover(time_s, events)
         self._supervise(time_s, snapshot, active, goals_m, events, replan)
         requests = self._triggers(time_s, newly_confirmed, active, replan)
-        requests = self._deferred + requests
+        # What waited from the last cycle goes first; a new request for the same vehicles replaces it (its
+        # pairs and reason are the latest), so the queue holds each cluster once and cannot grow cycle on cycle.
+        newer = {r[0]: r for r in requests}
+        requests = [newer.pop(w[0], w) for w in self._deferred] + list(newer.values())
         self._deferred = []
         self.planner.begin_cycle()
         planned_now: set[str] = set()
@@ -279,12 +282,14 @@ class ClosedLoop:
             if planned_now.issuperset(members):
                 continue  # a plan made this cycle already took every one of them in (escalation merged them)
             if self.planner.out_of_budget():
-                # The cycle's solving time is spent: the rest is planned next cycle, first.
+                # The cycle's solving budget (live: time; replay: work and plans) is spent: the rest is
+                # planned next cycle, first.
                 self._deferred.append((members, trigger, reason))
                 continue
             planned_now.update(self._plan(time_s, members, trigger, reason, snapshot, goals_m, events))
         if self._deferred:
-            _log.warning("this cycle's planning time is spent: %d requests wait for the next cycle", len(self._deferred))
+            _log.warning("this cycle's planning budget is spent: %d requests wait for the next cycle",
+                         len(self._deferred))
         self._retire_plans()
         return events, self._orders(time_s)
 

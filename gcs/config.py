@@ -120,7 +120,7 @@ class ResolutionConfig:
     enabled: bool = _f(True, doc="plan when a conflict among fleet vehicles is confirmed")
     algorithm: str = _f("improved+", choices=("basic", "improved", "improved+"), doc="ant colony variant")
     seed: int = _f(0, lo=0, doc="base seed; each plan's seed also depends on its cluster and time")
-    deadline_s: float = _f(1.0, lo=0.0, lo_open=True, doc="live time budget per plan (replay: none, so it is exact)")
+    deadline_s: float = _f(1.0, lo=0.0, lo_open=True, doc="live time budget per solve (replay: replay_solve_evals, counted, so it is exact)")
     command: bool = _f(True, doc="fly the plans: command fleet vehicles (live only; replay sends nothing)")
     lead_s: float = _f(2.0, lo=0.0, hi=60.0, doc="a plan starts this long (clock time) after the cycle that asks for "
                        "it; keep it above deadline_s x the time scale")
@@ -137,6 +137,13 @@ class ResolutionConfig:
     takeover_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, doc="a takeover not confirmed by then is refused")
     release_timeout_s: float = _f(5.0, lo=0.0, lo_open=True, doc="alarm when a hand-back is not confirmed by then")
     link_timeout_s: float = _f(3.0, lo=0.0, lo_open=True, doc="a commanded vehicle not heard for this long is lost")
+    # Replay has no deadline (so that it is exact); its cost is bounded by work instead, counted in separation
+    # evaluations (one pair's closest approach over one step: gcs.resolver.work), the same on every run.
+    replay_solve_evals: int = _f(20_000_000, lo=1, doc="replay: work budget per solve, in separation evaluations "
+                                 "(counted, not timed: reproducible)")
+    replay_cycle_evals: int = _f(40_000_000, lo=1, doc="replay: work budget per cycle, all solves together "
+                                 "(the rest waits for the next cycle, first, as live)")
+    replay_cycle_plans: int = _f(32, lo=1, hi=10_000, doc="replay: plans per cycle at most (the rest waits, as above)")
 
 
 def _daemon_resolver() -> ResolverParams:

@@ -23,7 +23,12 @@ present course).
 
 Determinism: each plan's seed is derived from the configured seed, the cluster's ids
 and the cycle time; in replay no deadline applies (``now_s`` is None), so a replay
-reproduces its plans exactly.  Live, ``deadline_s`` bounds each solve.
+reproduces its plans exactly.  Live, ``deadline_s`` bounds each solve and 2 x ``deadline_s``
+each cycle's solving.  Replay is bounded the same way by work, counted, not timed
+(:mod:`gcs.resolver.work`: separation evaluations): ``replay_solve_evals`` per solve,
+``replay_cycle_evals`` and ``replay_cycle_plans`` per cycle, so that a replay is both exact
+(the same on every run, at any speed) and bounded.  A solve cut short says ``stop_reason``
+"deadline" (live) or "budget" (replay); its plan is checked exactly all the same.
 """
 
 from __future__ import annotations
@@ -43,11 +48,12 @@ from gcs.events import Event
 from gcs.geodesy import seed_to_compass_deg
 from gcs.lifecycle import ActiveConflict
 from gcs.model import vehicle_track_id
-from gcs.resolver import Intruder, Plan, Problem, UavState, make_resolver
+from gcs.resolver import Intruder, Plan, Problem, Resolver, UavState, make_resolver
 from gcs.tracks import TrackSnapshot
 
 _log = logging.getLogger("gcs.resolution")
 _MIN_SOLVE_S = 0.05  # a solve gets at least this much wall time
+_MIN_SOLVE_SHARE = 0.05  # replay: a solve gets at least this share of replay_solve_evals (as live: 50 ms of 1 s)
 
 Vec2 = tuple[float, float]
 
@@ -144,6 +150,15 @@ class ResolutionHandler:
         self.now_s = now_s  # monotonic seconds for the live deadline; None in replay
         self._budget_end_s: float | None = None  # live: when this cycle's solving time runs out
         self.plans = 0
+        # Work spent, in separation evaluations (gcs.resolver.work), counted live and in replay alike.
+        self.work_evals = 0  # every solve so far
+        self.solves = 0
+        self.cycle_work_evals = 0  # this cycle's solves (since begin_cycle)
+        self.cycle_plans = 0  # plans made this cycle
+        self.max_cycle_work_evals = 0  # the most any cycle spent
+        self.max_cycle_plans = 0
+        self.skipped = 0  # advisory clusters not planned because their cycle's budget was spent
+        self._in_cycle = False
 
     def on_confirmed(self, time_s: float, newly_confirmed: Sequence[ActiveConflict],
                      active: Sequence[ActiveConflict], snapshot: TrackSnapshot,
@@ -153,12 +168,18 @@ class ResolutionHandler:
         fresh = {x for c in newly_confirmed for x in (c.a, c.b)}
         present = set(snapshot.ids)
         events: list[Event] = []
+        self.begin_cycle()
         for members in clusters(active):
             if not fresh.intersection(members):
                 continue
             ours = [m for m in members if m in self.fleet and m in present]
             if not ours:
                 _log.info("conflict cluster %s has no fleet vehicle: nothing to plan", ", ".join(members))
+                continue
+            if self.out_of_budget():
+                self.skipped += 1
+                _log.warning("this cycle's planning budget is spent: no plan for cluster %s (advice only)",
+                             ", ".join(members))
                 continue
             trigger = tuple((c.a, c.b) for c in active if c.confirmed and c.a in members and c.b in members)
             ev = self._plan(time_s, tuple(ours), trigger, snapshot, goals_m or {})
@@ -170,13 +191,20 @@ class ResolutionHandler:
         return events
 
     def begin_cycle(self) -> None:
-        """Live: this cycle may spend ``2 x resolution.deadline_s`` solving, all plans together."""
+        """A new cycle's budget: live, ``2 x resolution.deadline_s`` of solving, all plans together;
+        in replay, ``resolution.replay_cycle_evals`` separation evaluations and ``replay_cycle_plans`` plans."""
         self._budget_end_s = None if self.now_s is None else self.now_s() + 2.0 * self.config.resolution.deadline_s
+        self.cycle_work_evals = self.cycle_plans = 0
+        self._in_cycle = True
 
     def out_of_budget(self) -> bool:
-        """Live: this cycle's solving time is spent (never in replay, which has no deadline)."""
-        end = self._budget_end_s
-        return end is not None and self.now_s is not None and self.now_s() >= end - _MIN_SOLVE_S
+        """This cycle's solving budget is spent: live its time, in replay its work or its plans."""
+        if self.now_s is not None:
+            end = self._budget_end_s
+            return end is not None and self.now_s() >= end - _MIN_SOLVE_S
+        res = self.config.resolution
+        return self._in_cycle and (self.cycle_plans >= res.replay_cycle_plans
+                                   or self.cycle_work_evals >= res.replay_cycle_evals - self._min_solve_evals())
 
     def _deadline_s(self) -> float | None:
         """A solve's budget: ``resolution.deadline_s``, within what is left of the cycle's (live only)."""
@@ -185,6 +213,28 @@ class ResolutionHandler:
         end = self._budget_end_s
         left = math.inf if end is None else end - self.now_s()
         return max(_MIN_SOLVE_S, min(self.config.resolution.deadline_s, left))
+
+    def _min_solve_evals(self) -> int:
+        return math.ceil(_MIN_SOLVE_SHARE * self.config.resolution.replay_solve_evals)
+
+    def _work_limit_evals(self) -> int | None:
+        """A solve's work budget in replay: ``replay_solve_evals``, within what is left of the cycle's
+        ``replay_cycle_evals`` (but at least 5 % of ``replay_solve_evals``); None live (the deadline rules)."""
+        if self.now_s is not None:
+            return None
+        res = self.config.resolution
+        left = res.replay_cycle_evals - self.cycle_work_evals if self._in_cycle else res.replay_solve_evals
+        return max(self._min_solve_evals(), min(res.replay_solve_evals, left))
+
+    def _solve(self, resolver: Resolver, problem: Problem, seed: int) -> Plan:
+        """One solve within its budget (deadline live, work in replay), its work counted."""
+        plan = resolver.solve(problem, seed=seed, deadline_s=self._deadline_s(), now_s=self.now_s,
+                                    work_evals=self._work_limit_evals())
+        self.solves += 1
+        self.work_evals += plan.work_evals
+        self.cycle_work_evals += plan.work_evals
+        self.max_cycle_work_evals = max(self.max_cycle_work_evals, self.cycle_work_evals)
+        return plan
 
     def plan_cluster(self, time_s: float, members: Sequence[str], trigger: tuple[tuple[str, str], ...],
                      snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *, start_s: float | None = None,
@@ -222,8 +272,7 @@ class ResolutionHandler:
                               intruders=tuple(self._intruder(t, snapshot) for t in others), params=params)
             seed = (self.config.resolution.seed + zlib.crc32((",".join(cluster) + f"@{time_s:.3f}").encode())) \
                 % (2**31)
-            deadline = self._deadline_s()
-            plan = self.resolver.solve(problem, seed=seed, deadline_s=deadline, now_s=self.now_s)
+            plan = self._solve(self.resolver, problem, seed)
             blocking = tuple(t for t in others if t in self.fleet and t not in holding and plannable(t))
             if plan.feasible or not blocking:
                 break
@@ -231,17 +280,19 @@ class ResolutionHandler:
                       ", ".join(cluster), ", ".join(blocking))
             cluster = tuple(sorted(set(cluster) | set(blocking)))
         if not plan.feasible and self.fallback is not None:
-            second = self.fallback.solve(problem, seed=seed, deadline_s=self._deadline_s(), now_s=self.now_s)
+            second = self._solve(self.fallback, problem, seed)
             if second.feasible or second.min_separation_m > plan.min_separation_m:
                 _log.warning("no plan for %s keeps %.0f m: flying one that keeps %.0f m (%s)", ", ".join(cluster),
                              params.separation_m, second.min_separation_m,
                              "conflict-free at the fallback separation" if second.feasible else "best effort")
                 plan = second
         self.plans += 1
+        self.cycle_plans += 1
+        self.max_cycle_plans = max(self.max_cycle_plans, self.cycle_plans)
         _log.log(logging.INFO if plan.feasible else logging.WARNING,
-                 "plan for %s: %s, total delay %.0f m, min separation %.0f m, %d iterations",
+                 "plan for %s: %s, total delay %.0f m, min separation %.0f m, %d iterations (%s)",
                  ", ".join(cluster), "conflict-free" if plan.feasible else "NOT conflict-free",
-                 plan.total_delay_m, plan.min_separation_m, plan.iterations_run)
+                 plan.total_delay_m, plan.min_separation_m, plan.iterations_run, plan.stop_reason)
         return PlanEvent(time_s, cluster, tuple(others), trigger, params.step_s, plan)
 
     def _goal(self, track_id: str, snap: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> Vec2 | None:

@@ -33,7 +33,8 @@ Variants (see docs/resolver.md):
   ``min_batches`` joint plans per iteration.
 
 Anytime: the best plan so far is always kept; the run stops at the iteration cap, when
-the budget ``deadline_s`` is spent, when a conflict-free plan has zero delay (it cannot
+the budget ``deadline_s`` (wall time) or ``work_evals`` (separation evaluations, counted:
+:mod:`gcs.resolver.work`) is spent, when a conflict-free plan has zero delay (it cannot
 be beaten), after ``patience`` iterations without improvement of a conflict-free plan,
 or, in conflict, after ``patience`` iterations without the shortfall falling by 1 %.
 """
@@ -60,6 +61,7 @@ from gcs.resolver.model import (
 )
 from gcs.resolver.separation import move_min_distances, pair_columns, pair_min_distances, segment_min_distance
 from gcs.resolver.sequential import replan, sequential_plans
+from gcs.resolver.work import WorkMeter
 
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
 _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
@@ -511,8 +513,20 @@ def _tau_update(geom: Geometry, params: ResolverParams, variant: Variant, tau: F
 
 
 def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: float | None = None,
-               now_s: Callable[[], float] | None = None) -> Plan:
-    """Solve ``problem`` with ``variant`` (the engine behind every :class:`~gcs.resolver.model.Resolver`)."""
+               now_s: Callable[[], float] | None = None, work_evals: int | None = None) -> Plan:
+    """Solve ``problem`` with ``variant`` (the engine behind every :class:`~gcs.resolver.model.Resolver`).
+
+    ``work_evals``: a budget of separation evaluations (:mod:`gcs.resolver.work`), checked
+    where the deadline is; the plan's ``work_evals`` is what the solve spent, its check included.
+    """
+    meter = WorkMeter(work_evals)
+    with meter.counting():
+        plan = _run_colony(problem, variant, seed, deadline_s, now_s, meter)
+    return replace(plan, work_evals=meter.evals)
+
+
+def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float | None,
+                now_s: Callable[[], float] | None, meter: WorkMeter) -> Plan:
     params = problem.params
     geom = Geometry.from_problem(problem)
     rng = np.random.default_rng(seed)
@@ -520,12 +534,15 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
     tau = np.full((geom.n, geom.steps, geom.k), params.initial_pheromone)
     t_start = now_s() if now_s is not None else 0.0
 
-    cut = [False]  # whether the budget ran out anywhere (warm start, polish, iterations): not reproducible
+    cut = [False]  # whether the deadline ran out anywhere (warm start, polish, iterations): not reproducible
+    cut_work = [False]  # whether the work budget ran out anywhere (reproducible: it counts, it does not time)
 
     def out_of_time() -> bool:
         if deadline_s is not None and now_s is not None and now_s() - t_start >= deadline_s:
             cut[0] = True
-        return cut[0]
+        if meter.spent():
+            cut_work[0] = True
+        return cut[0] or cut_work[0]
 
     best: _Best | None = None
     repair = variant.repair_first
@@ -571,13 +588,15 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
         elif best.conflict and params.patience and stalled >= params.patience:
             reason = "stalled"
         elif out_of_time():
-            reason = "deadline"
+            reason = "deadline" if cut[0] else "budget"
         else:
             continue
         break
     assert best is not None
     if cut[0]:
         reason = "deadline"  # even if it then stopped for another reason: a part of the search was cut short
+    elif cut_work[0]:
+        reason = "budget"  # likewise, by the work budget
     return build_plan(problem, geom, variant.name, seed, best.choice, tuple(history), reason)
 
 
@@ -613,10 +632,11 @@ class ColonyResolver:
     params: ResolverParams | None = None
 
     def solve(self, problem: Problem, *, seed: int, deadline_s: float | None = None,
-              now_s: Callable[[], float] | None = None) -> Plan:
+              now_s: Callable[[], float] | None = None, work_evals: int | None = None) -> Plan:
         if self.params is not None:
             problem = replace(problem, params=self.params)
-        return run_colony(problem, self.variant, seed=seed, deadline_s=deadline_s, now_s=now_s)
+        return run_colony(problem, self.variant, seed=seed, deadline_s=deadline_s, now_s=now_s,
+                          work_evals=work_evals)
 
 
 class BasicACO(ColonyResolver):

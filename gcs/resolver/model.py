@@ -201,7 +201,8 @@ class Plan:
     iterations_run: int
     best_history: tuple[float, ...]
     uavs: tuple[UavPlan, ...]
-    stop_reason: str = "iterations"  # "iterations", "converged", "zero_delay" or "deadline"
+    stop_reason: str = "iterations"  # "iterations", "converged", "stalled", "zero_delay", "deadline" or "budget"
+    work_evals: int = 0  # separation evaluations the solve spent (gcs.resolver.work); not in to_dict
 
     def to_dict(self, digits: int | None = None, history: bool = True) -> dict[str, Any]:
         """The JSON form (``gcs resolve --json`` and the daemon's plan event).
@@ -232,9 +233,11 @@ class Resolver(Protocol):
     """A conflict-resolution strategy.
 
     ``deadline_s`` is a time budget in seconds from the call, measured with ``now_s``
-    (monotonic seconds; the caller injects e.g. ``time.perf_counter``).  With a budget the
-    resolver returns the best plan found when it runs out (at least one iteration runs).
+    (monotonic seconds; the caller injects e.g. ``time.perf_counter``); ``work_evals`` a
+    budget of separation evaluations (:mod:`gcs.resolver.work`: counted, so reproducible).
+    With a budget the resolver returns the best plan found when it runs out (at least one
+    iteration runs), with ``stop_reason`` "deadline" or "budget".
     """
 
     def solve(self, problem: Problem, *, seed: int, deadline_s: float | None = None,
-              now_s: Callable[[], float] | None = None) -> Plan: ...
+              now_s: Callable[[], float] | None = None, work_evals: int | None = None) -> Plan: ...

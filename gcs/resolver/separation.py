@@ -18,15 +18,22 @@ import numpy as np
 
 from gcs.resolver.kinematics import Geometry, Move, to_complex
 from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Plan, Problem
+from gcs.resolver.work import charge
 
 
 def segment_min_distance(rel_pos_m: ComplexArray, rel_vel_mps: ComplexArray, t_end_s: FloatArray) -> FloatArray:
-    """``min |rel_pos + rel_vel t|`` over ``t`` in ``[0, t_end]``, elementwise (``t_end`` >= 0)."""
+    """``min |rel_pos + rel_vel t|`` over ``t`` in ``[0, t_end]``, elementwise (``t_end`` >= 0).
+
+    Each element is one separation evaluation, the unit of the resolver's work clock
+    (:mod:`gcs.resolver.work`).
+    """
     vv = rel_vel_mps.real ** 2 + rel_vel_mps.imag ** 2
     pv = rel_pos_m.real * rel_vel_mps.real + rel_pos_m.imag * rel_vel_mps.imag
     moving = vv > 0.0
     t = np.where(moving, np.clip(-pv / np.where(moving, vv, 1.0), 0.0, t_end_s), 0.0)
-    return np.abs(rel_pos_m + rel_vel_mps * t)
+    d: FloatArray = np.abs(rel_pos_m + rel_vel_mps * t)
+    charge(d.size)
+    return d
 
 
 def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArray, t_end_s: FloatArray,
