@@ -191,22 +191,32 @@ def header_candidates(buf: bytes | bytearray, start: int, end: int, offset: int 
     seg = np.frombuffer(buf, dtype=np.uint8)[lo:min(n, hi + 9)]
     head = seg[:hi - lo]
     m = len(seg)
-    mask = np.zeros(hi - lo, dtype=bool)
-    i1 = np.flatnonzero(head == _V1)
+    found = []
+    i1 = (head == _V1).nonzero()[0]
     if len(i1):
         if i1[-1] + 5 >= m:  # headers cut off by the end of the buffer
-            mask[i1[i1 + 5 >= m]] = True
+            found.append(i1[i1 + 5 >= m])
             i1 = i1[i1 + 5 < m]
-        mask[i1[t.v1_len_ok[(seg[i1 + 5].astype(np.int64) << 8) | seg[i1 + 1]]]] = True
-    i2 = np.flatnonzero(head == _V2)
+        found.append(i1[t.v1_len_ok[(seg[i1 + 5].astype(np.int64) << 8) | seg[i1 + 1]]])
+    i2 = (head == _V2).nonzero()[0]
     if len(i2):
         if i2[-1] + 9 >= m:
             tail = i2[i2 + 9 >= m]
-            mask[tail[(tail + 2 >= m) | (seg[np.minimum(tail + 2, m - 1)] <= _SIGNED)]] = True
+            found.append(tail[(tail + 2 >= m) | (seg[np.minimum(tail + 2, m - 1)] <= _SIGNED)])
             i2 = i2[i2 + 9 < m]
         i2 = i2[(seg[i2 + 2] <= _SIGNED) & (seg[i2 + 1] != 0) & (seg[i2 + 9] == 0)]  # every id < 65536
-        mask[i2[t.known[(seg[i2 + 8].astype(np.int64) << 8) | seg[i2 + 7]]]] = True
-    return np.flatnonzero(mask) + (lo - offset)
+        found.append(i2[t.known[(seg[i2 + 8].astype(np.int64) << 8) | seg[i2 + 7]]])
+    found = [f for f in found if len(f)]
+    if not found:
+        return np.zeros(0, dtype=np.int64)
+    if len(found) == 1:
+        return found[0] + (lo - offset)
+    if sum(map(len, found)) * 8 < hi - lo:  # few: sort them
+        return np.sort(np.concatenate(found)) + (lo - offset)
+    mask = np.zeros(hi - lo, dtype=bool)
+    for f in found:
+        mask[f] = True
+    return mask.nonzero()[0] + (lo - offset)
 
 
 def _prefix_crc(seg: npt.NDArray[np.uint8]) -> npt.NDArray[np.int64]:
@@ -285,7 +295,7 @@ def crc_ok(buf: bytes | bytearray, pos: npt.NDArray[np.int64]) -> npt.NDArray[np
     a = np.frombuffer(buf, dtype=np.uint8)
     p = pos[:near_end]
     length, span, msgid = _lengths(a, p)
-    whole = np.flatnonzero(p + length <= n)
+    whole = (p + length <= n).nonzero()[0]
     if len(whole) < len(p):
         p, length, span, msgid = p[whole], length[whole], span[whole], msgid[whole]
     if len(p) == 0:
@@ -350,7 +360,7 @@ def next_packet(buf: bytes | bytearray, start: int, *, datagram: bool) -> int:
             good = crc_ok(buf, cands)
             if not datagram:
                 good |= _cut_off(buf, cands)  # a stream waits at the first one cut off
-            hits = np.flatnonzero(good)
+            hits = good.nonzero()[0]
             if len(hits):
                 return int(cands[hits[0]])
         pos = hi

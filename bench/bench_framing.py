@@ -211,8 +211,11 @@ def live_run(kind: str, size: int, seconds: float, rate_mbps: float, framer_cls:
         cpu = time.process_time() - cpu0
         rcvbuf = link.receive_buffer_bytes
         drops = socket_drops(port) - drops0
+    datagrams = junk_bytes // size
+    handled = max(1, datagrams - drops)
     return {"sent": sent, "got": len(set(got)), "junk_mbps": junk_bytes / seconds / 1e6, "cpu": cpu / wall,
-            "drops": drops, "faults": counters.total(), "rcvbuf": rcvbuf}
+            "drops": drops, "faults": counters.total(), "rcvbuf": rcvbuf, "us_per_datagram": cpu / handled * 1e6,
+            "needed": cpu / handled * datagrams / seconds}
 
 
 LIVE = (("0xFE run", 65507), ("random", 1400), ("near-valid v2 headers", 1400))  # 65,507: the largest UDP datagram
@@ -220,8 +223,9 @@ LIVE = (("0xFE run", 65507), ("random", 1400), ("near-valid v2 headers", 1400)) 
 
 def table_b(seconds: float, rate_mbps: float, old_cls: type[Any], old_seconds: float) -> list[str]:
     rows = ["| junk datagrams | framer | junk MB/s sent | valid sent | valid delivered | lost | "
-            "datagrams the kernel dropped (socket buffer full) | gcs CPU (share of one core) |",
-            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+            "datagrams the kernel dropped (socket buffer full) | gcs CPU (share of one core) | "
+            "gcs CPU per junk datagram read (µs) | share of one core all the junk needs |",
+            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     runs: list[tuple[str, int, float, type[Any] | None, str]] = [
         (kind, size, seconds, None, "**now**") for kind, size in LIVE]
     if old_seconds > 0:
@@ -229,7 +233,8 @@ def table_b(seconds: float, rate_mbps: float, old_cls: type[Any], old_seconds: f
     for kind, size, secs, cls, label in runs:
         r = live_run(kind, size, secs, rate_mbps, cls)
         rows.append(f"| {kind}, {size:,} B | {label} | {r['junk_mbps']:.1f} | {r['sent']} | {r['got']} | "
-                    f"{r['sent'] - r['got']} | {r['drops']} | {r['cpu']:.0%} |")
+                    f"{r['sent'] - r['got']} | {r['drops']} | {r['cpu']:.0%} | {r['us_per_datagram']:,.0f} | "
+                    f"{r['needed']:.0%} |")
         print(rows[-1], f"(SO_RCVBUF {r['rcvbuf']}, faults {r['faults']})", file=sys.stderr)
     return rows
 
