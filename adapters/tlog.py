@@ -23,15 +23,17 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
   :func:`adapters.framing.header_candidates`, vectorised: linear whatever the bytes).
   A record of an unknown id (no CRC to check) is trusted only where it is expected,
   when a record header follows it, and never when a valid record of a known id starts
-  inside it: then it is garbage, and the valid record is read;
+  inside it: then it is garbage, and the valid record is read.  After garbage, reading
+  resumes at a record of a known id (a lone unknown one cannot be told from noise);
 - ``bad_crc`` / ``bad_packet``: a framed packet that does not check out (skipped);
 - ``tlog_truncated``: a cut-off last record;
 - ``tlog_bad_timestamp``: a record whose time jumps (ahead, or back by more than
-  1 s) from the previous record's, where most of the next records (up to 4) do not
-  follow it: skipped.  The last record of the file, with no record after it, is judged
-  bad when it jumps.  The first record is judged bad when most of its followers are
-  more than 1 s before it or more than 60 s after it;
-- ``tlog_time_gap``: a jump that most of the next records follow: a real gap (e.g. two
+  1 s) from the previous record's, where fewer than 3 of the next 4 records follow it
+  (are closer to its time than to the previous record's): skipped.  Near the end of the
+  file, missing records count as not following, so a jump needs 3 records after it.  The
+  first record (no previous one) is skipped when most of the next 4 disagree with it:
+  the i-th more than 1 s before it, or i s or more after it;
+- ``tlog_time_gap``: a jump that 3 of the next 4 records follow: a real gap (e.g. two
   logs concatenated), kept.  Forward gaps are reported from 60 s (a shorter pause is
   normal, and silent); a backward gap starts a new *segment* (``TlogRecord.segment``
   + 1), so that a consumer can restart its clock there rather than find the rest stale;
@@ -487,24 +489,28 @@ class TlogReader:
             return True
         after = self._followers(buf, nxt, pos + _LOOKAHEAD)
         n = len(after)
-        if last_us is None:  # the first record: judged by its followers alone
-            against = sum(1 for f in after if f < ts_us - _STEP_US or f > ts_us + _GAP_REPORT_US)
-            if 2 * against > n:
+        if last_us is None:  # the first record: judged by its followers alone, the i-th within i steps after it
+            near = sum(1 for i, f in enumerate(after, 1) if ts_us - _STEP_US <= f < ts_us + i * _STEP_US)
+            if n and 2 * near <= n:
                 self._counters.problem(
                     "tlog_bad_timestamp",
-                    f"{where}, the first: {against} of the {n} records after it are more than "
-                    f"{_STEP_US / 1e6:g} s before it or {_GAP_REPORT_US / 1e6:g} s after it; a bad timestamp, "
-                    "skipped")
+                    f"{where}, the first: {n - near} of the {n} records after it disagree with its time (more "
+                    "than 1 s before it, or the i-th i s or more after it); a bad timestamp, skipped")
                 return False
             return True
         jump_s = (ts_us - last_us) / 1e6
         confirm = sum(1 for f in after if abs(f - ts_us) < abs(f - last_us))
-        if 2 * confirm <= n:
-            followers = f"{n - confirm} of the {n} records after it stay" if n else "no record follows it"
+        if 2 * confirm <= _FOLLOWERS:  # most of the next _FOLLOWERS; missing ones (the end of the file) do not follow
+            if n == _FOLLOWERS:
+                followers = f"{n - confirm} of the {n} records after it stay with the previous"
+            elif n:
+                followers = f"only {n} records follow it, {confirm} of them in its time"
+            else:
+                followers = "no record follows it"
             self._counters.problem(
                 "tlog_bad_timestamp",
-                f"{where}: its time jumps {jump_s:+.6f} s from the previous record's, and {followers} "
-                "with the previous; a bad timestamp, skipped")
+                f"{where}: its time jumps {jump_s:+.6f} s from the previous record's, and {followers}; "
+                "a bad timestamp, skipped")
             return False
         confirmed = f"{confirm} of the {n} records after it follow it"
         if ts_us < last_us:
