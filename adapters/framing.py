@@ -117,7 +117,7 @@ def _tables() -> _Tables:
 
 # --------------------------------------------------------------------------- one packet
 
-def packet_status(buf: bytes | bytearray, pos: int) -> Status:
+def packet_status(buf: bytes | bytearray, pos: int, *, check_crc: bool = True) -> Status:
     """``(status, length, msgid, sysid, compid)`` of the packet that would start at ``buf[pos]``.
 
     ``length`` is the whole packet's (header, payload, CRC, signature) once its header is
@@ -126,6 +126,8 @@ def packet_status(buf: bytes | bytearray, pos: int) -> Status:
     unknown id (UNKNOWN_ID, whatever the buffer holds after its header), length allowed
     for the id (NOT_A_HEADER), packet cut off (SHORT), CRC (BAD_CRC or OK).  The
     signature of a signed packet is not checked (pymavlink does that, given a key).
+    ``check_crc=False`` stops before the CRC (OK for a whole packet): for a caller whose
+    decoder checks it anyway, as pymavlink's does.
     """
     left = len(buf) - pos
     if left <= 0:
@@ -165,6 +167,8 @@ def packet_status(buf: bytes | bytearray, pos: int) -> Status:
         return _NOT_A_HEADER
     if left < length:
         return (SHORT, length, msgid, sysid, compid)
+    if not check_crc:
+        return (OK, length, msgid, sysid, compid)
     end = pos + length - sig  # just after the CRC
     crc = _crc16(extra, _crc16(memoryview(buf)[pos + 1:end - 2], None))
     if crc != buf[end - 2] | buf[end - 1] << 8:
@@ -355,6 +359,16 @@ def next_packet(buf: bytes | bytearray, start: int, *, datagram: bool) -> int:
     width = 256
     while pos < n:
         hi = n if n - pos <= 4096 else min(n, pos + width)
+        if hi - pos <= 8192 and buf.count(b"\xfd", pos, hi) + buf.count(b"\xfe", pos, hi) <= 32:
+            # few magic bytes (noise): trying each is cheaper than setting numpy up
+            for found in _MAGIC.finditer(buf, pos, hi):
+                q = found.start()
+                status = packet_status(buf, q)[0]
+                if status == OK or (status == SHORT and not datagram):
+                    return q
+            pos = hi
+            width *= 2
+            continue
         cands = header_candidates(buf, pos, hi)
         if len(cands):
             good = crc_ok(buf, cands)
@@ -424,7 +438,8 @@ class MavlinkFramer:
         msgs: list[Any] = []
         pos, n = 0, len(buf)
         while pos < n:
-            status, length, msgid, _sysid, _compid = packet_status(buf, pos)
+            # pymavlink's decode checks the CRC as packet_status would: not twice on the fast path
+            status, length, msgid, _sysid, _compid = packet_status(buf, pos, check_crc=False)
             if status == OK:
                 msg = self._decode(buf[pos:pos + length])
                 if msg is not None:
