@@ -239,7 +239,8 @@ class TrackStore:
         if station.lat_deg is not None and station.lon_deg is not None:
             self._set_frame(LocalFrame(station.lat_deg, station.lon_deg, station.alt_m))
         else:
-            self._vote = _OriginVote(station.auto_origin_reports, self._range_m, hold_max_reports)
+            needed = station.auto_origin_reports  # the hold always has room for that many
+            self._vote = _OriginVote(needed, self._range_m, max(hold_max_reports, needed))
         # Columns, one row per track (rows are compacted when tracks are dropped).
         self._rows: dict[str, int] = {}
         self._ids: list[str] = []

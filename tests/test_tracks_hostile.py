@@ -133,6 +133,14 @@ def test_the_hold_is_bounded_and_the_least_agreed_go_first() -> None:
     assert len(store) == 1 + sum(1 for lat, lon in grid[-HOLD_MAX_REPORTS:] if great_circle_m(*HOME, lat, lon) <= 3e5)
 
 
+def test_the_hold_has_room_for_as_many_reports_as_must_agree() -> None:
+    store = TrackStore(StationConfig(alt_m=0.0, auto_origin_reports=HOLD_MAX_REPORTS + 50), 10.0, Counters())
+    for k in range(HOLD_MAX_REPORTS + 50):
+        assert store.frame is None
+        store.ingest(pos("sys:1", T0 + 0.01 * k, 45.0, 7.0))
+    assert store.frame is not None and store.info("sys:1").reports == HOLD_MAX_REPORTS + 50
+
+
 def test_one_report_is_enough_when_configured_so() -> None:
     store = TrackStore(StationConfig(alt_m=0.0, auto_origin_reports=1), 10.0, Counters())
     store.ingest(pos("icao:ABCDEF", T0, 0.0, 98.5))
