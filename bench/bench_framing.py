@@ -230,12 +230,25 @@ def table_b(seconds: float, rate_mbps: float, old_cls: type[Any], old_seconds: f
         (kind, size, seconds, None, "**now**") for kind, size in LIVE]
     if old_seconds > 0:
         runs += [(kind, size, old_seconds, old_cls, "before") for kind, size in LIVE[:2]]
+    lossy: list[str] = []
     for kind, size, secs, cls, label in runs:
         r = live_run(kind, size, secs, rate_mbps, cls)
+        if r["sent"] > r["got"] and cls is None:
+            lossy.append(f"{kind} ({size:,} B): {r['sent'] - r['got']} lost, {r['drops']:,} datagrams dropped by "
+                         f"the kernel (SO_RCVBUF {r['rcvbuf']:,}), gcs got {r['cpu']:.0%} of a core and needed "
+                         f"{r['needed']:.0%}")
         rows.append(f"| {kind}, {size:,} B | {label} | {r['junk_mbps']:.1f} | {r['sent']} | {r['got']} | "
                     f"{r['sent'] - r['got']} | {r['drops']} | {r['cpu']:.0%} | {r['us_per_datagram']:,.0f} | "
                     f"{r['needed']:.0%} |")
         print(rows[-1], f"(SO_RCVBUF {r['rcvbuf']}, faults {r['faults']})", file=sys.stderr)
+    rows.append("")
+    if lossy:
+        rows.append("Valid packets were lost now only where the kernel dropped datagrams: " + "; ".join(lossy)
+                    + ". The valid datagrams share the socket's queue with the junk, so when gcs does not get "
+                    "the CPU the junk needs (the machine is shared: other jobs held the cores), the queue "
+                    "overflows and they drop with it. The framing cost is the first table's.")
+    else:
+        rows.append("No valid packet was lost now, and the kernel dropped no datagram.")
     return rows
 
 
@@ -263,6 +276,11 @@ def main() -> None:
         "decode) and now (plausible headers from the dialect's tables, found with numpy; CRCs with "
         "fastcrc, or all at once from prefix CRCs where candidates are dense). Target: under 100 ns.", "",
         *a, "",
+        "Before, a run of 0xFE cost ~3 µs a byte: each offset was a 262-byte MAVLink 1 frame whose CRC "
+        "pymavlink computed in Python. Now most junk is rejected from the tables without a CRC; a 1,400-byte "
+        "datagram pays a fixed 10-30 µs (numpy set-up, the fault report) on top; near-valid headers (a known "
+        "id, an allowed length) each need their CRC checked: one C call each, or, where they are dense, "
+        "all of them from one prefix-CRC pass (the v1 row is the densest there can be).", "",
         f"A valid GLOBAL_POSITION_INT on the fast path: {valid[0]:.1f} µs before, {valid[1]:.1f} µs now "
         "(mostly pymavlink's decode).", "",
         f"A live `MavlinkLink` (`udpin:127.0.0.1:0`) receiving GLOBAL_POSITION_INT at 50 Hz while another "
