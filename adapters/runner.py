@@ -44,6 +44,7 @@ _log = logging.getLogger("gcs.runner")
 # before T, on its way from a link thread to the recorder, is in it.  One later than that is stamped after
 # the cycle (Recorder.advance): either way a replay of the recording sees exactly what the cycle saw.
 LIVE_GRACE_S = 0.02
+MAX_QUEUED = 100_000  # live, received packets waiting for the loop (it has stalled): more are recorded, not processed
 
 
 class Received(Protocol):
@@ -75,7 +76,10 @@ class Pipeline:
     stopped); leaving it stops them in reverse order.  ``handler`` is the resolution seam;
     by default a :class:`ResolutionHandler`, with a deadline measured by ``solve_clock``
     (live) or none (replay: exact and reproducible).  ``recorder(time_s, packet)``, if
-    given, is called with every packet taken.
+    given, is called with every packet taken (replay's ``--record``; live, the
+    :class:`~adapters.recording.Recorder` records each packet at receipt instead).
+    :meth:`new_segment` starts a fresh core on a new clock (a replay whose log clock
+    starts again), keeping the consumers, counters and stats.
     """
 
     def __init__(self, config: Config, counters: Counters, consumers: Sequence[EventConsumer],
@@ -285,7 +289,7 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
     with contextlib.ExitStack() as stack:
         # The writer closes last: what the uplinks send as they hand the vehicles back is in the record.
         writer = stack.enter_context(TlogWriter(record)) if record is not None else None
-        recorder = Recorder(writer, counters)
+        recorder = Recorder(writer, counters, max_queued=MAX_QUEUED)
         lk = config.links
         kwargs: dict[str, Any] = {"limits_for": frozenset(config.fleet.sysids), "peer_timeout_s": lk.peer_timeout_s,
                                   "max_peers": lk.max_peers, "max_vehicles": lk.max_vehicles,
@@ -294,7 +298,8 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
         if config.fleet.signing_key_file:
             kwargs["signing_key"] = load_signing_key(config.fleet.signing_key_file)
             _log.info("signing every packet sent (key from %s)", config.fleet.signing_key_file)
-        links = LinkSet(list(urls), clock, counters, on_sent=recorder.sent, **kwargs)
+        # The link queue only wakes the loop (the packets come from the recorder): it must not fill first.
+        links = LinkSet(list(urls), clock, counters, on_sent=recorder.sent, max_queued=2 * MAX_QUEUED, **kwargs)
         links.add_listener(recorder.received)  # before the links start: every packet is recorded at receipt
         stack.enter_context(links)
         uplinks = list(_uplinks(config, links, clock, counters, recorder))

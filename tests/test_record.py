@@ -81,7 +81,8 @@ class Monotonic:
 
 
 def at(offset_s: float) -> float:
-    """A plausible UNIX time (the reader rejects 1970), to the microsecond as a tlog holds it."""
+    """A plausible UNIX time (the reader rejects 1970), to the microsecond as a tlog holds it.  The records
+    of a test are well under a second apart: the reader skips one whose followers do not confirm its time."""
     return tlog_time(1_797_000_000.0 + offset_s)
 
 
@@ -97,10 +98,10 @@ def test_writer_hands_records_to_the_os_within_its_interval(tmp_path: Path) -> N
     mono = Monotonic()
     _, packet = heartbeat(1)
     with TlogWriter(path, flush_interval_s=0.5, monotonic=mono) as writer:
-        writer.write(at(1.0), packet)
+        writer.write(at(0.01), packet)
         assert path.stat().st_size == 0  # buffered
         mono.t_s += 0.4
-        writer.write(at(1.4), packet)
+        writer.write(at(0.014), packet)
         writer.tick()
         assert path.stat().st_size == 0  # the oldest has waited 0.4 s
         mono.t_s += 0.1
@@ -109,29 +110,29 @@ def test_writer_hands_records_to_the_os_within_its_interval(tmp_path: Path) -> N
         mono.t_s += 5.0
         writer.tick()  # nothing new: nothing to do
         assert writer.flushes == 1
-        writer.write(at(2.0), packet)
+        writer.write(at(0.02), packet)
         mono.t_s += 0.5
-        writer.write(at(2.5), packet)  # a write flushes too, once the oldest is due
+        writer.write(at(0.025), packet)  # a write flushes too, once the oldest is due
         assert path.stat().st_size == 4 * (8 + len(packet))
-    assert [r.time_s for r in read(path)[0]] == [at(1.0), at(1.4), at(2.0), at(2.5)]
+    assert [r.time_s for r in read(path)[0]] == [at(0.01), at(0.014), at(0.02), at(0.025)]
 
 
 def test_writer_reopen_after_rotation_splits_the_records_without_loss(tmp_path: Path) -> None:
     path, moved = tmp_path / "r.tlog", tmp_path / "r.tlog.1"
     _, packet = heartbeat(1)
     with TlogWriter(path) as writer:
-        writer.write(at(1.0), packet)
+        writer.write(at(0.01), packet)
         assert not writer.reopen()  # not moved: flushed, the same file goes on
-        writer.write(at(2.0), packet)
+        writer.write(at(0.02), packet)
         path.rename(moved)
-        writer.write(at(3.0), packet)  # still into the moved file, as logrotate expects
+        writer.write(at(0.03), packet)  # still into the moved file, as logrotate expects
         assert writer.reopen()
-        writer.write(at(4.0), packet)
+        writer.write(at(0.04), packet)
         path.unlink()
         assert writer.reopen()  # removed: a new file too
-        writer.write(at(5.0), packet)
-    assert [r.time_s for r in read(moved)[0]] == [at(1.0), at(2.0), at(3.0)]
-    assert [r.time_s for r in read(path)[0]] == [at(5.0)]
+        writer.write(at(0.05), packet)
+    assert [r.time_s for r in read(moved)[0]] == [at(0.01), at(0.02), at(0.03)]
+    assert [r.time_s for r in read(path)[0]] == [at(0.05)]
     assert writer.records == 5 and writer.reopens == 2
 
 
@@ -145,16 +146,16 @@ def test_recorder_keeps_one_order_and_the_run_sees_the_recorded_times(tmp_path: 
     _, sent = heartbeat(255, 0)
     with TlogWriter(path) as writer:
         rec = Recorder(writer, counters)
-        rec.received(LinkPacket(at(10.0), "a", msg1, p1))
-        rec.sent(at(12.0) + 4e-7, sent)  # stamped to the microsecond, as the file holds it
-        rec.received(LinkPacket(at(11.0), "b", msg2, p2))  # stamped at 11 on link b's thread, recorded after
-        rec.injected(p1, "mavsdk", at(13.0))
-        rec.injected(b"\xfd\x09garbage", "mavsdk", at(14.0))  # counted, not recorded
+        rec.received(LinkPacket(at(0.1), "a", msg1, p1))
+        rec.sent(at(0.12) + 4e-7, sent)  # stamped to the microsecond, as the file holds it
+        rec.received(LinkPacket(at(0.11), "b", msg2, p2))  # stamped at 0.11 on link b's thread, recorded after
+        rec.injected(p1, "mavsdk", at(0.13))
+        rec.injected(b"\xfd\x09garbage", "mavsdk", at(0.14))  # counted, not recorded
         taken = rec.take()
-    assert [(p.link, p.time_s) for p in taken] == [("a", at(10.0)), ("b", at(12.0)), ("mavsdk", at(13.0))]
+    assert [(p.link, p.time_s) for p in taken] == [("a", at(0.1)), ("b", at(0.12)), ("mavsdk", at(0.13))]
     assert rec.take() == [] and rec.clamped == 1
     records, problems = read(path)
-    assert [r.time_s for r in records] == [at(10.0), at(12.0), at(12.0), at(13.0)] and problems == {}
+    assert [r.time_s for r in records] == [at(0.1), at(0.12), at(0.12), at(0.13)] and problems == {}
     assert counters.as_dict() == {"bad_crc": 1}
 
 
@@ -163,12 +164,12 @@ def test_a_packet_late_for_its_cycles_is_recorded_after_them(tmp_path: Path) -> 
     msg, packet = heartbeat(1)
     with TlogWriter(path) as writer:
         rec = Recorder(writer, Counters())
-        rec.received(LinkPacket(at(10.0), "a", msg, packet))
-        assert [p.time_s for p in rec.advance(at(20.0))] == [at(10.0)]  # the loop runs the cycles before 20
-        rec.received(LinkPacket(at(15.0), "a", msg, packet))  # stamped at 15, but reaches the recorder now
-        rec.received(LinkPacket(at(21.0), "a", msg, packet))
-        assert [p.time_s for p in rec.take()] == [at(20.0), at(21.0)]
-    assert [r.time_s for r in read(path)[0]] == [at(10.0), at(20.0), at(21.0)]
+        rec.received(LinkPacket(at(0.1), "a", msg, packet))
+        assert [p.time_s for p in rec.advance(at(0.2))] == [at(0.1)]  # the loop runs the cycles before 0.2
+        rec.received(LinkPacket(at(0.15), "a", msg, packet))  # stamped at 0.15, reaches the recorder after
+        rec.received(LinkPacket(at(0.21), "a", msg, packet))
+        assert [p.time_s for p in rec.take()] == [at(0.2), at(0.21)]
+    assert [r.time_s for r in read(path)[0]] == [at(0.1), at(0.2), at(0.21)]
 
 
 def test_recorder_from_many_threads_never_goes_back(tmp_path: Path) -> None:
