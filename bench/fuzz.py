@@ -96,6 +96,7 @@ LIVE_TIMEOUT_S = 30.0
 EVENTS_TIMEOUT_S = 300.0
 LIVE_SHARE = 0.2  # of --packets, for the live kinds
 CLEAN_S_PER_BYTE = 0.0  # the reader's time per byte of a clean log, measured at the start of a run
+MAX_RECORDS: int | None = None  # a cap on the records of an input (run(max_records=...), for a quick run)
 
 
 # --------------------------------------------------------------------------- bases
@@ -132,9 +133,9 @@ def restamp(record: bytes, ts_us: int) -> bytes:
 # --------------------------------------------------------------------------- junk generators
 
 def far_ts(rng: random.Random, near_us: int) -> int:
-    """A timestamp 1 h .. 20 years away from ``near_us`` (either way), inside 2000..2100."""
+    """A timestamp 10 s .. 20 years away from ``near_us`` (either way), inside 2000..2100."""
     for _ in range(100):
-        jump = int(math.exp(rng.uniform(math.log(_HOUR_US), math.log(20 * _YEAR_US))))
+        jump = int(math.exp(rng.uniform(math.log(10e6), math.log(20 * _YEAR_US))))
         ts = near_us + (jump if rng.random() < 0.5 else -jump)
         if _MIN_US < ts < _MAX_US:
             return ts
@@ -269,6 +270,7 @@ class Mutated:
     damaged: int = 0  # records (packets) damaged by a destructive kind
     data: bytes = b""  # tlog
     units: list[tuple[bytes, int]] = field(default_factory=list)  # live: (datagram or chunk, clean packets done)
+    sources: list[int] = field(default_factory=list)  # live UDP: the sending socket of each unit (none: all 0)
     valid: set[bytes] = field(default_factory=set)  # every valid packet in the input (clean or not)
     junk_bytes: int = 0
 
@@ -384,6 +386,19 @@ def gen_far_edge(first: bool) -> Gen:
     return gen
 
 
+def gen_dense(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
+    """1..16 random bytes before many records (a stray byte after every packet, as a bad serial
+    link may leave): garbage runs by the ten thousand."""
+    share = rng.choice((0.1, 0.5, 1.0, 1.0))
+    nb = rng.choice((1, 2, 16))
+    parts: list[bytes] = []
+    for rec in records:
+        if rng.random() < share:
+            parts.append(rng.randbytes(rng.randint(1, nb)))
+        parts.append(rec)
+    return b"".join(parts), records, 0
+
+
 def gen_prefix(rng: random.Random, base: Base, records: list[bytes], ops: int) -> tuple[bytes, list[bytes], int]:
     n = rng.choice((rng.randint(1, 4096), rng.randint(4096, 65536)))
     junk = rng.randbytes(n) if rng.random() < 0.7 else j_magic(rng, n, n)
@@ -442,7 +457,7 @@ def _damage_once(what: str, rng: random.Random, rec: bytes, tlog: bool) -> bytes
             i = rng.randrange(lo, len(b))
             b[i] = (b[i] + rng.randint(1, 255)) % 256
     elif what == "ts_flip":
-        ts = ts_of(rec) ^ (1 << rng.randint(36, 49))
+        ts = ts_of(rec) ^ (1 << rng.randint(24, 49))
         b[:8] = _TS.pack(ts)
     else:
         raise ValueError(what)
@@ -483,8 +498,8 @@ def live_junk(what: str, rng: random.Random, packets: list[bytes], i: int) -> by
 
 
 def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], ops: int,
-              udp: bool) -> tuple[list[tuple[bytes, int]], list[bytes], set[bytes], int, int]:
-    """(units, clean packets, every valid packet, damaged, junk bytes) of one live input.
+              udp: bool) -> tuple[list[tuple[bytes, int]], list[int], list[bytes], set[bytes], int, int]:
+    """(units, their sources, clean packets, every valid packet, damaged, junk bytes) of one live input.
 
     UDP: a datagram per packet, junk as datagrams of its own or glued before the packet (a fake
     header always glued: it must cover the packet).  TCP: one stream, cut into chunks of 1..4096
@@ -498,6 +513,9 @@ def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], 
         for gap in _gaps(rng, n, min(ops, 12) if what in ("magic_flood", "crafted_headers") else ops):
             if what == "magic_flood":
                 junk_at[gap] = bytes((rng.choice((0xFD, 0xFE)),)) * 65_000
+            elif what == "many_peers":  # a valid packet of another system, or junk, from another socket
+                junk_at[gap] = rng.choice(foreign_packets()) if rng.random() < 0.5 else live_junk(
+                    rng.choice(_SIMPLE_JUNK), rng, packets, gap)
             else:
                 junk_at[gap] = live_junk(rng.choice(_SIMPLE_JUNK) if what == "mixed" else what, rng, packets, gap)
     else:
@@ -507,17 +525,21 @@ def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], 
             else p for i, p in enumerate(packets)]
     junk_bytes = sum(len(j) for j in junk_at.values())
     units: list[tuple[bytes, int]] = []
+    sources: list[int] = []
     done = 0
     if udp:
         for i, p in enumerate(sent):
             junk = junk_at.get(i, b"")
-            glue = what == "fake_unknown" or rng.random() < 0.5
+            glue = what == "fake_unknown" or (what != "many_peers" and rng.random() < 0.5)
             if junk and not glue:
                 units.append((junk, done))
+                sources.append(rng.randint(1, 64) if what == "many_peers" else 0)
             done += i not in hit
             units.append(((junk if glue else b"") + p, done))
+            sources.append(0)
         if n in junk_at:
             units.append((junk_at[n], done))
+            sources.append(rng.randint(1, 64) if what == "many_peers" else 0)
     else:
         stream = bytearray()
         ends: list[int] = []  # stream offset where each clean packet ends
@@ -536,7 +558,7 @@ def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], 
             units.append((bytes(stream[pos:end]), k))
             pos = end
         units[-1] = (units[-1][0], len(clean))
-    return units, clean, {*packets, SENTINEL}, len(hit), junk_bytes
+    return units, sources, clean, {*packets, *foreign_packets(), SENTINEL}, len(hit), junk_bytes
 
 
 # --------------------------------------------------------------------------- kinds
@@ -568,21 +590,24 @@ def _tlog_kinds() -> list[Kind]:
         Kind("truncated_copy", "tlog", p, "truncated_copy", "a cut-off copy of a neighbouring record",
              gen=gen_insert("truncated_copy")),
         Kind("foreign_far", "tlog", p, "foreign_far",
-             "a valid packet of an unrelated system stamped 1 h..20 y away from its neighbours (isolated)",
+             "a valid packet of an unrelated system stamped 10 s..20 y away from its neighbours (isolated)",
              gen=gen_insert("foreign_far")),
         Kind("far_copy", "tlog", p, "far_copy",
-             "a copy of the next record stamped 1 h..20 y away from its neighbours (isolated)",
+             "a copy of the next record stamped 10 s..20 y away from its neighbours (isolated)",
              gen=gen_insert("far_copy")),
         Kind("unknown_far", "tlog", p, "unknown_far",
-             "a whole record of an unknown id stamped 1 h..20 y away from its neighbours (isolated)",
+             "a whole record of an unknown id stamped 10 s..20 y away from its neighbours (isolated)",
              gen=gen_insert("unknown_far")),
         Kind("far_first", "tlog", p, "far_first",
-             "a valid packet of an unrelated system stamped 1 h..20 y away, as the first record", gen=gen_far_edge(True)),
+             "a valid packet of an unrelated system stamped 10 s..20 y away, as the first record", gen=gen_far_edge(True)),
         Kind("far_last", "tlog", p, "far_last",
-             "a valid packet of an unrelated system stamped 1 h..20 y away, as the last record", gen=gen_far_edge(False)),
+             "a valid packet of an unrelated system stamped 10 s..20 y away, as the last record", gen=gen_far_edge(False)),
         Kind("crafted_resync", "tlog", p, "crafted_resync",
              "64..512 KiB of plausible timestamps and headers of known ids claiming 255-byte payloads",
              gen=gen_insert("crafted_resync")),
+        Kind("dense_junk", "tlog", p, "dense_junk",
+             "1..16 random bytes before 10..100 % of the records of a whole log (tens of thousands of runs)",
+             sizes=(0, None), gen=gen_dense),
         Kind("mixed", "tlog", p, "mixed", "all of the above, mixed in one file", gen=gen_mixed),
         Kind("prefix", "tlog", p, "prefix", "1 B..64 KiB of random bytes or magic bytes before the first record",
              gen=gen_prefix),
@@ -600,7 +625,7 @@ def _tlog_kinds() -> list[Kind]:
              gen=gen_damage("truncate")),
         Kind("overwrite", "tlog", d, "overwrite", "1..4 bytes of a record's packet overwritten",
              gen=gen_damage("overwrite")),
-        Kind("ts_flip", "tlog", d, "ts_flip", "one timestamp bit 36..49 flipped (a jump of 19 h..18 y), isolated",
+        Kind("ts_flip", "tlog", d, "ts_flip", "one timestamp bit 24..49 flipped (a jump of 17 s..18 y), isolated",
              gen=gen_damage("ts_flip")),
     ]
 
@@ -620,6 +645,8 @@ def _live_kinds() -> list[Kind]:
                         "packets damaged: bits flipped, bytes dropped or overwritten, cut short", sizes=(500, 3000)))
     out.append(Kind("udp_magic_flood", "udp", True, "magic_flood", "65,000-byte datagrams of one magic byte",
                     sizes=(500, 2000)))
+    out.append(Kind("udp_many_peers", "udp", True, "many_peers",
+                    "valid packets of other systems and junk, from 64 other sockets (spoofed peers)", sizes=(500, 3000)))
     return out
 
 
@@ -641,6 +668,8 @@ def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | 
     rng = random.Random(f"{seed}:{kind.name}:{index}{tag}")
     base = _BASES[rng.randrange(len(_BASES))]
     lo, hi = size or kind.sizes
+    if size is None and MAX_RECORDS is not None:
+        lo, hi = min(lo, MAX_RECORDS), MAX_RECORDS if hi is None else min(hi, MAX_RECORDS)
     records = _slice(rng, base, lo, hi)
     n_ops = _n_ops(rng, len(records), ops)
     m = Mutated(kind.name, index, base.name, base.config_text, len(records), [])
@@ -653,7 +682,7 @@ def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | 
         if kind.name == "concat":
             m.junk_bytes = len(m.data) - sum(len(r) for r in m.clean)
     else:
-        m.units, m.clean, m.valid, m.damaged, m.junk_bytes = make_live(kind, rng, base, records, n_ops,
+        m.units, m.sources, m.clean, m.valid, m.damaged, m.junk_bytes = make_live(kind, rng, base, records, n_ops,
                                                                        kind.target == "udp")
     return m
 
@@ -784,16 +813,20 @@ def judge_live(m: Mutated, target: str) -> Outcome:
         addr = link.local_address
         assert addr is not None
         port = int(addr[1])
+        peers: dict[int, socket.socket] = {}
         if target == "udp":
             tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         else:
             tx = socket.create_connection(("127.0.0.1", port), timeout=5.0)
-        with tx:
+        with tx, contextlib.ExitStack() as stack:
             pending = 0
             for i, (unit, done) in enumerate(m.units):
+                src = m.sources[i] if m.sources else 0
+                if src and src not in peers:
+                    peers[src] = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
                 if target == "udp":
-                    tx.sendto(unit, ("127.0.0.1", port))
+                    (peers[src] if src else tx).sendto(unit, ("127.0.0.1", port))
                 else:
                     tx.sendall(unit)
                     with contextlib.suppress(BlockingIOError, OSError):
@@ -969,9 +1002,15 @@ def _budget(packets: int, kinds: Sequence[Kind]) -> dict[str, int]:
 
 def run(packets: int, seed: int, events_per_kind: int, only: Sequence[str] = (),
         repro_dir: Path | None = None, findings: Path | None = None,
-        progress: Callable[[str], None] | None = None, max_inputs: int = 2000) -> list[Row]:
-    global CLEAN_S_PER_BYTE
+        progress: Callable[[str], None] | None = None, max_inputs: int = 2000,
+        max_records: int | None = None, hang_s_per_mib: float = 2.0) -> list[Row]:
+    """Run every kind (or ``only`` those) over about ``packets`` valid packets in all; a row per kind.
+
+    ``max_records`` caps the records of an input; a tlog read slower than ``TLOG_SLACK_S`` +
+    ``hang_s_per_mib`` s per MiB is a hang."""
+    global CLEAN_S_PER_BYTE, MAX_RECORDS, TLOG_S_PER_MIB
     ensure_bases()
+    MAX_RECORDS, TLOG_S_PER_MIB = max_records, hang_s_per_mib
     t0 = time.perf_counter()
     read_records(BUSY_TLOG)
     CLEAN_S_PER_BYTE = (time.perf_counter() - t0) / BUSY_TLOG.stat().st_size
@@ -1230,8 +1269,8 @@ clean records beside it as `.clean`), with a minimal one per tlog kind (one muta
 - What gcs sends back (stream requests, heartbeats to spoofed peers), the record under SIGKILL and
   SIGHUP, the auto origin and lagging vehicles: their own tests (tests/test_links_hostile.py,
   tests/test_record.py, tests/test_tracks_hostile.py).
-- Timestamp policy at the edges of what a reader can tell: jumps under an hour, and a far jump
-  that two or more consecutive records share, are not mutated here (either reading is defensible).
+- Timestamp policy at the edges of what a reader can tell: jumps under 10 s, and a far jump that
+  two or more consecutive records share, are not mutated here (either reading is defensible).
 """
     DOC.write_text(text)
 

@@ -35,7 +35,10 @@ PACKETS = 40_000
 
 @pytest.fixture(scope="module")
 def rows() -> dict[str, Any]:
-    return {r.kind.name: r for r in fuzz.run(PACKETS, SEED, events_per_kind=1, max_inputs=20)}
+    # Inputs of at most 3,000 records; a hang is a tlog read over 5 s + 20 s/MiB (the bench's budget
+    # is 5 s + 2 s/MiB): the bench (docs/fuzz.md) judges speed, this test correctness, on any machine.
+    rows = fuzz.run(PACKETS, SEED, events_per_kind=1, max_inputs=20, max_records=3000, hang_s_per_mib=20.0)
+    return {r.kind.name: r for r in rows}
 
 
 @pytest.mark.slow
