@@ -28,12 +28,12 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
 - ``bad_crc`` / ``bad_packet``: a framed packet that does not check out (skipped);
 - ``tlog_truncated``: a cut-off last record;
 - ``tlog_bad_timestamp``: a record whose time jumps (ahead, or back by more than
-  1 s) from the previous record's, where fewer than 3 of the next 4 records follow it
+  1 s) from the previous record's, where fewer than 5 of the next 8 records follow it
   (are closer to its time than to the previous record's): skipped.  Near the end of the
-  file, missing records count as not following, so a jump needs 3 records after it.  The
-  first record (no previous one) is skipped when most of the next 4 disagree with it:
+  file, missing records count as not following, so a jump needs 5 records after it.  The
+  first record (no previous one) is skipped when most of the next 8 disagree with it:
   the i-th more than 1 s before it, or i s or more after it;
-- ``tlog_time_gap``: a jump that 3 of the next 4 records follow: a real gap (e.g. two
+- ``tlog_time_gap``: a jump that 5 of the next 8 records follow: a real gap (e.g. two
   logs concatenated), kept.  Forward gaps are reported from 60 s (a shorter pause is
   normal, and silent); a backward gap starts a new *segment* (``TlogRecord.segment``
   + 1), so that a consumer can restart its clock there rather than find the rest stale;
@@ -57,7 +57,16 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from adapters.framing import BAD_CRC, NOT_A_HEADER, OK, SHORT, UNKNOWN_ID, header_candidates, packet_status
+from adapters.framing import (
+    BAD_CRC,
+    NOT_A_HEADER,
+    OK,
+    SHORT,
+    UNKNOWN_ID,
+    crc_ok,
+    header_candidates,
+    packet_status,
+)
 from adapters.mav import mavlink
 from gcs.counters import Counters
 from gcs.errors import LogFileError
@@ -68,7 +77,7 @@ _V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
 _V2 = mavlink.PROTOCOL_MARKER_V2  # 0xFD
 _SIG_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _MAX_RECORD = 8 + 10 + 255 + 2 + _SIG_LEN  # timestamp + the longest (signed v2) packet
-_FOLLOWERS = 4  # records after a time jump that judge it
+_FOLLOWERS = 8  # records after a time jump that judge it
 _LOOKAHEAD = (_FOLLOWERS + 2) * _MAX_RECORD  # a record and its followers, whole in the buffer
 _MIN_US = 946_684_800_000_000  # 2000-01-01T00:00Z
 _MAX_US = 4_102_444_800_000_000  # 2100-01-01T00:00Z
@@ -78,6 +87,7 @@ _STEP_US = 1_000_000  # a step of more than this (ahead or back) is a jump, judg
 _GAP_REPORT_US = 60_000_000  # confirmed forward gaps from this size on are reported
 _CHUNK = 1 << 20
 _WINDOW = 1 << 16  # bytes searched for resynchronisation candidates at a time
+_DENSE = 16  # more candidates than this in one search: their CRCs are checked all at once
 _SNIFF = _CHUNK  # "not a tlog" = no chained records in the first _SNIFF bytes ...
 _SAMPLES, _SAMPLE = 8, 1 << 16  # ... nor in _SAMPLES windows of _SAMPLE bytes across the file (and its tail)
 _STRAY = 16  # a valid record followed by fewer stray bytes at the end of the file shows a tlog
@@ -86,16 +96,19 @@ _KEEP, _SKIP, _STOP = range(3)  # what the reader does with a record that is not
 
 
 def _record_candidates(buf: bytes, start: int, end: int) -> list[int]:
-    """Positions in ``[start, end)`` where a record may start: a plausible packet header
-    8 bytes on (:func:`header_candidates`) after a plausible timestamp's first two bytes.
-    Vectorised; no CRC computed."""
+    """Positions in ``[start, end)``, ascending, where a record may start: a plausible packet
+    header 8 bytes on (:func:`header_candidates`) after a plausible timestamp's first two
+    bytes; where they are dense, only those whose CRC checks out (:func:`crc_ok`, all at
+    once).  Vectorised: a few ns a byte whatever the bytes."""
     cands = header_candidates(buf, start, end, offset=8)
     if not len(cands):
         return []
     arr = np.frombuffer(buf, dtype=np.uint8)
     hi = arr[cands + 1]
-    keep = (arr[cands] == 0) & (hi >= _TS_HI[0]) & (hi <= _TS_HI[1])
-    return cands[keep].tolist()
+    cands = cands[(arr[cands] == 0) & (hi >= _TS_HI[0]) & (hi <= _TS_HI[1])]
+    if len(cands) > _DENSE:
+        cands = cands[crc_ok(buf, cands + 8)]
+    return cands.tolist()
 
 
 def _valid_at(buf: bytes, pos: int) -> int:
@@ -491,7 +504,7 @@ class TlogReader:
         n = len(after)
         if last_us is None:  # the first record: judged by its followers alone, the i-th within i steps after it
             near = sum(1 for i, f in enumerate(after, 1) if ts_us - _STEP_US <= f < ts_us + i * _STEP_US)
-            if n and 2 * near <= n:
+            if 2 * (n - near) > n:
                 self._counters.problem(
                     "tlog_bad_timestamp",
                     f"{where}, the first: {n - near} of the {n} records after it disagree with its time (more "

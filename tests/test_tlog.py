@@ -386,28 +386,28 @@ def test_time_going_back_a_little_is_kept_and_counted(tmp_path: Path, caplog_war
 def test_one_record_far_back_in_time_is_a_bad_timestamp(tmp_path: Path,
                                                         caplog_warn: pytest.LogCaptureFixture) -> None:
     """More than 1 s back, and the next records do not follow it: skipped, counted."""
-    recs = records(10)
+    recs = records(20)
     recs[5] = (recs[5][0] - 2.5, recs[5][1])
     got, counters = read(write(tmp_path / "back.tlog", recs))
     same_records(got, recs[:5] + recs[6:])
     assert counters.as_dict() == {"tlog_bad_timestamp": 1}
-    logged(caplog_warn, "tlog_bad_timestamp", "offset 219", "jumps -2.490000 s", "4 of the 4 records after it stay")
+    logged(caplog_warn, "tlog_bad_timestamp", "offset 219", "jumps -2.490000 s", "8 of the 8 records after it stay")
     assert {r.segment for r in got} == {0}
 
 
 def test_a_jump_of_days_between_sound_records_is_kept(tmp_path: Path, caplog_warn: pytest.LogCaptureFixture) -> None:
-    recs = records(10)
+    recs = records(20)
     recs[5:] = [(t + 30 * 86400, p) for t, p in recs[5:]]
     got, counters = read(write(tmp_path / "jump.tlog", recs))
     same_records(got, recs)
     assert counters.as_dict() == {"tlog_time_gap": 1}
-    logged(caplog_warn, "tlog_time_gap", "offset 219", "jumps ahead 2592000.010000 s", "4 of the 4 records after it",
+    logged(caplog_warn, "tlog_time_gap", "offset 219", "jumps ahead 2592000.010000 s", "8 of the 8 records after it",
            "a gap in the log; kept")
     assert {r.segment for r in got} == {0}
 
 
 def test_resync_onto_a_record_days_away(tmp_path: Path) -> None:
-    recs = records(10)
+    recs = records(20)
     recs[5:] = [(t + 30 * 86400, p) for t, p in recs[5:]]
     got, counters = read(write_raw(tmp_path / "jump.tlog", recs[:5], random.Random(1).randbytes(77), recs[5:]))
     same_records(got, recs)

@@ -118,7 +118,7 @@ def test_a_bad_timestamp_is_named_in_the_log(tmp_path: Path, caplog: pytest.LogC
     assert counters == {"tlog_bad_timestamp": 1}
     msg = next(r.getMessage() for r in caplog.records if "[tlog_bad_timestamp]" in r.getMessage())
     jump_s = (damaged[20][0] - recs[19][0]) / 1e6
-    assert f"offset {offset}" in msg and f"jumps {jump_s:+.6f} s" in msg and "4 of the 4" in msg, msg
+    assert f"offset {offset}" in msg and f"jumps {jump_s:+.6f} s" in msg and "8 of the 8" in msg, msg
     assert "goes back in time" not in caplog.text  # the next good record is not blamed
 
 
@@ -134,7 +134,7 @@ def test_stranger_heartbeats_stamped_far_off_are_skipped(tmp_path: Path, jump_us
     ref = recs[min(at, 99)][0]
     strangers = [(ref + jump_us + 10_000 * k, heartbeat(201, k)) for k in range(burst)]
     got, counters = read(write_parts(tmp_path / "s.tlog", [*recs[:at], *strangers, *recs[at:]]))
-    if where == "start" and burst > 1 and -3_000_000 < jump_us < 0:
+    if where == "start" and -3_000_000 < jump_us < 0:
         # A few records a couple of seconds before the rest, at the very start: no earlier record to judge
         # them by, they cannot be told from a log whose first records precede a pause (documented).
         assert [r for r in as_recs(got) if r not in strangers] == recs
@@ -188,7 +188,7 @@ def test_two_logs_concatenated_in_order(tmp_path: Path, caplog: pytest.LogCaptur
     got, counters = read(write_parts(tmp_path / "ab.tlog", [*a, *b]))
     exactly(got, a + b)
     assert counters == {"tlog_time_gap": 1}
-    assert "a gap in the log; kept" in caplog.text and "4 of the 4 records after it follow it" in caplog.text
+    assert "a gap in the log; kept" in caplog.text and "8 of the 8 records after it follow it" in caplog.text
     assert {r.segment for r in got} == {0}
 
 
@@ -217,13 +217,13 @@ def test_a_pause_under_a_minute_is_silent(tmp_path: Path) -> None:
     assert counters == {}
 
 
-@pytest.mark.parametrize("tail", [1, 2, 3, 4, 5])
+@pytest.mark.parametrize("tail", [1, 2, 5, 6, 7])
 def test_a_jump_near_the_end_of_the_file(tmp_path: Path, tail: int) -> None:
     """The documented rule at the end: a jump with no record after it is a bad timestamp; with one or
     more, judged by those."""
     a, b = head(40), shifted(head(40)[:tail], DAY_US)
     got, counters = read(write_parts(tmp_path / "end.tlog", [*a, *b]))
-    if tail < 4:  # fewer than 3 records after the jump: the records are taken as bad timestamps
+    if tail < 6:  # fewer than 5 records after the jump: the records are taken as bad timestamps
         exactly(got, a)
         assert counters == {"tlog_bad_timestamp": tail}
     else:
