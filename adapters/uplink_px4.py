@@ -42,9 +42,11 @@ it binds ``udpin://HOST:PORT`` (PX4 SITL instance i sends to 14540 + i) or sends
 ``udpout://HOST:PORT``, passes MAVSDK only what fleet systems send (so MAVSDK never
 discovers, and never asks anything of, another system), and routes what MAVSDK sends
 by its ``target_system``: to the fleet vehicle's own peer, or, for untargeted
-messages (MAVSDK's HEARTBEAT, PING), to every fleet peer.  Anything addressed to
+messages (MAVSDK's HEARTBEAT), to every fleet peer.  Anything addressed to
 another system, and any broadcast command, is dropped, logged and counted: gcs
-never sends a command to a system outside the fleet.
+never sends a command to a system outside the fleet.  Nothing addressed to a broadcast
+id (system 0 or component 0) leaves either: MAVSDK's PING to 0/0 every 5 s is dropped
+quietly (counted as ``uplink_px4_broadcast_quiet_drops``).
 
 Telemetry for the core still comes from the vehicle's GCS link (the daemon's
 :class:`~adapters.links.MavlinkLink` s); this connection carries commands, plus the
@@ -239,10 +241,14 @@ class _Gate:
                 msg = self._decoder.decode(bytearray(data))
                 name = msg.get_type()
                 target = getattr(msg, "target_system", None)
-                if target is None or target == 0:
+                if target == 0 or getattr(msg, "target_component", None) == 0:
+                    # addressed to a broadcast id: never sent (MAVSDK's PING to 0/0 every 5 s is dropped quietly)
                     if name in _COMMAND_MESSAGES or name.startswith("SET_"):
                         self._refuse(f"a broadcast {name}", "uplink_px4_broadcast_dropped")
-                        return
+                    else:
+                        self._counters.count("uplink_px4_broadcast_quiet_drops")
+                    return
+                if target is None:  # untargeted (MAVSDK's HEARTBEAT): to every fleet peer
                     dests = {(id(sock), peer): (sock, peer) for sock, peer in self._peers.values()}
                     for s in self._socks:
                         if s.remote is not None:
