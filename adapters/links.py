@@ -65,6 +65,9 @@ _log = logging.getLogger("gcs.links")
 
 _READ_SIZE = 65536
 _DRAIN_DATAGRAMS = 64  # datagrams read per wake-up, at most (then the link ticks again)
+# A UDP source that sent _JUNK_RUN datagrams in a row without one valid packet is a junk source: only 1
+# of its datagrams in _JUNK_SAMPLE is framed (the rest cost a recvfrom) until one holds a valid packet.
+_JUNK_RUN, _JUNK_SAMPLE, _JUNK_SOURCES_MAX = 32, 16, 4096
 
 
 # --------------------------------------------------------------------------- URLs
@@ -616,6 +619,8 @@ class MavlinkLink:
         self._framer = MavlinkFramer(self._bad_data)
         self._streams: dict[int, _Streams] = {}
         self._reported: set[tuple[str, int]] = set()  # (problem kind, sysid) already logged: at most 3 x 256
+        self._junk: dict[Any, int] = {}  # UDP source -> datagrams in a row without a valid packet
+        self._junk_logged: dict[Any, bool] = {}  # junk sources reported (to say when they are clear again)
         self._ignored: dict[int, float] = {}  # sysid given up on and replaced -> last heard (time.monotonic())
         self._send_lock = threading.Lock()
         self._stopping = threading.Event()
@@ -834,7 +839,12 @@ class MavlinkLink:
             self._take(data)
 
     def _take(self, data: bytes) -> None:
+        source = getattr(self._transport, "source", None)  # a UDP datagram's sender
+        if source is not None and self._skip_junk(source):
+            return
         msgs = self._framer.feed(data, datagram=self._transport.datagrams)
+        if source is not None:
+            self._note_junk(source, bool(msgs))
         if not msgs:
             return  # junk makes nobody a peer
         now_s = time.monotonic()
@@ -842,8 +852,8 @@ class MavlinkLink:
         for msg in msgs:
             if msg.get_type() == "HEARTBEAT" and _is_autopilot(msg):
                 rank = max(rank, PEER_FLEET if msg.get_srcSystem() in self._limits_for else PEER_AUTOPILOT)
-        accepted, new_peer = self._transport.heard({m.get_srcSystem() for m in msgs}, rank, now_s)
-        source = getattr(self._transport, "source", None)
+        with self._send_lock:  # a send on another thread reads the peers and routes
+            accepted, new_peer = self._transport.heard({m.get_srcSystem() for m in msgs}, rank, now_s)
         if new_peer:
             self._log_peers(now_s, "link %s: new peer %s", self.name, source)
             self._greet(source)
@@ -859,6 +869,32 @@ class MavlinkLink:
                 self._sink(LinkPacket(time_s, self.name, msg, bytes(msg.get_msgbuf())))
             except Exception:  # a bug downstream must not kill the link
                 _log.exception("link %s: the packet sink failed", self.name)
+
+    def _skip_junk(self, source: Any) -> bool:
+        """Whether to drop this datagram of ``source`` unread: it is a junk source (``_JUNK_RUN`` datagrams
+        in a row without a valid packet), and this is not one of the 1 in ``_JUNK_SAMPLE`` still framed."""
+        run = self._junk.get(source, 0)
+        if run < _JUNK_RUN or run % _JUNK_SAMPLE == 0:
+            return False
+        self._junk[source] = run + 1
+        self._counters.count("link_junk_skipped")
+        return True
+
+    def _note_junk(self, source: Any, valid: bool) -> None:
+        if valid:
+            if self._junk.pop(source, None) is not None and self._junk_logged.pop(source, False):
+                _log.info("link %s: %s sends valid MAVLink again: every datagram of it is read", self.name, source)
+            return
+        if source not in self._junk and len(self._junk) >= _JUNK_SOURCES_MAX:
+            oldest = next(iter(self._junk))
+            del self._junk[oldest]
+            self._junk_logged.pop(oldest, None)
+        run = self._junk[source] = self._junk.get(source, 0) + 1
+        if run == _JUNK_RUN:
+            self._junk_logged[source] = True
+            self._counters.problem("link_junk_source", f"{self.name}: {source} sent {run} datagrams in a row "
+                                   f"without a valid MAVLink packet; only 1 in {_JUNK_SAMPLE} of its datagrams "
+                                   "is read until one holds a valid packet")
 
     def _greet(self, peer: Any) -> None:
         """Our HEARTBEAT to a new udpin peer alone (mavsdk and MAVProxy wait for it)."""
@@ -958,7 +994,9 @@ class MavlinkLink:
         """Once a heartbeat period: our HEARTBEAT, forget what fell silent, and retry stream requests
         not yet answered."""
         self._send_quietly(self._heartbeat())
-        for addr in self._transport.expire(now_s, self._peer_timeout_s):
+        with self._send_lock:
+            forgotten = self._transport.expire(now_s, self._peer_timeout_s)
+        for addr in forgotten:
             self._log_peers(now_s, "link %s: peer %s silent for %.0f s, forgotten", self.name, addr,
                             self._peer_timeout_s)
         for sysid in [s for s, t_s in self._ignored.items() if now_s - t_s > self._peer_timeout_s]:

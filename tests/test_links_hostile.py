@@ -462,6 +462,36 @@ def test_udp_links_ask_for_a_large_receive_buffer() -> None:
     assert got >= min(4 << 20, cap)
 
 
+def test_a_junk_only_source_is_read_one_datagram_in_sixteen_and_costs_no_other_source_a_packet() -> None:
+    counters = Counters()
+    with udpin(counters) as (link, inbox, wire):
+        assert link.local_address is not None
+        dest = link.local_address
+        sprayer, vehicle = wire.add(), wire.add()
+        for n in range(200):
+            wire.send(sprayer, b"\xfd\x09\x00\x00\x00\x01\x01" + bytes([n]) * 1393, dest)  # near-valid v2 headers
+            if n % 10 == 0:
+                wire.send(vehicle, position(1, n // 10), dest)
+        wait_until(lambda: len(inbox.positions(1)) == 20, "every position of the vehicle")
+        wait_until(lambda: counters["link_junk_skipped"] + counters["link_garbage"] + counters["bad_crc"]
+                   + counters["link_unknown_message"] >= 32, "the junk read or skipped")
+        # the sprayer turns into a vehicle: at most 15 of its datagrams are lost before it is read again
+        def heard_from_sprayer() -> bool:
+            wire.send(sprayer, position(2, len(sent)), dest)
+            sent.append(len(sent))
+            return bool(inbox.positions(2))
+
+        sent: list[int] = []
+        wait_until(heard_from_sprayer, "the sprayer's first position read")
+        for n in range(len(sent), len(sent) + 20):
+            wire.send(sprayer, position(2, n), dest)
+        wait_until(lambda: len(inbox.positions(2)) >= 21, "the sprayer's positions after that")
+    assert inbox.positions(1) == list(range(20))  # no valid packet of another source lost
+    assert counters["link_junk_source"] == 1 and counters["link_junk_skipped"] > 0
+    got = inbox.positions(2)
+    assert got == list(range(got[0], got[0] + len(got))) and got[0] <= 15  # then every one of them
+
+
 # --------------------------------------------------------------------------- the real simulator
 
 def test_the_simulator_still_gets_its_requests_and_its_positions_arrive_under_a_forged_flood() -> None:
@@ -497,3 +527,34 @@ def test_the_simulator_still_gets_its_requests_and_its_positions_arrive_under_a_
                    for h in heard)
     assert all(h.target is None for h in heard if h.sock == flood.sock and h.target is not None
                and h.target[0] in (1, 2))
+
+
+# --------------------------------------------------------------------------- the PX4 uplink's gate
+
+def test_the_px4_gate_sends_nothing_to_a_broadcast_id() -> None:
+    """MAVSDK (sysid 245) PINGs 0/0 every 5 s and could address component 0: neither leaves the gate;
+    its HEARTBEAT (untargeted) and a command to the fleet vehicle's autopilot do."""
+    from adapters.uplink_px4 import _Gate  # the gate that carries MAVSDK's traffic
+
+    counters = Counters()
+    gate = _Gate(["udpin://127.0.0.1:0"], frozenset({1}), counters, None)
+    gate.open()
+    mav = mavlink.MAVLink(None, srcSystem=MAVSDK_SYSID, srcComponent=MAVSDK_COMPID)
+    try:
+        with Wire() as wire:
+            vehicle = wire.add()
+            wire.send(vehicle, heartbeat(1, 1, autopilot=PX4), gate.local_addresses()[0])
+            (s,) = gate.fileno_map().values()
+            wait_until(lambda: bool(gate.receive(s)), "the vehicle's heartbeat at the gate")
+            for msg in (mav.ping_encode(0, 1, 0, 0), mav.ping_encode(0, 1, 1, 0),
+                        mav.command_long_encode(1, 0, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0),
+                        mav.heartbeat_encode(6, 8, 0, 0, 0),
+                        mav.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)):
+                gate.send(bytes(msg.pack(mav)))
+            wait_until(lambda: len(wire.heard()) >= 2, "the heartbeat and the command")
+            time.sleep(0.2)  # anything else would have come by now (not asserted on time: on what arrived)
+            heard = wire.heard()
+    finally:
+        gate.close()
+    assert [(h.msg.get_type(), h.target) for h in heard] == [("HEARTBEAT", None), ("COMMAND_LONG", (1, 1))]
+    assert counters["uplink_px4_broadcast_quiet_drops"] == 2 and counters["uplink_px4_broadcast_dropped"] == 1
