@@ -20,6 +20,7 @@ from gcs.events import ConflictEvent, Event, TrackEvent
 from gcs.geodesy import LocalFrame, great_circle_m
 from gcs.model import PositionReport, Source, adsb_track_id, vehicle_track_id
 from gcs.monitor import Monitor
+from gcs.resolution import PlanEvent, ResolutionHandler
 from gcs.tracks import HOLD_MAX_REPORTS, MAX_TRACKS, TrackStore
 
 T0 = 1_700_000_000.0
@@ -243,9 +244,12 @@ def test_detection_at_the_range_edge_matches_the_same_geometry_at_the_origin(bea
 
 
 def test_a_far_first_report_costs_neither_a_false_conflict_nor_a_real_one() -> None:
-    """The issue's case: one ADS-B report at lat 0, lon 98.5 first, then traffic at the station (auto origin)."""
+    """The issue's case: one ADS-B report at lat 0, lon 98.5 first, then traffic at the station (auto origin).
+
+    The parallel pair stays clear; the head-on is predicted ahead, confirmed and planned (a feasible plan)."""
     counters = Counters()
-    monitor = Monitor(Config(station=AUTO, fleet=FleetConfig(sysids=(1, 2, 3, 4))), counters)
+    config = Config(station=AUTO, fleet=FleetConfig(sysids=(1, 2, 3, 4)))
+    monitor = Monitor(config, counters, handler=ResolutionHandler(config))
     monitor.ingest(pos("icao:ABCDEF", T0 - 0.5, 0.0, 98.5))
     events: list[Event] = []
     for k in range(20):
@@ -261,6 +265,8 @@ def test_a_far_first_report_costs_neither_a_false_conflict_nor_a_real_one() -> N
     first = conflicts[0]
     assert first.t_in_s > 0.0 and first.t_cpa_s > first.t_in_s  # predicted ahead, not "in conflict now"
     assert any(e.confirmed for e in conflicts)
+    plans = [e for e in events if isinstance(e, PlanEvent)]
+    assert plans and plans[0].cluster == ("sys:3", "sys:4") and plans[0].to_dict()["feasible"]
     assert counters["out_of_range"] == 1 and "icao:ABCDEF" not in monitor.store
 
 
