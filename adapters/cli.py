@@ -161,16 +161,20 @@ def _stop_on_signals(reopen: threading.Event | None = None) -> threading.Event:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from adapters import runner
-
     if args.command == "resolve":
         from adapters.resolve_cli import run_resolve
 
         return run_resolve(args)
-    if args.command == "demo" and not args.replay:
+    # Before the heavy imports: a signal at start-up is handled like any other (TERM: a clean stop at once).
+    closed_loop_demo = args.command == "demo" and not args.replay
+    reopen = None if closed_loop_demo else threading.Event()
+    stop = _stop_on_signals(reopen)
+    from adapters import runner
+
+    if closed_loop_demo:
         from adapters.demo_run import run_demo
 
-        return run_demo(_consumers(args), Counters(), _stop_on_signals(), time_scale=args.time_scale,
+        return run_demo(_consumers(args), Counters(), stop, time_scale=args.time_scale,
                         plot_path=args.plot or None, timeout_s=args.timeout_s, overrides=args.set)
     if args.command == "demo":  # the replay demo
         from adapters.demo import SEED4_CONFIG, SEED4_TLOG
@@ -183,8 +187,6 @@ def _run(args: argparse.Namespace) -> int:
             sys.stdout.write(describe(config))
             return 0
     counters = Counters()
-    reopen = threading.Event()
-    stop = _stop_on_signals(reopen)
     consumers = _consumers(args)
     if args.command in ("replay", "demo"):
         if args.command == "replay":

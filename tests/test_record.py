@@ -388,3 +388,28 @@ def test_two_logs_concatenated_out_of_order_replay_as_each_alone(tmp_path: Path)
     assert summary["cycles"] == tail_sum["cycles"] + head_sum["cycles"]
     assert summary["time"] == head_sum["time"]
 
+
+
+class RotateAt(JsonLinesSink):
+    """A consumer that, at its ``n``-th view, moves the record aside and signals a re-open (logrotate)."""
+
+    def __init__(self, n: int, record: Path, rotated: Path, reopen: threading.Event) -> None:
+        super().__init__(io.StringIO())
+        self.n, self.record, self.rotated, self.reopen = n, record, rotated, reopen
+
+    def on_cycle(self, view: Any) -> None:
+        self.n -= 1
+        if self.n == 0:
+            self.record.rename(self.rotated)
+            self.reopen.set()
+
+
+def test_replay_record_is_rotated_on_reopen_and_loses_nothing(tmp_path: Path) -> None:
+    head, _ = split_busy(tmp_path, 1700000010.0)
+    record, rotated = tmp_path / "again.tlog", tmp_path / "again.tlog.1"
+    reopen = threading.Event()
+    replay(head, load_config(BUSY_CONFIG.read_text()), Counters(), [RotateAt(5, record, rotated, reopen)],
+           record=record, reopen=reopen)
+    assert not reopen.is_set()
+    first, second = rotated.read_bytes(), record.read_bytes()
+    assert first and second and first + second == head.read_bytes()  # re-recorded verbatim, split in two
