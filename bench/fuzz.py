@@ -70,6 +70,7 @@ if str(ROOT) not in sys.path:
 
 from adapters.clock import WallClock  # noqa: E402
 from adapters.demo import SEED4_CONFIG, SEED4_TLOG  # noqa: E402
+from adapters.framing import MavlinkFramer  # noqa: E402
 from adapters.links import LinkPacket, MavlinkLink  # noqa: E402
 from adapters.mav import mavlink  # noqa: E402
 from adapters.output import JsonLinesSink  # noqa: E402
@@ -78,6 +79,7 @@ from adapters.tlog import TlogReader  # noqa: E402
 from gcs.config import load_config  # noqa: E402
 from gcs.counters import Counters  # noqa: E402
 from gcs.errors import LogFileError  # noqa: E402
+from gcs.vehicles import is_vehicle_heartbeat  # noqa: E402
 
 DOC = ROOT / "docs" / "fuzz.md"
 BUSY_TLOG = ROOT / "sitl_fixtures" / "logs" / "busy.tlog"
@@ -233,6 +235,23 @@ def crafted_headers(rng: random.Random, n_bytes: int, ts_us: int | None) -> byte
 
 
 _FOREIGN_CACHE: list[bytes] = []
+_FORGED_CACHE: list[bytes] = []
+
+
+def forged_heartbeats() -> list[bytes]:
+    """Valid HEARTBEATs a hostile peer may send: from the broadcast ids, from gcs's own ids, from
+    components that are no autopilot, and of types that are no vehicle (a GCS, an ADS-B receiver)."""
+    if not _FORGED_CACHE:
+        kinds = ((mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA),
+                 (mavlink.MAV_TYPE_FIXED_WING, mavlink.MAV_AUTOPILOT_PX4),
+                 (mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID),
+                 (mavlink.MAV_TYPE_ADSB, mavlink.MAV_AUTOPILOT_INVALID),
+                 (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_INVALID))
+        for sysid, compid in ((0, 0), (0, 1), (7, 0), (255, 190), (255, 1), (201, 190), (202, 250), (203, 156)):
+            mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+            for vtype, autopilot in kinds:
+                _FORGED_CACHE.append(bytes(mav.heartbeat_encode(vtype, autopilot, 0, 0, 4).pack(mav)))
+    return _FORGED_CACHE
 _SENTINEL_MAV = mavlink.MAVLink(None, srcSystem=254, srcComponent=1)
 SENTINEL = bytes(_SENTINEL_MAV.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                  .pack(_SENTINEL_MAV))  # ends a TCP input: no frame is left waiting for more bytes
@@ -513,6 +532,8 @@ def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], 
         for gap in _gaps(rng, n, min(ops, 12) if what in ("magic_flood", "crafted_headers") else ops):
             if what == "magic_flood":
                 junk_at[gap] = bytes((rng.choice((0xFD, 0xFE)),)) * 65_000
+            elif what == "forged_heartbeats":
+                junk_at[gap] = rng.choice(forged_heartbeats())
             elif what == "many_peers":  # a valid packet of another system, or junk, from another socket
                 junk_at[gap] = rng.choice(foreign_packets()) if rng.random() < 0.5 else live_junk(
                     rng.choice(_SIMPLE_JUNK), rng, packets, gap)
@@ -558,7 +579,8 @@ def make_live(kind: Kind, rng: random.Random, base: Base, records: list[bytes], 
             units.append((bytes(stream[pos:end]), k))
             pos = end
         units[-1] = (units[-1][0], len(clean))
-    return units, sources, clean, {*packets, *foreign_packets(), SENTINEL}, len(hit), junk_bytes
+    return (units, sources, clean, {*packets, *foreign_packets(), *forged_heartbeats(), SENTINEL}, len(hit),
+            junk_bytes)
 
 
 # --------------------------------------------------------------------------- kinds
@@ -641,6 +663,9 @@ def _live_kinds() -> list[Kind]:
                           ("crafted_headers", "1..32 KiB of headers of known ids claiming 255-byte payloads"),
                           ("mixed", "all of the above, mixed")):
             out.append(Kind(f"{target}_{what}", target, True, what, doc, sizes=(500, 3000)))
+        out.append(Kind(f"{target}_forged_heartbeats", target, True, "forged_heartbeats",
+                        "valid HEARTBEATs from broadcast ids, gcs's own ids, non-autopilot components and types",
+                        sizes=(500, 3000)))
         out.append(Kind(f"{target}_damage", target, False, "damage",
                         "packets damaged: bits flipped, bytes dropped or overwritten, cut short", sizes=(500, 3000)))
     out.append(Kind("udp_magic_flood", "udp", True, "magic_flood", "65,000-byte datagrams of one magic byte",
@@ -697,6 +722,9 @@ class Outcome:
     refused: str = ""  # the reader refused the whole file (LogFileError)
     sock_drops: int = 0  # live UDP: datagrams the kernel dropped
     link_errors: int = 0  # live: unexpected errors logged by the link (counted as crashes)
+    sent: int = 0  # live: packets the link sent to the sender's sockets
+    strangers: int = 0  # live: of them, addressed to a broadcast id, gcs's own ids, or no autopilot heard
+    stranger_kinds: dict[tuple[int, int | None, str], int] = field(default_factory=dict)  # (sys, comp, type): n
     problems: dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
 
@@ -791,6 +819,61 @@ def _udp_drops(port: int) -> int:
     return 0
 
 
+class Sniffer:
+    """What the link sends back to the sender's sockets, decoded, and judged against the policy:
+    a targeted message goes only to a (system, component) that heartbeated as an autopilot on the
+    link, never to system 0 or component 0 (broadcast) or to gcs's own ids."""
+
+    def __init__(self, datagrams: bool) -> None:
+        self.datagrams = datagrams
+        self.framer = MavlinkFramer(lambda kind, problem: None)
+        self.sent = 0
+        self.targets: Counter[tuple[int, int | None, str]] = Counter()  # (system, component, type) sent to
+
+    def strangers(self, autopilots: set[tuple[int, int]]) -> Counter[tuple[int, int | None, str]]:
+        """What was sent to a broadcast id, to gcs's own ids, or to no autopilot heard on the link."""
+        heard_sys = {s for s, _ in autopilots}
+        return Counter({key: n for key, n in self.targets.items()
+                        if key[0] == 0 or key[1] == 0 or key[:2] == (255, 190)
+                        or (key[:2] not in autopilots if key[1] is not None else key[0] not in heard_sys)})
+
+    def drain(self, sock: socket.socket) -> None:
+        sock.setblocking(False)
+        try:
+            while True:
+                try:
+                    data = sock.recv(65536)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:
+                    return
+                if not data:
+                    return
+                for msg in self.framer.feed(data, datagram=self.datagrams):
+                    self.sent += 1
+                    target = getattr(msg, "target_system", None)
+                    if target is None:
+                        continue
+                    comp = getattr(msg, "target_component", None)
+                    self.targets[(int(target), None if comp is None else int(comp), msg.get_type())] += 1
+        finally:
+            sock.setblocking(True)
+            sock.settimeout(5.0)
+
+
+def _autopilots(packets: Sequence[bytes], parser: Any) -> set[tuple[int, int]]:
+    out = set()
+    for p in packets:
+        if len(p) > 9 and p[0] == 0xFD and p[7] == 0 and p[8] == 0 and p[9] == 0:  # a v2 HEARTBEAT
+            try:
+                msg = parser.decode(bytearray(p))
+            except Exception:
+                continue
+            if is_vehicle_heartbeat(msg.type, msg.autopilot, msg.get_srcComponent()):
+                out.add((msg.get_srcSystem(), msg.get_srcComponent()))
+    return out
+
+
 def judge_live(m: Mutated, target: str) -> Outcome:
     delivered: list[bytes] = []
     lock = threading.Lock()
@@ -819,6 +902,12 @@ def judge_live(m: Mutated, target: str) -> Outcome:
             tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         else:
             tx = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+        sniffer = Sniffer(target == "udp")
+
+        def sniff() -> None:
+            for sock in (tx, *peers.values()):
+                sniffer.drain(sock)
+
         with tx, contextlib.ExitStack() as stack:
             pending = 0
             for i, (unit, done) in enumerate(m.units):
@@ -829,18 +918,14 @@ def judge_live(m: Mutated, target: str) -> Outcome:
                     (peers[src] if src else tx).sendto(unit, ("127.0.0.1", port))
                 else:
                     tx.sendall(unit)
-                    with contextlib.suppress(BlockingIOError, OSError):
-                        tx.setblocking(False)
-                        while tx.recv(65536):
-                            pass
-                    tx.setblocking(True)
-                    tx.settimeout(5.0)
                 pending += len(unit)
                 if pending > 48_000 or i % 32 == 31 or i == len(m.units) - 1:
                     pending = 0
                     _wait_for(lambda done=done: len(delivered) >= done, 2.0)  # type: ignore[misc]
+                    sniff()
             _wait_for(lambda: len(delivered) >= len(m.clean), 2.0)
-            time.sleep(0.02)
+            time.sleep(0.05)
+            sniff()
             if target == "udp":
                 drops = _udp_drops(port)
     finally:
@@ -852,8 +937,10 @@ def judge_live(m: Mutated, target: str) -> Outcome:
     with lock:
         got = list(delivered)
     lost, _ = _multiset_diff(m.clean, got)
+    strangers = sniffer.strangers(_autopilots(got, mavlink.MAVLink(None)))
     return Outcome(lost=lost, phantoms=sum(1 for p in got if p not in m.valid), sock_drops=drops,
-                   link_errors=errors.n + (0 if alive else 1), problems=counters.as_dict(), seconds=seconds)
+                   link_errors=errors.n + (0 if alive else 1), problems=counters.as_dict(), seconds=seconds,
+                   sent=sniffer.sent, strangers=sum(strangers.values()), stranger_kinds=dict(strangers.most_common(3)))
 
 
 def _wait_for(cond: Callable[[], bool], timeout_s: float) -> bool:
@@ -971,6 +1058,8 @@ class Row:
     lost: int = 0
     extra: int = 0
     phantoms: int = 0
+    sent: int = 0
+    strangers: int = 0
     refused: int = 0
     sock_drops: int = 0
     events_checked: int = 0
@@ -988,7 +1077,7 @@ class Row:
 
     @property
     def ok(self) -> bool:
-        return not (self.crashes or self.hangs or self.lost or self.extra or self.events_differ)
+        return not (self.crashes or self.hangs or self.lost or self.extra or self.events_differ or self.strangers)
 
 
 def _budget(packets: int, kinds: Sequence[Kind]) -> dict[str, int]:
@@ -1062,6 +1151,8 @@ def _one(dog: Watchdog, row: Row, kind: Kind, seed: int, index: int, events: boo
             row.lost += out.lost
             row.extra += out.extra
             row.phantoms += out.phantoms
+            row.sent += out.sent
+            row.strangers += out.strangers
             row.sock_drops += out.sock_drops
             row.refused += bool(out.refused)
             row.crashes += out.link_errors > 0
@@ -1072,6 +1163,9 @@ def _one(dog: Watchdog, row: Row, kind: Kind, seed: int, index: int, events: boo
                            + f"; counters {out.problems}")
             elif out.extra:
                 problem = f"{out.extra} valid packets yielded where they do not belong; counters {out.problems}"
+            elif out.strangers:
+                problem = (f"{out.strangers} of {out.sent} packets sent to strangers (system, component, type): "
+                           f"{out.stranger_kinds}")
         elif tag == "events":
             row.events_checked += 1
             if msg[1]:
@@ -1133,7 +1227,7 @@ def _minimise(rows: list[Row], seed: int, repro_dir: Path) -> None:
 # --------------------------------------------------------------------------- output
 
 HEADER = ("| kind | class | target | inputs | packets | damaged | crashes | hangs | valid records lost "
-          "| misplaced | phantoms | events differ / checked | junk µs/B | read s | wall s |")
+          "| misplaced | phantoms | events differ / checked | sent to strangers / sent | junk µs/B | read s | wall s |")
 
 
 def format_row(r: Row) -> str:
@@ -1141,24 +1235,26 @@ def format_row(r: Row) -> str:
     lost = f"{r.lost}" + (f" ({r.refused} files refused)" if r.refused else "") + (
         f" ({r.sock_drops} sock drops)" if r.sock_drops else "")
     ev = f"{r.events_differ} / {r.events_checked}" if k.target == "tlog" else "-"
+    sent = "-" if k.target == "tlog" else f"{r.strangers} / {r.sent:,}"
     cost = r.junk_us_per_byte()
     junk = "-" if cost is None else f"{cost:.2f}"
     return (f"| {k.name} | {'preserving' if k.preserving else 'destructive'} | {k.target} | {r.inputs} | "
-            f"{r.packets:,} | {r.damaged:,} | {r.crashes} | {r.hangs} | {lost} | {r.extra} | {r.phantoms} | {ev} | {junk} | {r.seconds:.1f} "
+            f"{r.packets:,} | {r.damaged:,} | {r.crashes} | {r.hangs} | {lost} | {r.extra} | {r.phantoms} | {ev} | {sent} | {junk} | {r.seconds:.1f} "
             f"| {r.wall_s:.1f} |")
 
 
 def table(rows: Sequence[Row]) -> str:
-    lines = [HEADER, "|" + "---|" * 15]
+    lines = [HEADER, "|" + "---|" * 16]
     lines += [format_row(r) for r in rows]
     tot = Row(Kind("**total**", "", True, "", ""))
     for r in rows:
-        for f in ("inputs", "packets", "damaged", "crashes", "hangs", "lost", "extra", "phantoms", "refused",
+        for f in ("inputs", "packets", "damaged", "crashes", "hangs", "lost", "extra", "phantoms", "sent", "strangers",
+                  "refused",
                   "sock_drops",
                   "events_checked", "events_differ", "seconds", "wall_s"):
             setattr(tot, f, getattr(tot, f) + getattr(r, f))
     lines.append(f"| **total** | | | {tot.inputs} | {tot.packets:,} | {tot.damaged:,} | {tot.crashes} | {tot.hangs} "
-                 f"| {tot.lost} | {tot.extra} | {tot.phantoms} | {tot.events_differ} / {tot.events_checked} | | {tot.seconds:.1f} "
+                 f"| {tot.lost} | {tot.extra} | {tot.phantoms} | {tot.events_differ} / {tot.events_checked} | {tot.strangers} / {tot.sent:,} | | {tot.seconds:.1f} "
                  f"| {tot.wall_s:.1f} |")
     return "\n".join(lines)
 

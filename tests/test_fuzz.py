@@ -52,6 +52,7 @@ def test_kind_costs_no_valid_record(rows: dict[str, Any], name: str) -> None:
     assert row.lost == 0, detail
     assert row.extra == 0, detail  # no valid packet where it does not belong (a far-stamped record kept)
     assert row.events_differ == 0, detail
+    assert row.strangers == 0, detail  # live: nothing sent to a broadcast id or a system not heard as an autopilot
 
 
 def test_same_seed_same_inputs() -> None:
