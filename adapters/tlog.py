@@ -458,7 +458,9 @@ class TlogReader:
         if status == UNKNOWN_ID:  # no CRC: its length is trusted only if it hides no valid record, and one follows
             if nxt > len(buf):
                 return self._stop(pos, "short")
-            hidden = _next_valid(buf, pos + 1, nxt)
+            inner = pos + 9  # where the magic byte of a record starting inside it would be, at the earliest
+            has_magic = buf.find(b"\xfd", inner, nxt + 8) >= 0 or buf.find(b"\xfe", inner, nxt + 8) >= 0
+            hidden = _next_valid(buf, pos + 1, nxt) if has_magic else -1
             if hidden >= 0:
                 return self._stop(pos, "garbage", f"they read as a record of unknown msgid {msgid} whose length "
                                                   f"would hide the valid record at offset {self._base + hidden}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import random
@@ -123,6 +124,16 @@ def test_round_trip(tmp_path: Path) -> None:
         ref = senders.decode(bytearray(packet))
         assert r.msg is not None and r.msg.to_dict() == ref.to_dict()
         assert (r.msgid, r.sysid, r.compid) == (ref.get_msgId(), ref.get_srcSystem(), ref.get_srcComponent())
+
+
+def test_records_are_the_dataclass_s_own(tmp_path: Path) -> None:
+    """The reader builds records through the slots' descriptors: the same frozen objects as the constructor's."""
+    got, _ = read(write(tmp_path / "a.tlog", records(12)))
+    for r in got:
+        same = TlogRecord(r.time_s, r.msgid, r.sysid, r.compid, r.packet, r.msg, r.segment)
+        assert r == same and repr(r) == repr(same) and type(r) is TlogRecord
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            r.time_s = 0.0  # type: ignore[misc]
 
 
 def test_want_ids_decodes_only_those_and_yields_every_packet(tmp_path: Path) -> None:
