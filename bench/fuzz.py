@@ -1,41 +1,52 @@
 """Seeded fuzz run of hostile and damaged input: tlogs and live links (issue 7).
 
     python bench/fuzz.py [--packets 1000000] [--seed 0] [--events-per-kind 5] [--only KIND]
-                         [--repro-dir DIR] [--findings FILE] [--write] [--tree LABEL]
+                         [--repro-dir DIR] [--findings FILE] [--save-json FILE]
+                         [--write [--before FILE]] [--tree LABEL]
 
 The clean base is the canned logs (``adapters/demo/seed4.tlog``, ``sitl_fixtures/logs/busy.tlog``),
 read with :class:`adapters.tlog.TlogReader` (``want_ids=None``) into their records.  Each input is
-a slice of a base (or a whole base), mutated by one *kind*, from a ``random.Random`` seeded by
-``(seed, kind, input index)``: the same seed gives the same inputs and the same table (but times).
+a slice of a base (or a whole base), mutated by one *kind* (``KINDS``), from a ``random.Random``
+seeded by ``(seed, kind, input index)``: the same seed gives the same inputs and the same table
+(but the times).  ``--packets`` valid packets in all: 80 % for the tlog kinds, 20 % for the live
+ones, shared equally.
 
 Two classes of mutation:
 
-* **preserving**: the valid records stay byte for byte intact; only garbage is added around them
+* **preserving**: the valid records stay byte for byte intact; only bytes are added around them
   (random bytes, runs of 0xFD/0xFE, near-valid headers with a bad CRC, fake headers of unknown ids
-  whose length covers the next record, valid packets of unrelated systems or copies of records
-  stamped hours to years away from their neighbours, cut-off copies, a garbage prefix, stray bytes
-  at the end, another log concatenated behind a time gap).  Judge: the reader yields exactly the
-  clean records (*lost*: clean records not yielded; *extra*: yielded records that are not clean
-  ones), and on the first ``--events-per-kind`` inputs the replay's events (all but the summary,
-  :func:`adapters.runner.replay` with the base's config) equal those of the clean records' replay.
+  whose length covers the next record, valid packets of unrelated systems, copies of records and
+  records of unknown ids stamped 10 s to 20 years away from their neighbours (also as the first or
+  last record), crafted headers that claim 255-byte payloads, cut-off copies, a garbage prefix,
+  stray bytes at the end, a garbage run before most records, another log concatenated behind a
+  time gap).  Judge: the reader yields exactly the clean records, with the segment numbers it gives
+  them in the clean file (*lost*: clean records not so yielded; *misplaced*: valid packets yielded
+  where they do not belong; *phantoms*: records made of junk, an unknown id or a CRC-16 that checks
+  by chance, counted but no failure), and on the first ``--events-per-kind`` inputs the replay's
+  events (all but the summary, :func:`adapters.runner.replay` with the base's config) equal the
+  clean file's.
 * **destructive**: valid records themselves are damaged (bit flips, dropped bytes, records cut
-  short, overwritten bytes, a high timestamp bit flipped).  Judge: every record *not* touched is
-  still yielded (*lost* counts the untouched ones missing), and the replay's events equal those of
-  the clean records without the damaged ones (one bad record costs that record, nothing more).
+  short, overwritten bytes, a timestamp bit flipped).  Judge: every record *not* damaged is still
+  yielded, and the replay's events equal those of the clean file without the damaged records (one
+  bad record costs that record, nothing more).
 
-Live kinds send the same junk, as UDP datagrams and as a TCP stream cut into random chunks, to a
-real :class:`adapters.links.MavlinkLink` (``udpin`` / ``tcpin`` on loopback) from a raw socket,
-paced so that the socket buffers never overflow (the sender waits for the link to deliver what it
-has sent; kernel drops of the link's UDP socket are read from ``/proc/net/udp`` and reported apart,
-as *sock drops*).  Judge: every valid packet sent (preserving) or not damaged (destructive) is
-delivered, byte for byte; the link's thread is alive at the end and logged no unexpected error.
+Live kinds send the same junk (and valid packets of other systems from 64 other sockets, and
+forged HEARTBEATs from broadcast ids, gcs's own ids and non-autopilots) as UDP datagrams and as a
+TCP stream cut into random chunks, to a real :class:`adapters.links.MavlinkLink` (``udpin`` /
+``tcpin`` on loopback) from raw sockets, paced so that the socket buffers never overflow (the
+sender waits for the link to deliver what it has sent; kernel drops of the link's UDP socket are
+read from ``/proc/net/udp`` and reported apart).  Judge: every valid packet sent (preserving) or
+not damaged (destructive) is delivered, byte for byte; the link's thread is alive at the end and
+logged no unexpected error; and a sniffer on the sending sockets finds nothing sent to system 0,
+component 0, gcs's own ids, or a (system, component) not heard as an autopilot.
 
 Every input runs in a worker process behind a watchdog: an exception or a dead worker is a
 *crash*; a tlog read that takes longer than ``5 s + 2 s/MiB`` (the clean logs read at ~0.15 s/MiB)
 or a live input that does not finish in ``30 s`` is a *hang* (the worker is killed and restarted).
 With ``--repro-dir`` the first failing input of each kind is saved there (and, for tlogs, a minimal
-one: one mutation on a 30-record slice), with a line per finding in ``--findings``.  ``--write``
-replaces docs/fuzz.md with the command, the machine and the table.
+one: one mutation on a 30-record slice), with a line per failing kind in ``--findings``.
+``--write`` replaces docs/fuzz.md with the command, the machine and the table (and, with
+``--before``, the failing rows of a run saved with ``--save-json`` on the code before the fixes).
 """
 
 from __future__ import annotations
@@ -1292,7 +1303,30 @@ def tree_label() -> str:
     return f"commit {rev}" + (" with uncommitted changes" if dirty else "")
 
 
-def write_doc(rows: Sequence[Row], command: str, elapsed_s: float, load: str, tree: str) -> None:
+_ROW_FIELDS = ("inputs", "packets", "damaged", "junk_bytes", "nbytes", "crashes", "hangs", "lost", "extra",
+               "phantoms", "sent", "strangers", "refused", "sock_drops", "events_checked", "events_differ",
+               "seconds", "wall_s", "failures")
+
+
+def save_rows(rows: Sequence[Row], path: Path, tree: str) -> None:
+    path.write_text(json.dumps({"tree": tree, "rows": {r.kind.name: {f: getattr(r, f) for f in _ROW_FIELDS}
+                                                       for r in rows}}, indent=1))
+
+
+def load_rows(path: Path) -> tuple[str, list[Row]]:
+    data = json.loads(path.read_text())
+    rows = []
+    for name, fields in data["rows"].items():
+        if name in KINDS:
+            row = Row(KINDS[name])
+            for f, v in fields.items():
+                setattr(row, f, v)
+            rows.append(row)
+    return data["tree"], rows
+
+
+def write_doc(rows: Sequence[Row], command: str, elapsed_s: float, load: str, tree: str,
+              before: tuple[str, list[Row]] | None = None) -> None:
     sys.path.insert(0, str(ROOT / "bench"))
     from benchdoc import machine
 
@@ -1315,7 +1349,9 @@ it judges is in the script's docstring; in short:
   per packet, junk in datagrams of its own or glued before a packet) and TCP (`tcpin`, one stream
   cut into chunks of 1..4,096 bytes) from a raw socket, paced so that no socket buffer overflows:
   every valid packet (preserving) or undamaged one (destructive) must be delivered byte for byte,
-  and the link's thread must be alive, with no unexpected error logged.
+  the link's thread must be alive, with no unexpected error logged, and a sniffer on the sending
+  sockets must find nothing sent to system 0, component 0, gcs's own ids (255/190) or a (system,
+  component) that did not heartbeat as an autopilot on the link.
 
 Columns: *packets*: valid records (packets) in the mutated inputs; *damaged*: records damaged by a
 destructive kind; *valid records lost*: clean records not delivered as they should be (for a
@@ -1326,13 +1362,14 @@ they do not belong (a far-stamped record kept, a damaged timestamp accepted): a 
 yielded with no message, harmless) or whose CRC-16 checks by chance (about 1 in 65,536 framed
 candidates, a limit of MAVLink 1/2 without signing, not of the reader): counted, not a failure;
 *events differ / checked*: inputs whose replay events differ from the clean file's, of those
-compared; *junk µs/B*: reading time per byte of junk beyond the clean records' (tlog kinds with
+compared; *sent to strangers / sent*: packets the link sent to the sender's sockets that break the
+policy above, of all it sent there (heartbeats, stream requests); *junk µs/B*: reading time per byte of junk beyond the clean records' (tlog kinds with
 64 KiB of junk or more; the clean logs read at ~0.15 µs/B); a *crash* is an exception or a dead
 worker process, a *hang* a tlog read slower than {TLOG_SLACK_S:.0f} s + {TLOG_S_PER_MIB:.0f} s/MiB or a
 live input unfinished after {LIVE_TIMEOUT_S:.0f} s (the worker is killed, the run goes on).
 
-Done when every kind shows 0 crashes, 0 hangs, 0 valid records lost, 0 misplaced and 0 events
-differ.  `tests/test_fuzz.py` runs the same harness on a smaller budget (seed 1, 40,000 packets)
+Done when every kind shows 0 crashes, 0 hangs, 0 valid records lost, 0 misplaced, 0 events
+differ and 0 sent to strangers.  `tests/test_fuzz.py` runs the same harness on a smaller budget (seed 1, 40,000 packets)
 and asserts exactly that for every kind.
 
 ## Latest run
@@ -1344,7 +1381,7 @@ Code: {tree}.  Wall time {elapsed_s:.0f} s.
 
 {table(rows)}
 
-## Kinds
+{_before(before)}## Kinds
 
 {kinds_doc()}
 
@@ -1371,6 +1408,25 @@ clean records beside it as `.clean`), with a minimal one per tlog kind (one muta
     DOC.write_text(text)
 
 
+def _before(before: tuple[str, list[Row]] | None) -> str:
+    if before is None:
+        return ""
+    tree, rows = before
+    shown = [r for r in rows if not r.ok or r.kind.name in _COST_KINDS]
+    return f"""## Before the fixes
+
+The same harness (same seed, same inputs) on {tree}, before this issue's fixes: the kinds that
+failed there (every other kind passed), and {", ".join(f"`{k}`" for k in _COST_KINDS)}, which passed
+but show what junk cost then (read time; packets the link sent to 64 spoofed peers):
+
+{table(shown)}
+
+"""
+
+
+_COST_KINDS = ("magic_flood", "udp_magic_flood", "udp_many_peers")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--packets", type=int, default=1_000_000, help="valid packets in all the mutated inputs")
@@ -1381,6 +1437,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--findings", type=Path, help="write a line per failing kind here")
     ap.add_argument("--write", action="store_true", help="replace docs/fuzz.md")
     ap.add_argument("--tree", help="what code the run is on, for docs/fuzz.md (default: git's HEAD here)")
+    ap.add_argument("--save-json", type=Path, help="save the rows here (for --before)")
+    ap.add_argument("--before", type=Path, help="rows saved (--save-json) from a run before the fixes, for docs/fuzz.md")
     args = ap.parse_args(argv)
     import benchdoc
 
@@ -1395,9 +1453,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     for r in rows:
         for f in r.failures[:3]:
             print(f"{r.kind.name}: {f}")
+    tree = args.tree or tree_label()
+    if args.save_json:
+        save_rows(rows, args.save_json, tree)
     if args.write:
         cmd = f"python bench/fuzz.py --packets {args.packets} --seed {args.seed} --events-per-kind {args.events_per_kind}"
-        write_doc(rows, cmd, elapsed, load, args.tree or tree_label())
+        write_doc(rows, cmd, elapsed, load, tree, load_rows(args.before) if args.before else None)
     return 0 if all(r.ok for r in rows) else 1
 
 
