@@ -1363,14 +1363,16 @@ yielded with no message, harmless) or whose CRC-16 checks by chance (about 1 in 
 candidates, a limit of MAVLink 1/2 without signing, not of the reader): counted, not a failure;
 *events differ / checked*: inputs whose replay events differ from the clean file's, of those
 compared; *sent to strangers / sent*: packets the link sent to the sender's sockets that break the
-policy above, of all it sent there (heartbeats, stream requests); *junk µs/B*: reading time per byte of junk beyond the clean records' (tlog kinds with
-64 KiB of junk or more; the clean logs read at ~0.15 µs/B); a *crash* is an exception or a dead
-worker process, a *hang* a tlog read slower than {TLOG_SLACK_S:.0f} s + {TLOG_S_PER_MIB:.0f} s/MiB or a
-live input unfinished after {LIVE_TIMEOUT_S:.0f} s (the worker is killed, the run goes on).
+policy above, of all it sent there (heartbeats, stream requests); *junk µs/B*: reading time per
+byte of junk beyond the clean records' (tlog kinds with 64 KiB of junk or more; the clean logs read
+at ~0.15 µs/B); a *crash* is an exception or a dead worker process, a *hang* a tlog read slower
+than {TLOG_SLACK_S:.0f} s + {TLOG_S_PER_MIB:.0f} s/MiB or a live input unfinished after {LIVE_TIMEOUT_S:.0f} s (the worker is
+killed, the run goes on).
 
 Done when every kind shows 0 crashes, 0 hangs, 0 valid records lost, 0 misplaced, 0 events
-differ and 0 sent to strangers.  `tests/test_fuzz.py` runs the same harness on a smaller budget (seed 1, 40,000 packets)
-and asserts exactly that for every kind.
+differ and 0 sent to strangers.  `tests/test_fuzz.py` runs the same harness on a smaller budget
+(seed 1, 40,000 packets, inputs of at most 3,000 records, a hang from 5 s + 20 s/MiB: it judges
+correctness on any machine, the bench judges speed) and asserts exactly that for every kind.
 
 ## Latest run
 
@@ -1399,9 +1401,13 @@ clean records beside it as `.clean`), with a minimal one per tlog kind (one muta
 - Timing of the live links under load: the sender waits for the link to deliver what it sent, so
   no loss comes from a full socket buffer here; loss beside 10 MB/s of junk and the framing cost
   per junk byte belong to docs/benchmarks.md (`bench/bench_framing.py`).
-- What gcs sends back (stream requests, heartbeats to spoofed peers), the record under SIGKILL and
-  SIGHUP, the auto origin and lagging vehicles: their own tests (tests/test_links_hostile.py,
+- How much gcs sends (heartbeats to spoofed peers, requests per system and in total): the sniffer
+  judges only where it sends (the *sent* column shows the amount); the record under SIGKILL and
+  SIGHUP, the auto origin, lagging vehicles: their own tests (tests/test_links_hostile.py,
   tests/test_record.py, tests/test_tracks_hostile.py).
+- Damage that keeps a valid CRC: a record damaged so that it frames as another valid one (a CRC-16
+  that checks by chance) is a phantom, and may carry any values; only MAVLink 2 signing rules it
+  out.
 - Timestamp policy at the edges of what a reader can tell: jumps under 10 s, and a far jump that
   two or more consecutive records share, are not mutated here (either reading is defensible).
 """
