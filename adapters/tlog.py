@@ -88,6 +88,7 @@ _GAP_REPORT_US = 60_000_000  # confirmed forward gaps from this size on are repo
 _CHUNK = 1 << 20
 _WINDOW = 1 << 16  # bytes searched for resynchronisation candidates at a time
 _DENSE = 16  # more candidates than this in one search: their CRCs are checked all at once
+_PROBE, _PROBES = 64, 8  # before a vectorised search: up to 8 magic bytes in its first 64 bytes tried one by one
 _SNIFF = _CHUNK  # "not a tlog" = no chained records in the first _SNIFF bytes ...
 _SAMPLES, _SAMPLE = 8, 1 << 16  # ... nor in _SAMPLES windows of _SAMPLE bytes across the file (and its tail)
 _STRAY = 16  # a valid record followed by fewer stray bytes at the end of the file shows a tlog
@@ -121,10 +122,31 @@ def _valid_at(buf: bytes, pos: int) -> int:
 
 
 def _next_valid(buf: bytes, start: int, end: int) -> int:
-    """The first position in ``[start, end)`` where a valid record starts, or -1."""
-    for cand in _record_candidates(buf, start, end):
-        if _valid_at(buf, cand):
-            return cand
+    """The first position in ``[start, end)`` where a valid record starts, or -1.
+
+    Near ``start`` (where the next record usually is, after a short run of garbage) the first
+    few magic bytes are tried one by one; then the search is vectorised over windows that
+    grow from 1 KiB to _WINDOW, so that its cost follows the distance to the record found,
+    whatever the bytes."""
+    probe_end = min(end, start + _PROBE)
+    m = start + 8
+    for _ in range(_PROBES):
+        v2, v1 = buf.find(b"\xfd", m, probe_end + 8), buf.find(b"\xfe", m, probe_end + 8)
+        m = v1 if v2 < 0 else v2 if v1 < 0 else min(v1, v2)
+        if m < 0:
+            break
+        if _valid_at(buf, m - 8):
+            return m - 8
+        m += 1
+    else:
+        probe_end = m - 8  # more magic bytes than probes: the vectorised search takes over from here
+    pos, window = probe_end, 1 << 10
+    while pos < end:
+        stop = min(end, pos + window)
+        for cand in _record_candidates(buf, pos, stop):
+            if _valid_at(buf, cand):
+                return cand
+        pos, window = stop, min(window * 4, _WINDOW)
     return -1
 
 
@@ -480,18 +502,33 @@ class TlogReader:
 
     def _followers(self, buf: bytes, start: int, limit: int) -> list[int]:
         """The timestamps of the next (up to) _FOLLOWERS valid records from ``start``, found
-        within ``buf[start:limit]`` (chained, or after a resynchronisation)."""
+        within ``buf[start:limit]``: chained (over records of unknown ids, which do not vote,
+        when a valid record follows them), then after a resynchronisation (one vectorised
+        search of the rest of the window)."""
         out: list[int] = []
         pos, limit = start, min(limit, len(buf))
         while len(out) < _FOLLOWERS and pos < limit:
             length = _valid_at(buf, pos)
-            if not length:
-                pos = _next_valid(buf, pos + 1, limit)
-                if pos < 0:
-                    break
-                length = _valid_at(buf, pos)
-            out.append(_TS.unpack_from(buf, pos)[0])
-            pos += length
+            if length:
+                out.append(_TS.unpack_from(buf, pos)[0])
+                pos += length
+                continue
+            if len(buf) - pos < 9:
+                return out
+            status, plen, _, _, _ = packet_status(buf, pos + 8)
+            if status != UNKNOWN_ID or not _valid_at(buf, pos + 8 + plen):
+                break
+            pos += 8 + plen
+        if len(out) < _FOLLOWERS and pos < limit:
+            for cand in _record_candidates(buf, pos + 1, limit):
+                if cand < pos:
+                    continue  # inside the last record found
+                length = _valid_at(buf, cand)
+                if length:
+                    out.append(_TS.unpack_from(buf, cand)[0])
+                    pos = cand + length
+                    if len(out) == _FOLLOWERS:
+                        break
         return out
 
     def _judge_time(self, buf: bytes, pos: int, nxt: int, ts_us: int, msgid: int, sysid: int) -> bool:
@@ -563,13 +600,12 @@ class TlogReader:
         while True:
             buf = self._buf
             horizon = len(buf) - 8 if self._eof else len(buf) - _LOOKAHEAD + 1
-            while i < horizon:
-                window_end = min(horizon, i + _WINDOW)
-                cand = _next_valid(buf, i, window_end)
+            if i < horizon:
+                cand = _next_valid(buf, i, horizon)
                 if cand >= 0:
                     i, found = cand, True
-                    break
-                i = window_end
+                else:
+                    i = horizon
             if found or self._eof:
                 break
             self._pos = i  # the bytes before i are garbage, already accounted for in run_start

@@ -341,6 +341,53 @@ def test_resync_over_a_mib_of_crafted_bytes_is_linear(tmp_path: Path, kind: str,
     assert per_byte < limit, (kind, count_packet_checks[0])
 
 
+def before_every_record(kind: str, rec: Rec, rng: random.Random) -> bytes:
+    t = rec[0]
+    if kind == "unknown record 23 h ahead":
+        return struct.pack(">Q", t + 23 * HOUR_US) + unknown_v2(60_001, rng.randbytes(8)) + rng.randbytes(2)
+    if kind == "stranger a year ahead":
+        return blob((t + YEAR_US, heartbeat(201)))
+    if kind == "fake header":
+        return fake_header(t, blob(rec))
+    if kind == "random bytes stamped 23 h ahead":
+        return struct.pack(">Q", t + 23 * HOUR_US) + rng.randbytes(40)
+    return b"\xfd" * 100
+
+
+@pytest.mark.parametrize("kind", ["unknown record 23 h ahead", "stranger a year ahead", "fake header",
+                                  "random bytes stamped 23 h ahead", "100 x 0xFD"])
+def test_damage_before_every_record_costs_a_bounded_amount_of_work(tmp_path: Path, kind: str,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Crafted damage before every single record: all read, and the work per record stays bounded (packets
+    checked one by one, and bytes searched vectorised, per byte of the file): no search runs far ahead of
+    the next record, whatever the bytes."""
+    recs = head(3000)
+    rng = random.Random(kind)
+    # Strangers (valid records, which vote on times) before every third record only: evenly alternating
+    # timelines give no majority, and the first record's wins (documented).
+    every = 3 if kind == "stranger a year ahead" else 1
+    path = write_parts(tmp_path / "every.tlog", [p for i, rec in enumerate(recs) for p in (
+        (before_every_record(kind, rec, rng), rec) if i % every == 0 else (rec,))])
+    checks, scanned = [0], [0]
+    real_status, real_candidates = tlog.packet_status, tlog.header_candidates
+
+    def counting_status(buf: bytes | bytearray, pos: int) -> tuple[int, int, int, int, int]:
+        checks[0] += 1
+        return real_status(buf, pos)
+
+    def counting_candidates(buf: bytes | bytearray, start: int, end: int, offset: int = 0) -> Any:
+        scanned[0] += max(0, end - start)
+        return real_candidates(buf, start, end, offset)
+
+    monkeypatch.setattr(tlog, "packet_status", counting_status)
+    monkeypatch.setattr(tlog, "header_candidates", counting_candidates)
+    got, counters = read(path)
+    exactly(got, recs)
+    assert sum(counters.values()) >= len(recs) // every - 10
+    assert checks[0] / len(recs) < 40, checks[0]
+    assert scanned[0] / path.stat().st_size < 16, scanned[0]
+
+
 # -- is it a tlog? -------------------------------------------------------------------------
 
 @pytest.mark.parametrize("stray", [1, 3, 7, 8, 9, 15, 40])
