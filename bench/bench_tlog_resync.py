@@ -32,6 +32,7 @@ from benchdoc import emit, load, machine
 
 from adapters import tlog
 from adapters.decode import Translator
+from adapters.demo import SEED4_TLOG
 from adapters.mav import mavlink
 from gcs.counters import Counters
 
@@ -48,6 +49,32 @@ JUNK: dict[str, Callable[[int], bytes]] = {
     "timestamp + v2 header, bad CRC, repeated": lambda n: (
         TS + b"\xfd\x01\x00\x00\x00\x01\x01\x00\x00\x00\x07\xde\xad") * (n // 21),
 }
+
+
+def _unknown_ahead(t_us: int, packet: bytes, rng: random.Random) -> bytes:
+    head = struct.pack("<BBBBBBBHB", 0xFD, 8, 0, 0, 0, 7, 1, 60001 & 0xFFFF, 60001 >> 16)
+    return struct.pack(">Q", t_us + 23 * 3_600_000_000) + head + rng.randbytes(10)
+
+
+def _stranger_ahead(t_us: int, packet: bytes, rng: random.Random) -> bytes:
+    mav = mavlink.MAVLink(None, srcSystem=201, srcComponent=1)
+    return struct.pack(">Q", t_us + 365 * 86_400_000_000) + bytes(
+        mavlink.MAVLink_heartbeat_message(1, 3, 81, 4, 4, 3).pack(mav))
+
+
+def _fake_header(t_us: int, packet: bytes, rng: random.Random) -> bytes:
+    return struct.pack(">Q", t_us) + struct.pack("<BBBBBBBHB", 0xFD, 8 + len(packet) - 2, 0, 0, 0, 9, 1, 14000, 0)
+
+
+# Crafted damage before every record of seed4 (28,800 records): (name, make, every n-th record).
+BEFORE: list[tuple[str, Callable[[int, bytes, random.Random], bytes], int]] = [
+    ("28 bytes: an unknown-id record stamped 23 h ahead", _unknown_ahead, 1),
+    ("a stranger's HEARTBEAT stamped a year ahead (every 3rd record)", _stranger_ahead, 3),
+    ("an 18-byte fake header covering the record", _fake_header, 1),
+    ("40 random bytes after a timestamp 23 h ahead",
+     lambda t, p, rng: struct.pack(">Q", t + 23 * 3_600_000_000) + rng.randbytes(40), 1),
+    ("100 x 0xFD", lambda t, p, rng: b"\xfd" * 100, 1),
+]
 
 
 def records(t0_us: int, n: int) -> bytes:
@@ -106,6 +133,19 @@ def main() -> None:
             path = Path(tmp) / "junk.tlog"
             path.write_bytes(good[0] + make(int(args.mib * (1 << 20))) + good[1])
             rows.append((kind, [resync_s_per_mib(reader, path, args.mib) for _, reader in readers]))
+        with tlog.TlogReader(SEED4_TLOG, Counters()) as reader:
+            seed4 = [(round(r.time_s * 1e6), r.packet) for r in reader]
+        before_rows = []
+        for name, make, every in BEFORE:
+            rng = random.Random(name)
+            path = Path(tmp) / "every.tlog"
+            path.write_bytes(b"".join((make(t, p, rng) if i % every == 0 else b"") + struct.pack(">Q", t) + p
+                                      for i, (t, p) in enumerate(seed4)))
+            start = time.process_time()
+            if read_all(tlog, path) != len(seed4):
+                raise SystemExit(f"records lost: {name}")
+            dt = time.process_time() - start
+            before_rows.append((name, dt / len(seed4) * 1e6, path.stat().st_size / dt / 1e6))
         clean = Path(tmp) / "clean.tlog"
         build_tlog(clean, 300_000)
         rates = []
@@ -129,12 +169,19 @@ def main() -> None:
         f"{load_before} before, {load_after} after (shared machine; CPU time of this process).", "",
         "Resynchronisation after junk: CPU seconds of the reader per MiB of junk (every valid record read in each "
         "case). Before issue 7 the search for the next magic byte rescanned the rest of the buffer for the other "
-        "magic at every candidate, so a run of one magic byte was quadratic in the chunk; it is now "
-        "`adapters.framing.header_candidates` over 64 KiB windows (and `crc_ok` where candidates are dense).", "",
+        "magic at every candidate, so a run of one magic byte was quadratic in the chunk; it is now a few magic "
+        "bytes tried one by one, then `adapters.framing.header_candidates` over windows growing from 1 KiB to "
+        "64 KiB (and `crc_ok` where candidates are dense).", "",
         *table, "",
         *clean_table, "",
-        "The clean path did not get slower for the neighbour checks on timestamps: records are built through "
-        "the slots' descriptors rather than the frozen dataclass's generated `__init__`.", "",
+        "Crafted damage before every record of the seed4 log (28,800 records; every record still read, the "
+        "damage skipped and counted), with the reader of now:", "",
+        "| damage before each record | µs per record | MB/s of file |", "| --- | ---: | ---: |",
+        *[f"| {name} | {us:.1f} | {mbps:.1f} |" for name, us, mbps in before_rows], "",
+        "The clean path is as fast as before the neighbour checks on timestamps, within the few per cent that "
+        "runs on this shared machine differ by: the fast path tests one more bound, and records are built "
+        "through the slots' descriptors rather than the frozen dataclass's generated `__init__`, which pays "
+        "for it.", "",
     ])
     emit(SECTION, text, args.write)
 
