@@ -245,6 +245,20 @@ def crafted_headers(rng: random.Random, n_bytes: int, ts_us: int | None) -> byte
     return bytes(out)
 
 
+def sign(packet: bytes, rng: random.Random) -> bytes:
+    """``packet`` (MAVLink 2) as a signed one: the incompat flag set, the CRC made again, and a
+    13-byte signature block (link id, timestamp, signature: random, as from a key gcs does not
+    have; gcs without a key takes them as they are)."""
+    if packet[0] != 0xFD:
+        return packet
+    msgid = packet[7] | packet[8] << 8 | packet[9] << 16
+    body = bytearray(packet[:-2])
+    body[2] |= mavlink.MAVLINK_IFLAG_SIGNED
+    acc = mavlink.x25crc(bytes(body[1:]))
+    acc.accumulate(bytes((mavlink.mavlink_map[msgid].crc_extra,)))
+    return bytes(body) + acc.crc.to_bytes(2, "little") + rng.randbytes(13)
+
+
 _FOREIGN_CACHE: list[bytes] = []
 _FORGED_CACHE: list[bytes] = []
 
@@ -605,6 +619,7 @@ class Kind:
     doc: str
     sizes: tuple[int, int | None] = (1000, 8000)  # records per input (None: a whole base)
     gen: Gen | None = None
+    signed: bool = False  # the base's packets signed first (MAVLink 2 signature blocks)
 
 
 def _tlog_kinds() -> list[Kind]:
@@ -642,6 +657,8 @@ def _tlog_kinds() -> list[Kind]:
              "1..16 random bytes before 10..100 % of the records of a whole log (tens of thousands of runs)",
              sizes=(0, None), gen=gen_dense),
         Kind("mixed", "tlog", p, "mixed", "all of the above, mixed in one file", gen=gen_mixed),
+        Kind("signed_mixed", "tlog", p, "mixed", "signed packets (13-byte signature blocks), with the junk of mixed",
+             gen=gen_mixed, signed=True),
         Kind("prefix", "tlog", p, "prefix", "1 B..64 KiB of random bytes or magic bytes before the first record",
              gen=gen_prefix),
         Kind("stray_tail", "tlog", p, "stray_tail", "1..16 stray bytes after the last record", gen=gen_stray_tail),
@@ -674,6 +691,8 @@ def _live_kinds() -> list[Kind]:
                           ("crafted_headers", "1..32 KiB of headers of known ids claiming 255-byte payloads"),
                           ("mixed", "all of the above, mixed")):
             out.append(Kind(f"{target}_{what}", target, True, what, doc, sizes=(500, 3000)))
+        out.append(Kind(f"{target}_signed_mixed", target, True, "mixed", "signed packets, with the junk of mixed",
+                        sizes=(500, 3000), signed=True))
         out.append(Kind(f"{target}_forged_heartbeats", target, True, "forged_heartbeats",
                         "valid HEARTBEATs from broadcast ids, gcs's own ids, non-autopilot components and types",
                         sizes=(500, 3000)))
@@ -707,6 +726,8 @@ def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | 
     if size is None and MAX_RECORDS is not None:
         lo, hi = min(lo, MAX_RECORDS), MAX_RECORDS if hi is None else min(hi, MAX_RECORDS)
     records = _slice(rng, base, lo, hi)
+    if kind.signed:
+        records = [r[:8] + sign(r[8:], rng) for r in records]
     n_ops = _n_ops(rng, len(records), ops)
     m = Mutated(kind.name, index, base.name, base.config_text, len(records), [])
     if kind.target == "tlog":

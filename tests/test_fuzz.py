@@ -9,6 +9,7 @@ ones), and the replay's events equal the clean records'.
 from __future__ import annotations
 
 import importlib.util
+import random
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -41,8 +42,16 @@ def rows() -> dict[str, Any]:
     return {r.kind.name: r for r in rows}
 
 
+# Kinds that fail today, each with the bug it shows (strict: once it is fixed, remove it from here).
+KNOWN_BUGS = {
+    "tcp_signed_mixed": "a signed packet whose signature block is cut takes its missing bytes from the next "
+                        "packet, which is lost (adapters/framing.py; the tlog reader alike)",
+}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", list(fuzz.KINDS))
+@pytest.mark.parametrize("name", [pytest.param(name, marks=pytest.mark.xfail(reason=KNOWN_BUGS[name], strict=True))
+                                  if name in KNOWN_BUGS else name for name in fuzz.KINDS])
 def test_kind_costs_no_valid_record(rows: dict[str, Any], name: str) -> None:
     row = rows[name]
     assert row.inputs > 0 and row.packets > 0
@@ -77,3 +86,31 @@ def test_the_judge_sees_a_lost_record(tmp_path: Path) -> None:
     m.data = b"".join([*clean[:20], fuzz.restamp(clean[20], fuzz.ts_of(clean[20]) + 1), *clean[20:]])
     out = fuzz.judge_tlog(m, tmp_path / "x.tlog")
     assert (out.lost, out.extra, out.phantoms) == (0, 1, 0)
+
+
+def _signed_pair() -> tuple[bytes, bytes]:
+    """Records 20 and 21 of seed4, their packets signed, the first one's signature cut by 5 bytes."""
+    rng = random.Random(1)
+    first, second = fuzz.ensure_bases()[0].records[20:22]
+    return first[:8] + fuzz.sign(first[8:], rng)[:-5], second[:8] + fuzz.sign(second[8:], rng)
+
+
+@pytest.mark.xfail(reason=KNOWN_BUGS["tcp_signed_mixed"], strict=True)
+def test_a_cut_signature_costs_one_record(tmp_path: Path) -> None:
+    cut, after = _signed_pair()
+    records = fuzz.ensure_bases()[0].records
+    path = tmp_path / "cut.tlog"
+    path.write_bytes(b"".join(records[:20]) + cut + after + b"".join(records[22:40]))
+    got, _ = fuzz.read_records(path)
+    assert got[:20] == list(records[:20]) and got[-18:] == list(records[22:40])
+    assert after in got  # the record after the damaged one is read
+
+
+@pytest.mark.xfail(reason=KNOWN_BUGS["tcp_signed_mixed"], strict=True)
+def test_a_cut_signature_costs_one_packet() -> None:
+    from adapters.framing import MavlinkFramer
+
+    cut, after = _signed_pair()
+    framer = MavlinkFramer(lambda kind, problem: None)
+    got = [bytes(m.get_msgbuf()) for m in framer.feed(cut[8:] + after[8:], datagram=True)]
+    assert after[8:] in got  # the packet after the damaged one is delivered
