@@ -36,8 +36,10 @@ def _f(default: Any, *, lo: float | None = None, hi: float | None = None, lo_ope
 class StationConfig:
     """Where the ground station is: the origin of the local ENU frame.
 
-    ``lat_deg``/``lon_deg`` unset means "auto": the first valid position report
-    becomes the origin (logged), which is what a replay of a foreign tlog needs.
+    ``lat_deg``/``lon_deg`` unset means "auto": once ``auto_origin_reports`` held position
+    reports agree (lie within ``input.max_range_m`` of one another), the most central of
+    them becomes the origin (logged), which is what a replay of a foreign tlog needs; one
+    stray report cannot move it.
     The keys ``lat`` and ``lon`` are accepted as aliases.
     """
 
@@ -74,6 +76,8 @@ class InputConfig:
     max_alt_m: float = _f(30000.0, doc="altitude above which a report is absurd")
     max_range_m: float = _f(300_000.0, lo=0.0, lo_open=True, hi=2_000_000.0,
                             doc="a report farther than this from the station is bad input")
+    max_tracks: int = _f(10_000, lo=1, hi=1_000_000, doc="tracks held at most (MAVLink vehicles besides): "
+                         "a report that would start one more is refused, counted as track_limit")
 
 
 @dataclass(frozen=True)
@@ -260,6 +264,10 @@ def _check(cfg: Config, source: str) -> Config:
         raise ConfigError("resolver.separation_m", f"must be >= detection.horizontal_separation_m "
                           f"({cfg.detection.horizontal_separation_m}), got {cfg.resolver.separation_m}: a plan "
                           "that keeps less than the alert zone would alert again (set resolver.separation_m)", source)
+    reserved = sorted(set(cfg.fleet.sysids) & {245, 255})
+    if reserved:
+        raise ConfigError("fleet.sysids", f"system {reserved[0]} is a ground station's id (gcs is 255, its MAVSDK "
+                          "instance 245): never a vehicle gcs may command", source)
     if len(set(cfg.fleet.sysids)) != len(cfg.fleet.sysids):
         raise ConfigError("fleet.sysids", f"lists a system twice: {list(cfg.fleet.sysids)}", source)
     return cfg

@@ -71,7 +71,8 @@ class Monitor:
         self.config = config
         self.counters = counters
         self.params = DetectionParams.from_config(det)
-        self.store = TrackStore(config.station, det.track_timeout_s, counters, config.input)
+        self.store = TrackStore(config.station, det.track_timeout_s, counters, config.input,
+                                max_tracks=config.input.max_tracks)
         self.lifecycle = ConflictLifecycle(det.confirm_cycles, det.update_time_change_s,
                                            det.update_distance_change_m)
         self.handler = handler

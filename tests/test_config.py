@@ -89,3 +89,18 @@ def test_resolver_keys_are_the_scenario_files_keys() -> None:
     assert (cfg.resolver.steps, cfg.resolver.speeds_mps, cfg.resolution.algorithm) == (12, (4.0, 8.0), "basic")
     with pytest.raises(ConfigError, match=r"resolver\.ants"):
         load_config("[resolver]\nants = 0\n")
+
+
+@pytest.mark.parametrize("sysid", [245, 255])
+def test_fleet_refuses_a_ground_station_id(sysid: int) -> None:
+    with pytest.raises(ConfigError, match="fleet.sysids") as err:
+        load_config(None, {}, [f"fleet.sysids=[1, {sysid}]"])
+    assert str(sysid) in str(err.value)
+
+
+def test_max_tracks_reaches_the_store() -> None:
+    from gcs.counters import Counters
+    from gcs.monitor import Monitor
+
+    cfg = load_config(None, {}, ["input.max_tracks=7"])
+    assert Monitor(cfg, Counters()).store._max_tracks == 7
