@@ -23,7 +23,9 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
   :func:`adapters.framing.header_candidates`, vectorised: linear whatever the bytes).
   A record of an unknown id (no CRC to check) is trusted only where it is expected,
   when a record header follows it, and never when a valid record of a known id starts
-  inside it: then it is garbage, and the valid record is read.  After garbage, reading
+  inside it: then it is garbage, and the valid record is read.  Likewise a signed record
+  whose 13-byte signature (not covered by the CRC) holds the start of a valid record:
+  its signature was cut off, and it is garbage.  After garbage, reading
   resumes at a record of a known id (a lone unknown one cannot be told from noise);
 - ``bad_crc`` / ``bad_packet``: a framed packet that does not check out (skipped);
 - ``tlog_truncated``: a cut-off last record;
@@ -423,7 +425,7 @@ class TlogReader:
                 else:
                     ts_us, status, length, msgid, sysid, compid = -1, SHORT, 0, 0, 0, 0
                 # the fast path: a known id, a good CRC, at most one step after the last record
-                if status != OK or not lo_us <= ts_us <= hi_us:
+                if status != OK or not lo_us <= ts_us <= hi_us or (buf[pos + 10] & 1 and buf[pos + 8] == _V2):
                     self._last_us = None if lo_us < 0 else lo_us
                     action = self._check(buf, pos, ts_us, status, length, msgid, sysid)
                     if action == _STOP:  # resynchronised: _pos is set
@@ -488,6 +490,12 @@ class TlogReader:
                                                   f"would hide the valid record at offset {self._base + hidden}")
             if not _looks_like_start(buf, nxt, ts_us):
                 return self._stop(pos, "garbage")
+        elif buf[pos + 8] == _V2 and buf[pos + 10] & 1:  # signed: the CRC does not cover the signature
+            hidden = _next_valid(buf, nxt - _SIG_LEN, nxt)
+            if hidden >= 0:
+                return self._stop(pos, "garbage", f"a signed record (msgid {msgid}, sys {sysid}) whose signature is "
+                                                  f"cut off: the valid record at offset {self._base + hidden} "
+                                                  "starts inside it")
         last_us = self._last_us
         if last_us is None or not last_us <= ts_us <= last_us + _STEP_US:
             return _KEEP if self._judge_time(buf, pos, nxt, ts_us, msgid, sysid) else _SKIP

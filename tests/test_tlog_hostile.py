@@ -299,6 +299,29 @@ def test_a_true_unknown_record_is_still_read(tmp_path: Path) -> None:
     assert counters == {}
 
 
+def signed_records(n: int) -> list[Rec]:
+    mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = bytes(range(32)), True, 1
+    out = []
+    for i in range(n):
+        msg = mavlink.MAVLink_global_position_int_message(i, 473977000 + i, 85455000, 500000, 20000, 1, 2, 3, 65535)
+        out.append((1_700_000_000_000_000 + 20_000 * i, bytes(msg.pack(mav))))
+    return out
+
+
+@pytest.mark.parametrize("cut", [1, 5, 12, 13])
+def test_a_cut_signature_costs_its_record_only(tmp_path: Path, cut: int, caplog: pytest.LogCaptureFixture) -> None:
+    """A signed record whose signature lost ``cut`` bytes: the next record, whose start the signature's
+    length would swallow, is read (the signature is not covered by the CRC)."""
+    recs = signed_records(40)
+    assert all(p[2] & 1 for _, p in recs)
+    parts: list[bytes | Rec] = [blob(r)[:-cut] if i % 5 == 2 else r for i, r in enumerate(recs)]
+    got, counters = read(write_parts(tmp_path / "sig.tlog", parts))
+    exactly(got, [r for i, r in enumerate(recs) if i % 5 != 2])
+    assert counters == {"tlog_garbage": 8}
+    assert "whose signature is cut off" in caplog.text
+
+
 # -- resynchronisation cost ----------------------------------------------------------------
 
 JUNK = {
