@@ -1291,12 +1291,16 @@ def table(rows: Sequence[Row]) -> str:
     return "\n".join(lines)
 
 
+def area(kind: Kind) -> str:
+    """Where a failure of ``kind`` points (the code that reads those bytes)."""
+    return "adapters/tlog.py (reader)" if kind.target == "tlog" else "adapters/framing.py, adapters/links.py"
+
+
 def write_findings(rows: Sequence[Row], path: Path, repro_dir: Path | None) -> None:
     lines = [f"# Fuzz findings (bench/fuzz.py, {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC)", ""]
     for r in rows:
         if r.failures:
-            area = "adapters/tlog.py (reader)" if r.kind.target == "tlog" else "adapters/framing.py, adapters/links.py"
-            lines.append(f"- {r.kind.target} `{r.kind.name}` [{area}] ({r.kind.doc}): {len(r.failures)} of {r.inputs} "
+            lines.append(f"- {r.kind.target} `{r.kind.name}` [{area(r.kind)}] ({r.kind.doc}): {len(r.failures)} of {r.inputs} "
                          f"inputs fail; lost {r.lost}, misplaced {r.extra}, crashes {r.crashes}, hangs {r.hangs}, "
                          f"events differ {r.events_differ}/{r.events_checked}. {r.failures[0]}")
     if len(lines) == 2:
@@ -1329,9 +1333,11 @@ _ROW_FIELDS = ("inputs", "packets", "damaged", "junk_bytes", "nbytes", "crashes"
                "seconds", "wall_s", "failures")
 
 
-def save_rows(rows: Sequence[Row], path: Path, tree: str) -> None:
-    path.write_text(json.dumps({"tree": tree, "rows": {r.kind.name: {f: getattr(r, f) for f in _ROW_FIELDS}
-                                                       for r in rows}}, indent=1))
+def save_rows(rows: Sequence[Row], path: Path, tree: str, command: str = "", elapsed_s: float = 0.0,
+              load: str = "?") -> None:
+    path.write_text(json.dumps({"tree": tree, "command": command, "elapsed_s": elapsed_s, "load": load,
+                                "rows": {r.kind.name: {f: getattr(r, f) for f in _ROW_FIELDS} for r in rows}},
+                               indent=1))
 
 
 def load_rows(path: Path) -> tuple[str, list[Row]]:
@@ -1410,7 +1416,8 @@ Code: {tree}.  Wall time {elapsed_s:.0f} s.
 
 ## What failed in this run
 
-""" + ("\n".join(f"- `{r.kind.name}` ({r.kind.target}): " + "; ".join(r.failures[:3]) for r in failing)
+""" + ("\n".join(f"- `{r.kind.name}` ({r.kind.target}; {area(r.kind)}): " + "; ".join(r.failures[:3])
+                   for r in failing)
        if failing else "Nothing.") + """
 
 Failing inputs are saved with `--repro-dir DIR` (a tlog, or the datagrams / stream sent, and the
@@ -1466,9 +1473,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--tree", help="what code the run is on, for docs/fuzz.md (default: git's HEAD here)")
     ap.add_argument("--save-json", type=Path, help="save the rows here (for --before)")
     ap.add_argument("--before", type=Path, help="rows saved (--save-json) from a run before the fixes, for docs/fuzz.md")
+    ap.add_argument("--doc-from", type=Path, help="write docs/fuzz.md from rows saved with --save-json (no run)")
     args = ap.parse_args(argv)
     import benchdoc
 
+    if args.doc_from:
+        data = json.loads(args.doc_from.read_text())
+        tree, rows = load_rows(args.doc_from)
+        write_doc(rows, data["command"], data["elapsed_s"], data["load"], tree,
+                  load_rows(args.before) if args.before else None)
+        return 0
     load = benchdoc.load()
     t0 = time.perf_counter()
     print(HEADER, flush=True)
@@ -1481,10 +1495,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for f in r.failures[:3]:
             print(f"{r.kind.name}: {f}")
     tree = args.tree or tree_label()
+    cmd = f"python bench/fuzz.py --packets {args.packets} --seed {args.seed} --events-per-kind {args.events_per_kind}"
     if args.save_json:
-        save_rows(rows, args.save_json, tree)
+        save_rows(rows, args.save_json, tree, cmd, elapsed, load)
     if args.write:
-        cmd = f"python bench/fuzz.py --packets {args.packets} --seed {args.seed} --events-per-kind {args.events_per_kind}"
         write_doc(rows, cmd, elapsed, load, tree, load_rows(args.before) if args.before else None)
     return 0 if all(r.ok for r in rows) else 1
 
