@@ -45,7 +45,7 @@ def rows() -> dict[str, Any]:
 # Kinds that fail today, each with the bug it shows (strict: once it is fixed, remove it from here).
 KNOWN_BUGS = {
     "tcp_signed_mixed": "a signed packet whose signature block is cut takes its missing bytes from the next "
-                        "packet, which is lost (adapters/framing.py; the tlog reader alike)",
+                        "packet, which is lost (adapters/framing.py)",
 }
 
 
@@ -95,7 +95,6 @@ def _signed_pair() -> tuple[bytes, bytes]:
     return first[:8] + fuzz.sign(first[8:], rng)[:-5], second[:8] + fuzz.sign(second[8:], rng)
 
 
-@pytest.mark.xfail(reason=KNOWN_BUGS["tcp_signed_mixed"], strict=True)
 def test_a_cut_signature_costs_one_record(tmp_path: Path) -> None:
     cut, after = _signed_pair()
     records = fuzz.ensure_bases()[0].records
