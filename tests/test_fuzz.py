@@ -1,9 +1,11 @@
 """A small seeded run of the fuzz harness (``bench/fuzz.py``): tlogs and live links under hostile input.
 
-The bench runs it over 10^6 packets (docs/fuzz.md); here each kind gets one or a few inputs, with
-the events of its first input compared against the clean records'.  Done when, for every kind,
-nothing crashes or hangs, no valid record is lost (for a destructive kind: none beside the damaged
-ones), and the replay's events equal the clean records'.
+The bench runs it over 10^6 packets (docs/fuzz.md); here each kind gets one or a few inputs of at
+most 3,000 records, with the events of its first input compared against the clean file's.  For
+every kind: nothing crashes or hangs, no valid record is lost (for a destructive kind: none beside
+the damaged ones), no valid packet turns up where it does not belong, the replay's events equal the
+clean file's, and (live) nothing is sent to a broadcast id or a system not heard as an autopilot.
+Then the harness itself: the same seed gives the same inputs, and its judge sees a lost record.
 """
 
 from __future__ import annotations
