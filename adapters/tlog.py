@@ -29,9 +29,9 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
   resumes at a record of a known id (a lone unknown one cannot be told from noise);
 - ``bad_crc`` / ``bad_packet``: a framed packet that does not check out (skipped);
 - ``tlog_truncated``: a cut-off last record;
-- ``tlog_bad_timestamp``: a record whose time jumps (ahead, or back by more than
-  1 s) from the previous record's, where fewer than 5 of the next 8 records follow it
-  (are closer to its time than to the previous record's): skipped.  Near the end of the
+- ``tlog_bad_timestamp``: a record whose time jumps (more than 1 s ahead, or more than
+  1 s back) from the latest time so far in its segment, where fewer than 5 of the next 8
+  records follow it (are closer to its time than to that latest time): skipped.  Near the end of the
   file, missing records count as not following, so a jump needs 5 records after it.  The
   first record (no previous one) is skipped when most of the next 8 disagree with it:
   the i-th more than 1 s before it, or i s or more after it;
@@ -39,8 +39,9 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
   logs concatenated), kept.  Forward gaps are reported from 60 s (a shorter pause is
   normal, and silent); a backward gap starts a new *segment* (``TlogRecord.segment``
   + 1), so that a consumer can restart its clock there rather than find the rest stale;
-- ``tlog_time_backwards``: a timestamp up to 1 s before the previous one (the clocks of
-  two threads of the recorder): kept; the consumer's clock must not follow it back;
+- ``tlog_time_backwards``: a timestamp before the previous one, by up to 1 s behind the
+  latest time (the clocks of two threads of the recorder): kept; the consumer's clock
+  must not follow it back, and the latest time stays the reference;
 - ``tlog_read_error``: the file could not be read further (taken as its end).
 """
 
@@ -295,6 +296,7 @@ class TlogReader:
         self._base = 0  # file offset of _buf[0]
         self._eof = False
         self._last_us: int | None = None  # the timestamp of the last record yielded
+        self._hw_us: int | None = None  # the latest timestamp yielded in this segment: the time reference
         self._segment = 0
         self.records = 0
 
@@ -334,7 +336,7 @@ class TlogReader:
             raise
         # the head read is the first buffer: iteration starts at offset 0
         self._fh, self._buf, self._pos, self._base, self._eof = fh, head, 0, 0, False
-        self._last_us, self._segment = None, 0
+        self._last_us, self._hw_us, self._segment = None, None, 0
         return self
 
     @staticmethod
@@ -414,8 +416,9 @@ class TlogReader:
             if pos >= end:
                 return
             segment = self._segment
-            last_us = self._last_us
-            lo_us, hi_us = (-1, -1) if last_us is None else (last_us, last_us + step_us)
+            hw_us, prev_us = self._hw_us, self._last_us
+            lo_us, hi_us = (-1, -1) if hw_us is None else (hw_us, hw_us + step_us)
+            prev_us = -1 if prev_us is None else prev_us
             # Records that are whole in the buffer, with their followers: no refill needed.
             stop_at = end if self._eof else end - _LOOKAHEAD
             while pos <= stop_at and pos < end:
@@ -424,9 +427,9 @@ class TlogReader:
                     status, length, msgid, sysid, compid = status_of(buf, pos + 8)
                 else:
                     ts_us, status, length, msgid, sysid, compid = -1, SHORT, 0, 0, 0, 0
-                # the fast path: a known id, a good CRC, at most one step after the last record
+                # the fast path: a known id, a good CRC, unsigned, at most one step after the latest time
                 if status != OK or not lo_us <= ts_us <= hi_us or (buf[pos + 10] & 1 and buf[pos + 8] == _V2):
-                    self._last_us = None if lo_us < 0 else lo_us
+                    self._hw_us, self._last_us = (None, None) if lo_us < 0 else (lo_us, prev_us)
                     action = self._check(buf, pos, ts_us, status, length, msgid, sysid)
                     if action == _STOP:  # resynchronised: _pos is set
                         break
@@ -434,6 +437,8 @@ class TlogReader:
                         pos += 8 + length
                         continue
                     segment = self._segment
+                    hw_us = self._hw_us  # a new segment restarts it
+                    lo_us, hi_us = (-1, -1) if hw_us is None else (hw_us, hw_us + step_us)
                 nxt = pos + 8 + length
                 packet = buf[pos + 8:nxt]
                 msg = None
@@ -441,12 +446,14 @@ class TlogReader:
                     try:
                         msg = decode(packet, msgid)
                     except mav_error as exc:
-                        self._last_us = None if lo_us < 0 else lo_us
+                        self._hw_us, self._last_us = (None, None) if lo_us < 0 else (lo_us, prev_us)
                         self._pos = pos
                         self._bad_packet(str(exc), 8 + length, msgid, sysid)
                         break
-                lo_us = ts_us
-                hi_us = ts_us + step_us
+                if ts_us > lo_us:
+                    lo_us = ts_us
+                    hi_us = ts_us + step_us
+                prev_us = ts_us
                 self.records += 1
                 rec = new_record(record)
                 set_time(rec, ts_us / 1e6)
@@ -460,7 +467,7 @@ class TlogReader:
                 pos = nxt
             else:
                 self._pos = pos
-            self._last_us = None if lo_us < 0 else lo_us
+            self._hw_us, self._last_us = (None, None) if lo_us < 0 else (lo_us, prev_us)
 
     def _check(self, buf: bytes, pos: int, ts_us: int, status: int, length: int, msgid: int, sysid: int) -> int:
         """The slow path, for a record that is not a known, CRC-checked packet one step after
@@ -496,8 +503,8 @@ class TlogReader:
                 return self._stop(pos, "garbage", f"a signed record (msgid {msgid}, sys {sysid}) whose signature is "
                                                   f"cut off: the valid record at offset {self._base + hidden} "
                                                   "starts inside it")
-        last_us = self._last_us
-        if last_us is None or not last_us <= ts_us <= last_us + _STEP_US:
+        hw_us = self._hw_us
+        if hw_us is None or not hw_us <= ts_us <= hw_us + _STEP_US:
             return _KEEP if self._judge_time(buf, pos, nxt, ts_us, msgid, sysid) else _SKIP
         return _KEEP
 
@@ -540,13 +547,18 @@ class TlogReader:
         return out
 
     def _judge_time(self, buf: bytes, pos: int, nxt: int, ts_us: int, msgid: int, sysid: int) -> bool:
-        """A record whose time is not within a step after the last record's: keep it or not?"""
-        last_us = self._last_us
+        """A record whose time is not within a step after the latest time: keep it or not?
+
+        The reference is the latest time of the segment so far (not the previous record's, which
+        may be one a little back, or a damaged one kept within a step)."""
+        last_us, hw_us = self._last_us, self._hw_us
         where = f"log {self.path}: record at offset {self._base + pos} (msgid {msgid}, sys {sysid})"
-        if last_us is not None and last_us - _STEP_US <= ts_us < last_us:  # two clocks: kept
-            self._counters.problem("tlog_time_backwards",
-                                   f"{where} goes back in time by {(last_us - ts_us) / 1e6:.6f} s; kept")
+        if hw_us is not None and hw_us - _STEP_US <= ts_us < hw_us:  # two clocks: kept
+            if last_us is not None and ts_us < last_us:
+                self._counters.problem("tlog_time_backwards",
+                                       f"{where} goes back in time by {(last_us - ts_us) / 1e6:.6f} s; kept")
             return True
+        last_us = hw_us
         after = self._followers(buf, nxt, pos + _LOOKAHEAD)
         n = len(after)
         if last_us is None:  # the first record: judged by its followers alone, the i-th within i steps after it
@@ -562,19 +574,20 @@ class TlogReader:
         confirm = sum(1 for f in after if abs(f - ts_us) < abs(f - last_us))
         if 2 * confirm <= _FOLLOWERS:  # most of the next _FOLLOWERS; missing ones (the end of the file) do not follow
             if n == _FOLLOWERS:
-                followers = f"{n - confirm} of the {n} records after it stay with the previous"
+                followers = f"{n - confirm} of the {n} records after it stay with that"
             elif n:
                 followers = f"only {n} records follow it, {confirm} of them in its time"
             else:
                 followers = "no record follows it"
             self._counters.problem(
                 "tlog_bad_timestamp",
-                f"{where}: its time jumps {jump_s:+.6f} s from the previous record's, and {followers}; "
+                f"{where}: its time jumps {jump_s:+.6f} s from the latest so far, and {followers}; "
                 "a bad timestamp, skipped")
             return False
         confirmed = f"{confirm} of the {n} records after it follow it"
         if ts_us < last_us:
             self._segment += 1
+            self._hw_us = ts_us
             self._counters.problem(
                 "tlog_time_gap",
                 f"{where}: time goes back {-jump_s:.6f} s, and {confirmed}: a gap (logs concatenated out of "

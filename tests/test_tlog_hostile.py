@@ -108,6 +108,20 @@ def test_every_flipped_timestamp_bit_costs_that_record_at_most(tmp_path: Path, i
         assert {r.segment for r in got} == {0}
 
 
+@pytest.mark.parametrize("index", [1, 60, 118])
+@pytest.mark.parametrize("back_us", [300_000, 950_000, 999_999])
+def test_a_record_damaged_a_little_back_does_not_make_the_next_a_jump(tmp_path: Path, index: int,
+                                                                      back_us: int) -> None:
+    """Kept (within a step back), it is not the reference: the latest time is, so the sound records after
+    it (more than 1 s after the damaged one, near the end of the file too) are read."""
+    recs = head(120)
+    damaged = list(recs)
+    damaged[index] = (recs[index][0] - back_us, recs[index][1])
+    got, counters = read(write_parts(tmp_path / "back.tlog", damaged))
+    exactly(got, damaged)
+    assert set(counters) <= {"tlog_time_backwards"}
+
+
 def test_a_bad_timestamp_is_named_in_the_log(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     recs = head(40)
     damaged = list(recs)
