@@ -31,9 +31,9 @@ Two classes of mutation:
   bad record costs that record, nothing more).
 
 Live kinds send the same junk (and valid packets of other systems from 64 other sockets, and
-forged HEARTBEATs from broadcast ids, gcs's own ids and non-autopilots) as UDP datagrams and as a
-TCP stream cut into random chunks, to a real :class:`adapters.links.MavlinkLink` (``udpin`` /
-``tcpin`` on loopback) from raw sockets, paced so that the socket buffers never overflow (the
+forged HEARTBEATs from broadcast ids, gcs's own ids and non-autopilots) as UDP datagrams, and as a
+stream cut into random chunks over TCP and over a serial link (a pseudo-terminal), to a real
+:class:`adapters.links.MavlinkLink` (``udpin`` / ``tcpin`` on loopback, ``serial:``), paced so that the socket buffers never overflow (the
 sender waits for the link to deliver what it has sent; kernel drops of the link's UDP socket are
 read from ``/proc/net/udp`` and reported apart).  Judge: every valid packet sent (preserving) or
 not damaged (destructive) is delivered, byte for byte; the link's thread is alive at the end and
@@ -62,6 +62,7 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import random
+import select
 import socket
 import struct
 import sys
@@ -682,7 +683,7 @@ def _tlog_kinds() -> list[Kind]:
 
 def _live_kinds() -> list[Kind]:
     out = []
-    for target in ("udp", "tcp"):
+    for target in ("udp", "tcp", "serial"):
         for what, doc in (("random_bytes", "runs of 1..512 random bytes between packets"),
                           ("magic_runs", "runs of 16..2048 bytes of 0xFD / 0xFE"),
                           ("near_headers", "packets of known ids with a bad CRC or cut short"),
@@ -869,7 +870,7 @@ class Sniffer:
                         if key[0] == 0 or key[1] == 0 or key[:2] == (255, 190)
                         or (key[:2] not in autopilots if key[1] is not None else key[0] not in heard_sys)})
 
-    def drain(self, sock: socket.socket) -> None:
+    def drain(self, sock: Any) -> None:
         sock.setblocking(False)
         try:
             while True:
@@ -906,6 +907,50 @@ def _autopilots(packets: Sequence[bytes], parser: Any) -> set[tuple[int, int]]:
     return out
 
 
+class PtyPort:
+    """The far end of a serial link: the master side of a pseudo-terminal, with the few socket
+    methods the sender and the sniffer use."""
+
+    def __init__(self) -> None:
+        import tty
+
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        self.device = os.ttyname(self._slave)
+        self._blocking = True
+
+    def sendall(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            select.select([], [self.master], [], 5.0)
+            view = view[os.write(self.master, view):]
+
+    def recv(self, size: int) -> bytes:
+        if not self._blocking and not select.select([self.master], [], [], 0)[0]:
+            raise BlockingIOError
+        return os.read(self.master, size)
+
+    def setblocking(self, flag: bool) -> None:
+        self._blocking = flag
+
+    def settimeout(self, timeout_s: float | None) -> None:
+        self._blocking = True
+
+    def close(self) -> None:
+        """Idempotent (a closed descriptor's number may be reused at once)."""
+        for fd in (self.master, self._slave):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self.master = self._slave = -1
+
+    def __enter__(self) -> PtyPort:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def judge_live(m: Mutated, target: str) -> Outcome:
     delivered: list[bytes] = []
     lock = threading.Lock()
@@ -918,7 +963,8 @@ def judge_live(m: Mutated, target: str) -> Outcome:
     links_log = logging.getLogger("gcs.links")
     links_log.addHandler(errors)
     counters = Counters()
-    url = "udpin:127.0.0.1:0" if target == "udp" else "tcpin:127.0.0.1:0"
+    pty = PtyPort() if target == "serial" else None
+    url = {"udp": "udpin:127.0.0.1:0", "tcp": "tcpin:127.0.0.1:0"}.get(target) or f"serial:{pty and pty.device}:115200"
     t0 = time.perf_counter()
     link = MavlinkLink(url, sink, WallClock(), counters, heartbeat_period_s=0.5)
     alive = True
@@ -926,10 +972,12 @@ def judge_live(m: Mutated, target: str) -> Outcome:
     try:
         link.start()
         addr = link.local_address
-        assert addr is not None
-        port = int(addr[1])
+        port = 0 if addr is None else int(addr[1])
         peers: dict[int, socket.socket] = {}
-        if target == "udp":
+        tx: Any
+        if pty is not None:
+            tx = pty
+        elif target == "udp":
             tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         else:
@@ -965,6 +1013,8 @@ def judge_live(m: Mutated, target: str) -> Outcome:
         alive = thread is not None and thread.is_alive()
         link.stop()
         links_log.removeHandler(errors)
+        if pty is not None:
+            pty.close()
     seconds = time.perf_counter() - t0
     with lock:
         got = list(delivered)
@@ -1373,8 +1423,9 @@ it judges is in the script's docstring; in short:
 - **destructive** kinds damage records: every record not damaged must still be read, and the
   events must equal those of the clean file without the damaged records;
 - **live** kinds send the same junk to a real `MavlinkLink` over loopback UDP (`udpin`, a datagram
-  per packet, junk in datagrams of its own or glued before a packet) and TCP (`tcpin`, one stream
-  cut into chunks of 1..4,096 bytes) from a raw socket, paced so that no socket buffer overflows:
+  per packet, junk in datagrams of its own or glued before a packet), TCP (`tcpin`, one stream cut
+  into chunks of 1..4,096 bytes) and a serial link (`serial:`, pyserial on a pseudo-terminal, the
+  same stream), from raw sockets or the terminal's master side, paced so that no buffer overflows:
   every valid packet (preserving) or undamaged one (destructive) must be delivered byte for byte,
   the link's thread must be alive, with no unexpected error logged, and a sniffer on the sending
   sockets must find nothing sent to system 0, component 0, gcs's own ids (255/190) or a (system,

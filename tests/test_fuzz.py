@@ -45,10 +45,9 @@ def rows() -> dict[str, Any]:
 
 
 # Kinds that fail today, each with the bug it shows (strict: once it is fixed, remove it from here).
-KNOWN_BUGS = {
-    "tcp_signed_mixed": "a signed packet whose signature block is cut takes its missing bytes from the next "
-                        "packet, which is lost (adapters/framing.py)",
-}
+_CUT_SIGNATURE = ("a signed packet whose signature block is cut takes its missing bytes from the next packet, "
+                  "which is lost (adapters/framing.py)")
+KNOWN_BUGS = {"tcp_signed_mixed": _CUT_SIGNATURE, "serial_signed_mixed": _CUT_SIGNATURE}
 
 
 @pytest.mark.slow
@@ -107,7 +106,7 @@ def test_a_cut_signature_costs_one_record(tmp_path: Path) -> None:
     assert after in got  # the record after the damaged one is read
 
 
-@pytest.mark.xfail(reason=KNOWN_BUGS["tcp_signed_mixed"], strict=True)
+@pytest.mark.xfail(reason=_CUT_SIGNATURE, strict=True)
 def test_a_cut_signature_costs_one_packet() -> None:
     from adapters.framing import MavlinkFramer
 
