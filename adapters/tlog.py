@@ -32,7 +32,9 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
 - ``tlog_bad_timestamp``: a record whose time jumps (more than 1 s ahead, or more than
   1 s back) from the latest time so far in its segment, where fewer than 5 of the next 8
   records follow it (are closer to its time than to that latest time): skipped.  Near the end of the
-  file, missing records count as not following, so a jump needs 5 records after it.  The
+  file, missing records count as not following, so a jump needs 5 records after it, with
+  one exception: a forward pause of under 60 s that every remaining record follows is kept
+  (a slow link's last few records).  The
   first record (no previous one) is skipped when most of the next 8 disagree with it:
   the i-th more than 1 s before it, or i s or more after it;
 - ``tlog_time_gap``: a jump that 5 of the next 8 records follow: a real gap (e.g. two
@@ -572,7 +574,11 @@ class TlogReader:
             return True
         jump_s = (ts_us - last_us) / 1e6
         confirm = sum(1 for f in after if abs(f - ts_us) < abs(f - last_us))
-        if 2 * confirm <= _FOLLOWERS:  # most of the next _FOLLOWERS; missing ones (the end of the file) do not follow
+        # The last records of the file after a pause: every one left follows, and the pause is short (a stranger
+        # far off, or a big flipped bit, still needs a majority of _FOLLOWERS, so it is skipped).
+        at_end = self._eof and pos + _LOOKAHEAD >= len(buf)
+        tail_pause = at_end and n < _FOLLOWERS and confirm == n and 0 < ts_us - last_us < _GAP_REPORT_US
+        if 2 * confirm <= _FOLLOWERS and not tail_pause:  # most of the next _FOLLOWERS; missing ones do not follow
             if n == _FOLLOWERS:
                 followers = f"{n - confirm} of the {n} records after it stay with that"
             elif n:
