@@ -1271,7 +1271,8 @@ def save_repro(kind: Kind, seed: int, index: int, repro_dir: Path, m: Mutated | 
     """Write the input (a tlog; live: the datagrams or the stream) and its description."""
     repro_dir.mkdir(parents=True, exist_ok=True)
     m = m or mutate(kind, seed, index)
-    stem = f"{kind.target}_{kind.name}_s{seed}_i{index}{suffix}"
+    name = kind.name if kind.name.startswith(kind.target) else f"{kind.target}_{kind.name}"
+    stem = f"{name}_s{seed}_i{index}{suffix}"
     if kind.target == "tlog":
         path = repro_dir / f"{stem}.tlog"
         path.write_bytes(m.data)
@@ -1339,6 +1340,13 @@ def table(rows: Sequence[Row]) -> str:
                  f"| {tot.lost} | {tot.extra} | {tot.phantoms} | {tot.events_differ} / {tot.events_checked} | {tot.strangers} / {tot.sent:,} | | {tot.seconds:.1f} "
                  f"| {tot.wall_s:.1f} |")
     return "\n".join(lines)
+
+
+_CUT_SIGNATURE = ("Diagnosed: a signed packet whose 13-byte signature block is cut short, followed by another "
+                  "packet, still has a good CRC (the CRC does not cover the signature): the framer takes it at its "
+                  "full length, its signature made of the next packet's first bytes, and that packet is lost")
+# What a failing kind was found to show (bench/fuzz.py's author, on the day), for docs/fuzz.md.
+CAUSES = {"udp_signed_mixed": _CUT_SIGNATURE, "tcp_signed_mixed": _CUT_SIGNATURE, "serial_signed_mixed": _CUT_SIGNATURE}
 
 
 def area(kind: Kind) -> str:
@@ -1467,8 +1475,8 @@ Code: {tree}.  Wall time {elapsed_s:.0f} s.
 
 ## What failed in this run
 
-""" + ("\n".join(f"- `{r.kind.name}` ({r.kind.target}; {area(r.kind)}): " + "; ".join(r.failures[:3])
-                   for r in failing)
+""" + ("\n".join(f"- `{r.kind.name}` ({r.kind.target}; {area(r.kind)}): " + "; ".join(r.failures[:2])
+                   + (f".  {CAUSES[r.kind.name]}." if r.kind.name in CAUSES else "") for r in failing)
        if failing else "Nothing.") + """
 
 Failing inputs are saved with `--repro-dir DIR` (a tlog, or the datagrams / stream sent, and the
