@@ -260,6 +260,22 @@ def sign(packet: bytes, rng: random.Random) -> bytes:
     return bytes(body) + acc.crc.to_bytes(2, "little") + rng.randbytes(13)
 
 
+_V1_MAV = mavlink.MAVLink(None)
+_V1_DECODER = mavlink.MAVLink(None)
+
+
+def as_v1(packet: bytes, rng: random.Random) -> bytes:
+    """``packet`` as MAVLink 1 (same ids, sequence and fields), half the time; ids over 255 stay v2."""
+    if packet[0] != 0xFD or rng.random() < 0.5:
+        return packet
+    msgid = packet[7] | packet[8] << 8 | packet[9] << 16
+    if msgid > 255:
+        return packet
+    msg = _V1_DECODER.decode(bytearray(packet))
+    _V1_MAV.srcSystem, _V1_MAV.srcComponent, _V1_MAV.seq = packet[5], packet[6], packet[4]
+    return bytes(msg.pack(_V1_MAV, force_mavlink1=True))
+
+
 _FOREIGN_CACHE: list[bytes] = []
 _FORGED_CACHE: list[bytes] = []
 
@@ -620,7 +636,7 @@ class Kind:
     doc: str
     sizes: tuple[int, int | None] = (1000, 8000)  # records per input (None: a whole base)
     gen: Gen | None = None
-    signed: bool = False  # the base's packets signed first (MAVLink 2 signature blocks)
+    variant: str = ""  # the base's packets first "signed" (MAVLink 2 signature blocks) or half "v1" (MAVLink 1)
 
 
 def _tlog_kinds() -> list[Kind]:
@@ -659,7 +675,9 @@ def _tlog_kinds() -> list[Kind]:
              sizes=(0, None), gen=gen_dense),
         Kind("mixed", "tlog", p, "mixed", "all of the above, mixed in one file", gen=gen_mixed),
         Kind("signed_mixed", "tlog", p, "mixed", "signed packets (13-byte signature blocks), with the junk of mixed",
-             gen=gen_mixed, signed=True),
+             gen=gen_mixed, variant="signed"),
+        Kind("v1_mixed", "tlog", p, "mixed", "half the packets as MAVLink 1, with the junk of mixed",
+             gen=gen_mixed, variant="v1"),
         Kind("prefix", "tlog", p, "prefix", "1 B..64 KiB of random bytes or magic bytes before the first record",
              gen=gen_prefix),
         Kind("stray_tail", "tlog", p, "stray_tail", "1..16 stray bytes after the last record", gen=gen_stray_tail),
@@ -693,7 +711,9 @@ def _live_kinds() -> list[Kind]:
                           ("mixed", "all of the above, mixed")):
             out.append(Kind(f"{target}_{what}", target, True, what, doc, sizes=(500, 3000)))
         out.append(Kind(f"{target}_signed_mixed", target, True, "mixed", "signed packets, with the junk of mixed",
-                        sizes=(500, 3000), signed=True))
+                        sizes=(500, 3000), variant="signed"))
+        out.append(Kind(f"{target}_v1_mixed", target, True, "mixed",
+                        "half the packets as MAVLink 1, with the junk of mixed", sizes=(500, 3000), variant="v1"))
         out.append(Kind(f"{target}_forged_heartbeats", target, True, "forged_heartbeats",
                         "valid HEARTBEATs from broadcast ids, gcs's own ids, non-autopilot components and types",
                         sizes=(500, 3000)))
@@ -727,8 +747,10 @@ def mutate(kind: Kind, seed: int, index: int, *, size: tuple[int, int | None] | 
     if size is None and MAX_RECORDS is not None:
         lo, hi = min(lo, MAX_RECORDS), MAX_RECORDS if hi is None else min(hi, MAX_RECORDS)
     records = _slice(rng, base, lo, hi)
-    if kind.signed:
+    if kind.variant == "signed":
         records = [r[:8] + sign(r[8:], rng) for r in records]
+    elif kind.variant == "v1":
+        records = [r[:8] + as_v1(r[8:], rng) for r in records]
     n_ops = _n_ops(rng, len(records), ops)
     m = Mutated(kind.name, index, base.name, base.config_text, len(records), [])
     if kind.target == "tlog":
@@ -897,7 +919,8 @@ class Sniffer:
 def _autopilots(packets: Sequence[bytes], parser: Any) -> set[tuple[int, int]]:
     out = set()
     for p in packets:
-        if len(p) > 9 and p[0] == 0xFD and p[7] == 0 and p[8] == 0 and p[9] == 0:  # a v2 HEARTBEAT
+        if (len(p) > 9 and p[0] == 0xFD and p[7] == p[8] == p[9] == 0) or (len(p) > 5 and p[0] == 0xFE
+                                                                             and p[5] == 0):  # a HEARTBEAT
             try:
                 msg = parser.decode(bytearray(p))
             except Exception:
