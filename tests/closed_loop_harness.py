@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from sitl_fixtures import referee
+from tests.simproc import sim_process
 
 ROOT = Path(__file__).resolve().parent.parent
 DEMO = ROOT / "adapters" / "demo"
@@ -60,21 +61,9 @@ class Run:
 @contextmanager
 def simulator(scenario: Path, truth: Path, *transport: str, time_scale: float = TIME_SCALE,
               extra: Sequence[str] = ()) -> Iterator[dict[str, str]]:
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.sim", str(scenario), *transport,
-                             "--time-scale", str(time_scale), "--truth-out", str(truth), "--duration-s", "400",
-                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("READY"), (line, proc.stderr.read() if proc.stderr else "")
-        yield dict(tok.split("=", 1) for tok in line.split()[1:])
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
+    with sim_process(scenario, *transport, "--time-scale", str(time_scale), "--truth-out", str(truth),
+                     "--duration-s", "400", *extra) as (_, ready, _):
+        yield ready
 
 
 def gcs_run(urls: Sequence[str], config: Path, *args: str, sim_s: float = 135.0,

@@ -93,7 +93,7 @@ def test_resolver_keys_are_the_scenario_files_keys() -> None:
 
 @pytest.mark.parametrize("sysid", [245, 255])
 def test_fleet_refuses_a_ground_station_id(sysid: int) -> None:
-    with pytest.raises(ConfigError, match="fleet.sysids") as err:
+    with pytest.raises(ConfigError, match=r"fleet\.sysids") as err:
         load_config(None, {}, [f"fleet.sysids=[1, {sysid}]"])
     assert str(sysid) in str(err.value)
 

@@ -25,6 +25,7 @@ from adapters.mav import mavlink, mavutil
 from gcs.clock import ManualClock
 from gcs.counters import Counters
 from gcs.errors import LinkError
+from tests import simproc
 
 T0 = 1_700_000_000.0  # the injected clock: every timestamp must come from it
 WAIT_S = 10.0  # generous: how long to wait for something that must happen
@@ -62,16 +63,8 @@ def wait_until(cond: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -
         time.sleep(0.01)
 
 
-class Inbox:
+class Inbox(simproc.Inbox):
     """A link's sink: keeps every packet delivered."""
-
-    def __init__(self) -> None:
-        self.packets: list[LinkPacket] = []
-        self._lock = threading.Lock()
-
-    def put(self, packet: LinkPacket) -> None:
-        with self._lock:
-            self.packets.append(packet)
 
     def wait_for(self, pred: Callable[[LinkPacket], bool], what: str) -> LinkPacket:
         found: list[LinkPacket] = []

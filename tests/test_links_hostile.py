@@ -26,12 +26,13 @@ from typing import Any
 
 import pytest
 
-from adapters.links import GCS_COMPID, GCS_SYSID, MAVSDK_COMPID, MAVSDK_SYSID, LinkPacket, MavlinkLink
+from adapters.links import GCS_COMPID, GCS_SYSID, MAVSDK_COMPID, MAVSDK_SYSID, MavlinkLink
 from adapters.mav import mavlink
 from gcs.clock import ManualClock
 from gcs.counters import Counters
 from gcs.errors import LinkError
 from gcs.vehicles import is_vehicle_heartbeat
+from tests import simproc
 
 T0 = 1_700_000_000.0
 WAIT_S = 20.0  # generous: how long to wait for something that must happen
@@ -149,15 +150,7 @@ class Wire:
             sock.close()
 
 
-class Inbox:
-    def __init__(self) -> None:
-        self.packets: list[LinkPacket] = []
-        self._lock = threading.Lock()
-
-    def put(self, packet: LinkPacket) -> None:
-        with self._lock:
-            self.packets.append(packet)
-
+class Inbox(simproc.Inbox):
     def positions(self, sysid: int) -> list[int]:
         with self._lock:
             return [p.msg.time_boot_ms for p in self.packets

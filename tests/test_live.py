@@ -24,6 +24,7 @@ from adapters.tlog import TlogReader
 from gcs.counters import Counters
 from sitl_fixtures.scenario import load_scenario
 from sitl_fixtures.truth import scenario_truth
+from tests.simproc import sim_process
 
 pytestmark = pytest.mark.slow
 
@@ -33,17 +34,8 @@ HEADON = ROOT / "sitl_fixtures" / "scenarios" / "headon.toml"
 
 @contextmanager
 def simulator(*transport: str) -> Iterator[dict[str, str]]:
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.sim", str(HEADON), *transport,
-                             "--duration-s", "120"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=ROOT)
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("READY"), (line, proc.stderr.read() if proc.stderr else "")
-        yield dict(tok.split("=", 1) for tok in line.split()[1:])
-    finally:
-        proc.terminate()
-        proc.communicate(timeout=10)
+    with sim_process(HEADON, *transport, "--duration-s", "120") as (_, ready, _):
+        yield ready
 
 
 def gcs_run(*args: str, duration_s: float = 8.0) -> subprocess.Popen[str]:

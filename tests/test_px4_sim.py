@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import struct
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -22,6 +20,7 @@ from adapters.modes import px4_custom_mode
 from gcs.errors import ScenarioError
 from sitl_fixtures import referee
 from sitl_fixtures.scenario import load_scenario
+from tests.simproc import sim_process
 
 REPO = Path(__file__).resolve().parents[1]
 MAVSDK_IDS = (245, 190)
@@ -60,19 +59,8 @@ def simulator(tmp_path: Path, text: str, *args: str) -> Iterator[tuple[dict[str,
     scenario = tmp_path / "scenario.toml"
     scenario.write_text(text)
     truth = tmp_path / "truth.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.sim", str(scenario), "--truth-out", str(truth),
-                             "--time-scale", "4", *args], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline() if proc.stdout else ""
-        if not line.startswith("READY "):
-            proc.kill()
-            raise AssertionError(f"simulator did not start: {line!r} {proc.communicate()[1]}")
-        yield dict(tok.split("=", 1) for tok in line.split()[1:]), truth
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        proc.communicate(timeout=WAIT_S)
+    with sim_process(scenario, "--truth-out", str(truth), "--time-scale", "4", *args) as (_, ready, _):
+        yield ready, truth
 
 
 def wait_for(conn: mavutil.mavfile, pred: Callable[[mavlink.MAVLink_message], bool],

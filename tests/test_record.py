@@ -32,6 +32,7 @@ from adapters.runner import replay
 from adapters.tlog import TlogReader, TlogRecord
 from gcs.config import load_config
 from gcs.counters import Counters
+from tests.simproc import sim_process
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "sitl_fixtures" / "scenarios"
@@ -204,17 +205,8 @@ def test_recorder_from_many_threads_never_goes_back(tmp_path: Path) -> None:
 
 @contextmanager
 def simulator(scenario: Path, *transport: str, time_scale: float = 1.0) -> Iterator[dict[str, str]]:
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.sim", str(scenario), *transport,
-                             "--time-scale", str(time_scale), "--duration-s", "300"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("READY"), (line, proc.stderr.read() if proc.stderr else "")
-        yield dict(tok.split("=", 1) for tok in line.split()[1:])
-    finally:
-        proc.terminate()
-        proc.communicate(timeout=20)
+    with sim_process(scenario, *transport, "--time-scale", str(time_scale), "--duration-s", "300") as (_, ready, _):
+        yield ready
 
 
 def gcs_run(*args: str) -> subprocess.Popen[str]:

@@ -25,6 +25,7 @@ from gcs.model import TargetReport
 from sitl_fixtures.motion import Motion
 from sitl_fixtures.scenario import load_scenario
 from sitl_fixtures.wire import ARDUPILOT_TARGET_MASK
+from tests.simproc import sim_process
 
 REPO = Path(__file__).resolve().parents[1]
 HEADON = REPO / "sitl_fixtures" / "scenarios" / "headon.toml"
@@ -124,18 +125,8 @@ class Sim:
 
 @contextlib.contextmanager
 def simulator(scenario: Path, *args: str) -> Iterator[Sim]:
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.sim", str(scenario), *args], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline() if proc.stdout else ""
-        if not line.startswith("READY "):
-            proc.kill()
-            raise AssertionError(f"simulator did not start: {line!r} {proc.communicate()[1]}")
+    with sim_process(scenario, *args) as (proc, _, line):
         yield Sim(proc, line)
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        proc.communicate(timeout=WAIT_S)
 
 
 @pytest.fixture

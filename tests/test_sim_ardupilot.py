@@ -12,7 +12,6 @@ import json
 import math
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -23,6 +22,7 @@ from adapters.mav import mavlink, mavutil
 from gcs.geodesy import LocalFrame
 from sitl_fixtures import referee
 from sitl_fixtures.scenario import load_scenario
+from tests.simproc import sim_process
 
 pytestmark = pytest.mark.slow
 
@@ -84,18 +84,8 @@ def simulator(tmp_path: Path, scenario_text: str, *args: str) -> Iterator[Sim]:
     scenario = tmp_path / "scenario.toml"
     scenario.write_text(scenario_text)
     truth = tmp_path / "truth.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.sim", str(scenario), "--truth-out", str(truth),
-                             *args], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline() if proc.stdout else ""
-        if not line.startswith("READY "):
-            proc.kill()
-            raise AssertionError(f"simulator did not start: {line!r} {proc.communicate()[1]}")
+    with sim_process(scenario, "--truth-out", str(truth), *args) as (proc, _, line):
         yield Sim(proc, line, truth)
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        proc.communicate(timeout=WAIT_S)
 
 
 def connect(url: str) -> mavutil.mavfile:
