@@ -395,16 +395,45 @@ def split_datagram(data: bytes | bytearray) -> tuple[list[Status], int]:
     while pos < n:
         status, length, msgid, sysid, compid = packet_status(data, pos)
         if status == OK:
-            packets.append((pos, length, msgid, sysid, compid))
-            pos += length
-            continue
-        nxt = next_packet(data, pos + 1, datagram=True)
+            inside = _inside_signature(data, pos, length) if data[pos] == _V2 and data[pos + 2] & _SIGNED else 0
+            if not inside:  # (a cut signature must not swallow the packet that starts inside it)
+                packets.append((pos, length, msgid, sysid, compid))
+                pos += length
+                continue
+            nxt = inside
+        else:
+            nxt = next_packet(data, pos + 1, datagram=True)
         junk += nxt - pos
         pos = nxt
     return packets, junk
 
 
 # --------------------------------------------------------------------------- the live framer
+
+def _inside_signature(buf: bytes | bytearray, pos: int, length: int) -> int | None:
+    """Where a valid packet starts inside the 13-byte signature of the signed packet at ``pos``
+    (of ``length`` bytes), or 0 if none does; None if one might, once more bytes are in (a
+    plausible header, whole, of a packet cut off by the end of the buffer).  A header itself cut
+    off by the end of the buffer does not make it wait: a signed packet alone in a read is
+    delivered at once (a cut signature there costs the packet after it, as it would have)."""
+    end = pos + length
+    q = pos + length - _SIG_LEN
+    while True:
+        q = _next_magic(buf, q, end)
+        if q < 0:
+            return 0
+        status, inner = packet_status(buf, q)[:2]
+        if status == OK:
+            return q
+        if status == SHORT and inner:
+            return None
+        q += 1
+
+
+def _next_magic(buf: bytes | bytearray, start: int, end: int) -> int:
+    v2, v1 = buf.find(b"\xfd", start, end), buf.find(b"\xfe", start, end)
+    return v1 if v2 < 0 else v2 if v1 < 0 else min(v1, v2)
+
 
 class MavlinkFramer:
     """Cuts a byte stream into MAVLink packets and decodes them with pymavlink.
@@ -442,6 +471,15 @@ class MavlinkFramer:
             status, length, msgid, _sysid, _compid = packet_status(buf, pos, check_crc=False)
             if status == OK:
                 msg = self._decode(buf[pos:pos + length])
+                if msg is not None and buf[pos + 2] & _SIGNED and buf[pos] == _V2:
+                    inside = _inside_signature(buf, pos, length)
+                    if inside is None and not datagram:
+                        break  # a packet may start inside its signature: wait for the rest to tell
+                    if inside:  # the signature (no CRC covers it) was cut off: it must not swallow that packet
+                        self._fault("link_garbage", f"a signed {msg.get_type()} whose signature is cut off (a "
+                                    "valid packet starts inside it); dropped")
+                        pos = inside
+                        continue
                 if msg is not None:
                     self._in_bad_run = False
                     msgs.append(msg)

@@ -382,3 +382,30 @@ def test_the_px4_gate_splitter_is_the_framers_a_fake_header_swallows_no_fleet_fr
     assert junk_bytes == len(fake) + 3000
     frames, junk_bytes = split_frames(hb[:-1] + bytes([hb[-1] ^ 1]))  # a bad CRC reaches no one
     assert (frames, junk_bytes) == ([], len(hb))
+
+
+@pytest.mark.parametrize("datagram", [False, True], ids=["stream", "datagram"])
+@pytest.mark.parametrize("cut", [1, 7, 13])
+def test_a_cut_signature_does_not_swallow_the_next_packet(datagram: bool, cut: int) -> None:
+    """A signed packet's signature is not covered by its CRC: cut short, it must not take its missing
+    bytes from the packet after it.  The cut one is dropped (one fault), the next is delivered."""
+    signed, plain = sender(signed=True), sender()
+    cut_packet = position(signed, 1)[:-cut]
+    after = [position(plain, n) for n in (2, 3)]
+    counters = Counters()
+    framer = MavlinkFramer(counters.problem)
+    got = [m.time_boot_ms for m in framer.feed(cut_packet + b"".join(after), datagram=datagram)]
+    assert got == [2, 3]
+    assert counters["link_garbage"] == 1
+
+
+def test_signed_packets_whose_signature_holds_a_magic_byte_come_through_whole() -> None:
+    """Signatures are random bytes: a magic byte inside one is not a packet, on a stream read packet by
+    packet too (nothing waits for more)."""
+    signed = sender(signed=True)
+    packets = [position(signed, n) for n in range(400)]
+    with_magic = [p for p in packets if b"\xfd" in p[-13:] or b"\xfe" in p[-13:]]
+    assert len(with_magic) >= 10
+    framer = MavlinkFramer(Counters().problem)
+    got = [m.time_boot_ms for p in packets for m in framer.feed(p)]
+    assert got == list(range(400))

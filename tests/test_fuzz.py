@@ -47,7 +47,7 @@ def rows() -> dict[str, Any]:
 # Kinds that fail today, each with the bug it shows (strict: once it is fixed, remove it from here).
 _CUT_SIGNATURE = ("a signed packet whose signature block is cut takes its missing bytes from the next packet, "
                   "which is lost (adapters/framing.py)")
-KNOWN_BUGS = {"tcp_signed_mixed": _CUT_SIGNATURE, "serial_signed_mixed": _CUT_SIGNATURE}
+KNOWN_BUGS: dict[str, str] = {}  # (the cut signature: fixed in adapters/framing.py)
 
 
 @pytest.mark.slow
@@ -106,7 +106,6 @@ def test_a_cut_signature_costs_one_record(tmp_path: Path) -> None:
     assert after in got  # the record after the damaged one is read
 
 
-@pytest.mark.xfail(reason=_CUT_SIGNATURE, strict=True)
 def test_a_cut_signature_costs_one_packet() -> None:
     from adapters.framing import MavlinkFramer
 
