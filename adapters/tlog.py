@@ -33,7 +33,7 @@ Bad input is counted through :meth:`Counters.problem` and never costs a valid re
   1 s back) from the latest time so far in its segment, where fewer than 5 of the next 8
   records follow it (are closer to its time than to that latest time): skipped.  Near the end of the
   file, missing records count as not following, so a jump needs 5 records after it, with
-  one exception: a forward pause of under 60 s that every remaining record follows is kept
+  one exception: a forward pause of under 5 s that every remaining record follows is kept
   (a slow link's last few records).  The
   first record (no previous one) is skipped when most of the next 8 disagree with it:
   the i-th more than 1 s before it, or i s or more after it;
@@ -90,6 +90,7 @@ _TS_HI = (_MIN_US >> 48, _MAX_US >> 48)  # the range of a plausible timestamp's 
 _DAY_US = 86_400_000_000
 _STEP_US = 1_000_000  # a step of more than this (ahead or back) is a jump, judged by the next records
 _GAP_REPORT_US = 60_000_000  # confirmed forward gaps from this size on are reported
+_TAIL_PAUSE_US = 5_000_000  # the last records after a pause shorter than this, all following it: kept
 _CHUNK = 1 << 20
 _WINDOW = 1 << 16  # bytes searched for resynchronisation candidates at a time
 _DENSE = 16  # more candidates than this in one search: their CRCs are checked all at once
@@ -577,7 +578,7 @@ class TlogReader:
         # The last records of the file after a pause: every one left follows, and the pause is short (a stranger
         # far off, or a big flipped bit, still needs a majority of _FOLLOWERS, so it is skipped).
         at_end = self._eof and pos + _LOOKAHEAD >= len(buf)
-        tail_pause = at_end and n < _FOLLOWERS and confirm == n and 0 < ts_us - last_us < _GAP_REPORT_US
+        tail_pause = at_end and n < _FOLLOWERS and confirm == n and 0 < ts_us - last_us < _TAIL_PAUSE_US
         if 2 * confirm <= _FOLLOWERS and not tail_pause:  # most of the next _FOLLOWERS; missing ones do not follow
             if n == _FOLLOWERS:
                 followers = f"{n - confirm} of the {n} records after it stay with that"

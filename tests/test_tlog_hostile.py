@@ -103,7 +103,7 @@ def test_every_flipped_timestamp_bit_costs_that_record_at_most(tmp_path: Path, i
         assert sum(counters.values()) <= 1 and set(counters) <= {
             "tlog_bad_timestamp", "tlog_garbage", "tlog_time_backwards"}, (bit, counters)
         jump_us = damaged[index][0] - recs[index - 1][0]
-        tail_pause = index == len(recs) - 1 and 0 < jump_us < 60_000_000  # the last record, a short pause: kept
+        tail_pause = index == len(recs) - 1 and 0 < jump_us < 5_000_000  # the last record, a short pause: kept
         if abs(damaged[index][0] - recs[index][0]) > 1_100_000 and index and not tail_pause:  # judged and skipped
             assert len(got) == len(recs) - 1 and counters in ({"tlog_bad_timestamp": 1}, {"tlog_garbage": 1}), (
                 bit, counters)
@@ -150,7 +150,7 @@ def test_stranger_heartbeats_stamped_far_off_are_skipped(tmp_path: Path, jump_us
     ref = recs[min(at, 99)][0]
     strangers = [(ref + jump_us + 10_000 * k, heartbeat(201, k)) for k in range(burst)]
     got, counters = read(write_parts(tmp_path / "s.tlog", [*recs[:at], *strangers, *recs[at:]]))
-    if where == "end" and 0 < jump_us < 60_000_000:
+    if where == "end" and 0 < jump_us < 5_000_000:
         # The last records after a short pause, every one following it: a slow link's last records (kept),
         # which they cannot be told from (documented).
         exactly(got, recs + strangers)
@@ -254,10 +254,10 @@ def test_a_jump_near_the_end_of_the_file(tmp_path: Path, tail: int) -> None:
 
 
 @pytest.mark.parametrize("tail", [1, 2, 4])
-@pytest.mark.parametrize("pause_us", [1_500_000, 20_000_000])
+@pytest.mark.parametrize("pause_us", [1_500_000, 4_000_000])
 def test_a_slow_links_last_records_are_kept(tmp_path: Path, tail: int, pause_us: int) -> None:
-    """The last few records after a short pause (under a minute), every one of them following it: kept,
-    not taken for bad timestamps; the same records a day on are."""
+    """The last few records after a short pause (under 5 s), every one of them following it: kept, not
+    taken for bad timestamps (a day on, they are: test_a_jump_near_the_end_of_the_file)."""
     a = head(40)
     b = shifted(head(40)[:tail], a[-1][0] - a[0][0] + pause_us)
     got, counters = read(write_parts(tmp_path / "slow.tlog", [*a, *b]))
