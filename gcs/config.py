@@ -150,6 +150,25 @@ class ResolutionConfig:
     replay_cycle_plans: int = _f(32, lo=1, hi=10_000, doc="replay: plans per cycle at most (the rest waits, as above)")
 
 
+@dataclass(frozen=True)
+class ZenohConfig:
+    """Publishing the station's state over Zenoh for other operators (``docs/zenoh.md``).
+
+    Every key expression starts ``gcs/<station>/``.  Endpoints are Zenoh locators such as
+    ``tcp/127.0.0.1:7447``; multicast scouting is always off unless ``config_file`` turns it
+    on.  ``config_file`` is Zenoh's own JSON5 for anything else (TLS, mutual TLS, ACL).
+    """
+
+    enabled: bool = _f(False, doc="publish over Zenoh")
+    station: str = _f("gcs", doc="this station's name: part of every key expression")
+    mode: str = _f("client", choices=("client", "peer"), doc="Zenoh session mode")
+    connect: tuple[str, ...] = _f((), kind="strs", doc="Zenoh endpoints to connect to, e.g. [\"tcp/127.0.0.1:7447\"]")
+    listen: tuple[str, ...] = _f((), kind="strs", doc="Zenoh endpoints to listen on")
+    config_file: str = _f("", doc="Zenoh JSON5 configuration applied first (TLS, ACL, ...); empty: none")
+    state_queue: int = _f(1000, lo=1, hi=1_000_000, doc="state samples waiting to be published at most "
+                          "(the oldest is dropped, counted; alerts are never dropped)")
+
+
 def _daemon_resolver() -> ResolverParams:
     return ResolverParams(step_s=6.0, separation_m=120.0)
 
@@ -162,6 +181,7 @@ class Config:
     fleet: FleetConfig = field(default_factory=FleetConfig)
     resolution: ResolutionConfig = field(default_factory=ResolutionConfig)
     links: LinksConfig = field(default_factory=LinksConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     resolver: ResolverParams = field(default_factory=_daemon_resolver)
 
 
@@ -264,6 +284,10 @@ def _check(cfg: Config, source: str) -> Config:
         raise ConfigError("resolver.separation_m", f"must be >= detection.horizontal_separation_m "
                           f"({cfg.detection.horizontal_separation_m}), got {cfg.resolver.separation_m}: a plan "
                           "that keeps less than the alert zone would alert again (set resolver.separation_m)", source)
+    station = cfg.zenoh.station
+    if not station or any(ch in station for ch in "/*$#?~ \t\n"):
+        raise ConfigError("zenoh.station", f"must be one key-expression chunk (no '/', '*', '$', '#', '?', "
+                          f"'~' or spaces), got {station!r}", source)
     reserved = sorted(set(cfg.fleet.sysids) & {245, 255})
     if reserved:
         raise ConfigError("fleet.sysids", f"system {reserved[0]} is a ground station's id (gcs is 255, its MAVSDK "

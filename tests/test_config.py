@@ -104,3 +104,9 @@ def test_max_tracks_reaches_the_store() -> None:
 
     cfg = load_config(None, {}, ["input.max_tracks=7"])
     assert Monitor(cfg, Counters()).store._max_tracks == 7
+
+
+@pytest.mark.parametrize("name", ["a/b", "x*", "", "two words", "a~b"])
+def test_zenoh_station_must_be_one_key_chunk(name: str) -> None:
+    with pytest.raises(ConfigError, match=r"zenoh\.station"):
+        load_config(None, {}, [f"zenoh.station={name}"])
