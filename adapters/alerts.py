@@ -1,0 +1,195 @@
+"""``gcs alerts``: follow a station's events over Zenoh, as another operator would.
+
+Subscribes to ``gcs/<station>/events`` (every station when ``--station`` is not given) and
+prints each event as it arrives: the daemon's own human lines (formatted by
+:mod:`adapters.output`, the same code as :class:`~adapters.output.HumanSink`) or, with
+``--json``, the JSON object exactly as received, one a line.  A malformed payload (bad
+JSON, not an object, an unknown ``event``, missing or mistyped fields) is counted under
+``zenoh_bad_payload`` with a message naming the key and the problem, and ignored.
+
+The session is a Zenoh client with multicast scouting off, connected to the endpoints
+named on the command line; it is closed in ``finally`` (a callback subscriber still
+alive at exit hangs the interpreter).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import io
+import json
+import logging
+import math
+import queue
+import sys
+import threading
+from typing import Any, TextIO
+
+import zenoh
+
+from adapters.output import HumanSink, _describe
+from gcs.config import ZenohConfig
+from gcs.counters import Counters
+from gcs.events import SummaryEvent
+
+_log = logging.getLogger("gcs.alerts")
+
+BAD_PAYLOAD = "zenoh_bad_payload"
+
+_STR = (str,)
+_NUM = (int, float)
+_OPT_STR = (str, type(None))
+_OPT_NUM = (int, float, type(None))
+
+# The fields each event kind must carry (gcs.events ... to_dict), with the types allowed.
+_FIELDS: dict[str, dict[str, tuple[type, ...]]] = {
+    "conflict": {"time": _NUM, "a": _STR, "b": _STR, "t_in_s": _NUM, "t_out_s": _NUM, "t_cpa_s": _NUM,
+                 "d_cpa_m": _NUM, "confirmed": (bool,)},
+    "conflict_cleared": {"time": _NUM, "a": _STR, "b": _STR, "reason": _STR},
+    "track_new": {"time": _NUM, "track": _STR},
+    "track_lost": {"time": _NUM, "track": _STR},
+    "plan": {"time": _NUM, "cluster": (list,), "feasible": (bool,), "total_delay_m": _NUM,
+             "min_separation_m": _OPT_NUM, "algorithm": _STR, "iterations_run": (int,),
+             "intruders": (list,), "uavs": (list,), "step_s": _NUM},
+    "command": {"time": _NUM, "vehicle": _STR, "action": _STR, "plan": _STR},
+    "ack": {"time": _NUM, "vehicle": _STR, "command": _STR, "result": _STR},
+    "release": {"time": _NUM, "vehicle": _STR, "plan": _STR, "mode": _STR, "reason": _STR},
+    "alarm": {"time": _NUM, "vehicle": _OPT_STR, "reason": _STR, "detail": _STR},
+    "summary": {"time": _OPT_NUM, "records": (int,), "reports": (int,), "cycles": (int,), "tracks": (int,),
+                "active_conflicts": (int,), "counters": (dict,)},
+}
+
+
+class BadPayloadError(ValueError):
+    """A payload that is not a gcs event."""
+
+
+def parse_event(payload: bytes) -> dict[str, Any]:
+    """The event object in ``payload``; raises :class:`BadPayloadError` naming the problem."""
+    try:
+        obj = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise BadPayloadError(f"not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise BadPayloadError(f"not a JSON object but {type(obj).__name__}")
+    kind = obj.get("event")
+    if not isinstance(kind, str) or kind not in _FIELDS:
+        raise BadPayloadError(f"unknown event {kind!r}")
+    for name, types in _FIELDS[kind].items():
+        if name not in obj:
+            raise BadPayloadError(f"{kind} event without {name!r}")
+        value = obj[name]
+        # bool is an int in Python: a number field must not be true/false.
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise BadPayloadError(f"{kind} event field {name!r} is {type(value).__name__}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise BadPayloadError(f"{kind} event field {name!r} is {value}")
+    return obj
+
+
+def human_text(ev: dict[str, Any]) -> str:
+    """What :class:`~adapters.output.HumanSink` (no live table) prints for the event ``ev``."""
+    if ev["event"] == "summary":
+        counters = ev["counters"]
+        if not all(isinstance(k, str) and isinstance(v, int) for k, v in counters.items()):
+            raise BadPayloadError("summary event counters are not names and counts")
+        summary = SummaryEvent(last_s=ev["time"], records=ev["records"], reports=ev["reports"],
+                               cycles=ev["cycles"], tracks=ev["tracks"],
+                               active_conflicts=ev["active_conflicts"], counters=tuple(counters.items()))
+        buf = io.StringIO()
+        HumanSink(buf, live_table=False)._summary(summary)
+        return buf.getvalue()
+    try:
+        return _describe(ev) + "\n"
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise BadPayloadError(f"{ev['event']} event cannot be shown ({type(exc).__name__}: {exc})") from None
+
+
+def events_key(station: str | None) -> str:
+    """The key expression of one station's events, or of every station's (``None``)."""
+    return f"gcs/{station or '*'}/events"
+
+
+def _open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """A client session to ``cfg.connect`` with multicast scouting off."""
+    try:  # the shared helper (adapters/zenoh_session.py), when present
+        shared = importlib.import_module("adapters.zenoh_session")
+    except ImportError:
+        pass
+    else:
+        session: zenoh.Session = shared.open_session(cfg)
+        return session
+    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+class AlertPrinter:
+    """Turns received payloads into output lines; counts and drops the malformed ones."""
+
+    def __init__(self, out: TextIO, as_json: bool, counters: Counters) -> None:
+        self.out = out
+        self.as_json = as_json
+        self.counters = counters
+
+    def on_payload(self, key: str, payload: bytes) -> bool:
+        """Print one payload received on ``key``; False (counted, logged) when it is malformed."""
+        try:
+            ev = parse_event(payload)
+            text = payload.decode("utf-8").strip() + "\n" if self.as_json else human_text(ev)
+        except BadPayloadError as exc:
+            self.counters.problem(BAD_PAYLOAD, f"bad payload on Zenoh key {key}: {exc}")
+            return False
+        self.out.write(text)
+        self.out.flush()
+        return True
+
+
+def add_alerts_parser(sub: Any) -> argparse.ArgumentParser:
+    """The ``alerts`` subcommand on the subparsers ``sub``; ``run_alerts`` runs it."""
+    p: argparse.ArgumentParser = sub.add_parser(
+        "alerts", help="follow a station's alerts over Zenoh (another operator's view)",
+        description="Print a station's events as they happen, from gcs/<station>/events over Zenoh.")
+    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                   help="Zenoh endpoint of a router, e.g. tcp/HOST:7447 (repeatable)")
+    p.add_argument("--station", default=None, help="the station to follow (default: every station)")
+    p.add_argument("--json", action="store_true", help="JSON lines, exactly the objects received")
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+                   help="stderr log level (default INFO)")
+    p.set_defaults(func=run_alerts)
+    return p
+
+
+def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threading.Event | None = None,
+               counters: Counters | None = None) -> int:
+    """Print events until ``stop`` is set (or Ctrl-C); 0 on a clean stop."""
+    stop = stop or threading.Event()
+    counters = counters if counters is not None else Counters()
+    printer = AlertPrinter(out, bool(args.json), counters)
+    cfg = ZenohConfig(enabled=True, mode="client", connect=tuple(args.connect))
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+    key = events_key(args.station)
+    session = _open_session(cfg)
+    try:
+        subscriber = session.declare_subscriber(key, on_sample)
+        try:
+            _log.info("following %s via %s", key, ", ".join(args.connect))
+            while not stop.is_set():
+                try:
+                    got_key, payload = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                printer.on_payload(got_key, payload)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            subscriber.undeclare()
+    finally:
+        session.close()
+    return 0
