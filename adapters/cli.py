@@ -1,4 +1,4 @@
-"""The ``gcs`` command line: replay, run, demo (and resolve).
+"""The ``gcs`` command line: replay, run, demo, router (and resolve).
 
 Logs go to stderr; events go to stdout (one JSON object per line with ``--json``,
 otherwise lines and a live table for a person).  Configuration is resolved from the
@@ -106,6 +106,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="closed loop: override a key of the bundled demo configuration")
     _common(p, config=False)
 
+    p = sub.add_parser("router", help="run a Zenoh router in this process (for `[zenoh]` publishing)",
+                       description="Run a Zenoh router (zenoh-python in router mode) until Ctrl-C or SIGTERM. "
+                       "Multicast scouting is off unless --config turns it on; see docs/zenoh.md.")
+    p.add_argument("--listen", metavar="LOCATOR", action="append", default=None,
+                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447 unless --config sets it)")
+    p.add_argument("--config", metavar="ZENOH.json5", default="", help="Zenoh JSON5 configuration (TLS, ACL, ...)")
+    p.add_argument("--log-level", default=os.environ.get("GCS_LOG_LEVEL", "INFO"),
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="stderr log level (default INFO)")
+
+    # --- issue 8: the `alerts` subcommand (adapters/alerts.py) is wired here by the lead ---
+
     try:
         from adapters.resolve_cli import add_resolve_parser
     except ImportError:  # resolver not installed in this build
@@ -128,12 +139,17 @@ def resolve_config(args: argparse.Namespace, base_text: str | None = None) -> Co
     return load_config(text, os.environ, getattr(args, "set", []), source=source)
 
 
-def _consumers(args: argparse.Namespace) -> list[EventConsumer]:
+def _consumers(args: argparse.Namespace, config: Config | None = None,
+               counters: Counters | None = None) -> list[EventConsumer]:
     from adapters.output import HumanSink, JsonLinesSink
 
-    if args.json:
-        return [JsonLinesSink(sys.stdout)]
-    return [HumanSink(sys.stdout, quiet_tracks=args.quiet_tracks)]
+    out: list[EventConsumer] = ([JsonLinesSink(sys.stdout)] if args.json
+                                else [HumanSink(sys.stdout, quiet_tracks=args.quiet_tracks)])
+    if config is not None and counters is not None and config.zenoh.enabled:
+        from adapters.zenoh_pub import ZenohPublisher
+
+        out.append(ZenohPublisher(config.zenoh, counters))
+    return out
 
 
 def _stop_on_signals(reopen: threading.Event | None = None) -> threading.Event:
@@ -165,6 +181,11 @@ def _run(args: argparse.Namespace) -> int:
         from adapters.resolve_cli import run_resolve
 
         return run_resolve(args)
+    if args.command == "router":
+        from adapters.router import DEFAULT_LISTEN, run_router
+
+        listen = args.listen if args.listen is not None else ([] if args.config else [DEFAULT_LISTEN])
+        return run_router(listen, args.config)
     # Before the heavy imports: a signal at start-up is handled like any other (TERM: a clean stop at once).
     closed_loop_demo = args.command == "demo" and not args.replay
     reopen = None if closed_loop_demo else threading.Event()
@@ -187,7 +208,7 @@ def _run(args: argparse.Namespace) -> int:
             sys.stdout.write(describe(config))
             return 0
     counters = Counters()
-    consumers = _consumers(args)
+    consumers = _consumers(args, config, counters)
     if args.command in ("replay", "demo"):
         if args.command == "replay":
             log_path = args.log

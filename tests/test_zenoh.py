@@ -1,0 +1,172 @@
+"""Publishing over Zenoh: real sessions on loopback, the router (`gcs router`) in its own process."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from adapters.demo import SEED4_CONFIG, SEED4_TLOG
+from adapters.output import JsonLinesSink
+from adapters.runner import replay
+from adapters.zenoh_pub import ZenohPublisher
+from adapters.zenoh_session import ENCODING, ZenohError, build_config, open_session
+from gcs.config import Config, ZenohConfig, load_config
+from gcs.counters import Counters
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_accepting(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "gcs router exited at start"
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise AssertionError(f"gcs router not accepting on port {port}")
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                            cwd=ROOT, stderr=subprocess.DEVNULL)
+    try:
+        wait_accepting(port, proc)
+        yield f"tcp/127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        try:
+            assert proc.wait(10) == 0, "gcs router did not stop cleanly on SIGTERM"
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+def seed4_config(station: str, endpoint: str) -> Config:
+    base = load_config(SEED4_CONFIG.read_text())
+    return dataclasses.replace(base, zenoh=ZenohConfig(enabled=True, station=station, connect=(endpoint,)))
+
+
+class Collector:
+    """Every sample on a key expression, in arrival order (kind, key, payload, encoding)."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[str, str, str, str]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, s: zenoh.Sample) -> None:
+        with self.lock:
+            self.samples.append((str(s.kind), str(s.key_expr), s.payload.to_string(), str(s.encoding)))
+
+
+def run_with_zenoh(config: Config, endpoint_station: str) -> tuple[list[dict[str, Any]], Counters, Collector]:
+    coll = Collector()
+    session = open_session(config.zenoh, connect=list(config.zenoh.connect))
+    try:
+        sub = session.declare_subscriber(f"gcs/{endpoint_station}/**", coll)
+        try:
+            time.sleep(0.3)  # the subscription reaches the router before the first put
+            out = io.StringIO()
+            counters = Counters()
+            replay(SEED4_TLOG, config, counters, [JsonLinesSink(out), ZenohPublisher(config.zenoh, counters)])
+            want = sum(1 for _ in out.getvalue().splitlines())
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                with coll.lock:
+                    if sum(k == f"gcs/{endpoint_station}/events" for _, k, _, _ in coll.samples) >= want:
+                        break
+                time.sleep(0.05)
+            time.sleep(0.2)
+        finally:
+            sub.undeclare()
+    finally:
+        session.close()
+    return [json.loads(line) for line in out.getvalue().splitlines()], counters, coll
+
+
+def test_replay_publishes_exactly_the_json_events_in_order(router: str) -> None:
+    config = seed4_config("st1", router)
+    events, counters, coll = run_with_zenoh(config, "st1")
+    got = [json.loads(p) for _, k, p, _ in coll.samples if k == "gcs/st1/events"]
+    assert got == events
+    assert any(e["event"] == "conflict" for e in events) and events[-1]["event"] == "summary"
+    assert {enc for kind, _, _, enc in coll.samples if kind == "SampleKind.PUT"} == {ENCODING}
+    assert counters["zenoh_publish_failed"] == 0 and counters["zenoh_open_failed"] == 0
+    # conflicts: each pair's key put with its conflict events, then deleted when cleared
+    pairs = {(e["a"], e["b"]) for e in events if e["event"] == "conflict"}
+    for a, b in pairs:
+        key = f"gcs/st1/conflicts/{a}~{b}"
+        on_key = [(kind, p) for kind, k, p, _ in coll.samples if k == key]
+        puts = [json.loads(p) for kind, p in on_key if kind == "SampleKind.PUT"]
+        assert puts == [e for e in events if e["event"] == "conflict" and (e["a"], e["b"]) == (a, b)]
+        assert on_key[-1][0] == "SampleKind.DELETE"
+    # plans, tracks, health
+    plans = [e for e in events if e["event"] == "plan"]
+    assert plans
+    for plan in plans:
+        key = f"gcs/st1/plans/{'+'.join(plan['cluster'])}"
+        assert plan in [json.loads(p) for _, k, p, _ in coll.samples if k == key]
+    tracks = {json.loads(p)["track"] for _, k, p, _ in coll.samples if k.startswith("gcs/st1/tracks/")}
+    assert tracks == {f"sys:{i}" for i in range(1, 5)}
+    health = [json.loads(p) for _, k, p, _ in coll.samples if k == "gcs/st1/health"]
+    assert health and {"event", "time", "cycle_s", "tracks", "conflicts", "counters", "links",
+                       "dropped"} <= set(health[-1])
+
+
+def test_no_router_never_blocks_the_replay_and_is_counted() -> None:
+    config = seed4_config("st2", f"tcp/127.0.0.1:{free_port()}")  # nobody listens there
+    out = io.StringIO()
+    counters = Counters()
+    pub = ZenohPublisher(config.zenoh, counters, retry_s=0.2, flush_s=0.5)
+    replay(SEED4_TLOG, config, counters, [JsonLinesSink(out), pub])
+    events = out.getvalue().splitlines()
+    assert events and json.loads(events[-1])["event"] == "summary"
+    assert counters["zenoh_open_failed"] >= 1
+    assert counters["zenoh_unpublished"] >= len(events)  # counted, not raised
+    assert not pub.connected.is_set()
+
+
+def test_state_queue_drops_the_oldest_state_sample_never_an_alert() -> None:
+    config = dataclasses.replace(seed4_config("st3", f"tcp/127.0.0.1:{free_port()}"),
+                                 zenoh=ZenohConfig(enabled=True, station="st3", state_queue=3,
+                                                   connect=(f"tcp/127.0.0.1:{free_port()}",)))
+    out = io.StringIO()
+    counters = Counters()
+    pub = ZenohPublisher(config.zenoh, counters, retry_s=0.2, flush_s=0.2)
+    replay(SEED4_TLOG, config, counters, [JsonLinesSink(out), pub])
+    n_events = len(out.getvalue().splitlines())
+    assert counters["zenoh_state_dropped"] > 0 and pub.dropped == counters["zenoh_state_dropped"]
+    assert pub.max_alert_depth >= n_events  # every event kept while no router was there
+
+
+def test_session_config() -> None:
+    conf = build_config(ZenohConfig(mode="peer", connect=("tcp/127.0.0.1:1",), listen=("tcp/127.0.0.1:0",)))
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    with pytest.raises(ZenohError, match="opening Zenoh session"):
+        open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{free_port()}",)))
+    with pytest.raises(ZenohError, match="config_file"):
+        build_config(ZenohConfig(config_file="/nonexistent/zenoh.json5"))
