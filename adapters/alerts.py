@@ -20,7 +20,9 @@ import io
 import json
 import logging
 import math
+import os
 import queue
+import signal
 import sys
 import threading
 from typing import Any, TextIO
@@ -156,7 +158,7 @@ def add_alerts_parser(sub: Any) -> argparse.ArgumentParser:
                    help="Zenoh endpoint of a router, e.g. tcp/HOST:7447 (repeatable)")
     p.add_argument("--station", default=None, help="the station to follow (default: every station)")
     p.add_argument("--json", action="store_true", help="JSON lines, exactly the objects received")
-    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+    p.add_argument("--log-level", default=os.environ.get("GCS_LOG_LEVEL", "INFO"), choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="stderr log level (default INFO)")
     p.set_defaults(func=run_alerts)
     return p
@@ -193,3 +195,19 @@ def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threadi
     finally:
         session.close()
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m adapters.alerts --connect tcp/HOST:7447 ...``: stops on Ctrl-C or SIGTERM."""
+    parser = argparse.ArgumentParser(prog="gcs")
+    add_alerts_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["alerts", *(sys.argv[1:] if argv is None else argv)])
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda _sig, _frame: stop.set())
+    return run_alerts(args, stop=stop)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -6,6 +6,7 @@ import argparse
 import io
 import json
 import logging
+import signal
 import socket
 import subprocess
 import sys
@@ -180,3 +181,92 @@ def test_parse_event_names_the_problem() -> None:
                               "track_lost event field 'time' is nan")]:
         with pytest.raises(BadPayloadError, match=problem.replace("(", r"\(")):
             parse_event(payload)
+
+
+def _track_new(track: str, time_s: float) -> bytes:
+    return json.dumps({"event": "track_new", "time": time_s, "track": track}, separators=(", ", ": ")).encode()
+
+
+def test_alerts_in_its_own_process_exits_cleanly_on_sigint(router: str) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "adapters.alerts", "--connect", router, "--json",
+                             "--station", "s1"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    got: list[str] = []
+    reader = threading.Thread(target=lambda: got.extend(iter(proc.stdout.readline, "")), daemon=True)  # type: ignore[union-attr]
+    reader.start()
+    session = _client(router)
+    try:
+        pub = session.declare_publisher("gcs/s1/events")
+        try:
+            def ready() -> bool:
+                assert proc.poll() is None, "gcs alerts exited"
+                pub.put(_track_new("probe", 0.0))
+                time.sleep(0.05)
+                return bool(got)
+            _wait_until(ready, "gcs alerts to subscribe")
+            sent = [_track_new(f"sys:{k}", 100.0 + k) for k in range(20)]
+            for payload in sent:
+                pub.put(payload)
+            _wait_until(lambda: len(got) >= 20 and got[-1] == sent[-1].decode() + "\n", "the events")
+        finally:
+            pub.undeclare()
+    finally:
+        session.close()
+        proc.send_signal(signal.SIGINT)
+        try:
+            rc = proc.wait(timeout=15)  # a live callback subscriber at exit would hang here
+        finally:
+            proc.kill()
+            reader.join(timeout=5)
+    assert rc == 0
+    real = [line for line in got if '"probe"' not in line]
+    assert real == [p.decode() + "\n" for p in sent]
+
+
+def test_alerts_go_on_across_a_router_restart() -> None:
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+
+    def start_router() -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen([sys.executable, "-c", _ROUTER, str(port)], cwd=ROOT)
+
+        def listening() -> bool:
+            assert proc.poll() is None, "the router exited"
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            except OSError:
+                return False
+            return True
+        _wait_until(listening, "the router to listen")
+        return proc
+
+    router = start_router()
+    try:
+        with _Follower(["--connect", endpoint, "--json"]) as follower:
+            session = _client(endpoint)
+            try:
+                def delivered(track: str) -> Callable[[], bool]:
+                    def check() -> bool:
+                        session.put("gcs/s1/events", _track_new(track, 1.0))
+                        time.sleep(0.05)
+                        return f'"{track}"' in follower.out.getvalue()
+                    return check
+                _wait_until(delivered("before"), "the first event")
+                router.kill()
+                router.wait(timeout=10)
+                router = start_router()
+                # Both clients reconnect on their own (Zenoh client mode retries).
+                _wait_until(delivered("after"), "events after the restart", timeout_s=30.0)
+                mark = len(follower.out.getvalue())
+                sent = [_track_new(f"sys:{k}", 200.0 + k) for k in range(10)]
+                for payload in sent:
+                    session.put("gcs/s1/events", payload)
+                expected = "".join(p.decode() + "\n" for p in sent)
+                _wait_until(lambda: len(follower.out.getvalue()) >= mark + len(expected), "the events")
+            finally:
+                session.close()
+        tail = follower.out.getvalue()[mark:]
+        assert "".join(line for line in tail.splitlines(keepends=True) if '"after"' not in line) == expected
+        assert follower.rc == 0
+    finally:
+        router.kill()
+        router.wait(timeout=10)
