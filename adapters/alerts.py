@@ -15,7 +15,6 @@ alive at exit hangs the interpreter).
 from __future__ import annotations
 
 import argparse
-import importlib
 import io
 import json
 import logging
@@ -30,8 +29,10 @@ from typing import Any, TextIO
 import zenoh
 
 from adapters.output import HumanSink, _describe
+from adapters.zenoh_session import open_session
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
+from gcs.errors import GcsError
 from gcs.events import SummaryEvent
 
 _log = logging.getLogger("gcs.alerts")
@@ -112,22 +113,6 @@ def events_key(station: str | None) -> str:
     return f"gcs/{station or '*'}/events"
 
 
-def _open_session(cfg: ZenohConfig) -> zenoh.Session:
-    """A client session to ``cfg.connect`` with multicast scouting off."""
-    try:  # the shared helper (adapters/zenoh_session.py), when present
-        shared = importlib.import_module("adapters.zenoh_session")
-    except ImportError:
-        pass
-    else:
-        session: zenoh.Session = shared.open_session(cfg)
-        return session
-    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(cfg.mode))
-    conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
-
-
 class AlertPrinter:
     """Turns received payloads into output lines; counts and drops the malformed ones."""
 
@@ -177,7 +162,7 @@ def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threadi
         inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
 
     key = events_key(args.station)
-    session = _open_session(cfg)
+    session = open_session(cfg)
     try:
         subscriber = session.declare_subscriber(key, on_sample)
         try:
@@ -206,7 +191,11 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda _sig, _frame: stop.set())
-    return run_alerts(args, stop=stop)
+    try:
+        return run_alerts(args, stop=stop)
+    except GcsError as exc:
+        _log.error("%s", exc)
+        return 1
 
 
 if __name__ == "__main__":

@@ -27,20 +27,8 @@ from gcs.counters import Counters
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# A Zenoh router in its own process, multicast scouting off, until it is killed.
-_ROUTER = """
-import sys, time, zenoh
-conf = zenoh.Config()
-conf.insert_json5("mode", '"router"')
-conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:%s"]' % sys.argv[1])
-conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
-try:
-    while True:
-        time.sleep(1.0)
-finally:
-    session.close()
-"""
+# `gcs router` (adapters/router.py) in its own process, until it is killed.
+_ROUTER = "import sys; from adapters.router import run_router; sys.exit(run_router(['tcp/127.0.0.1:' + sys.argv[1]]))"
 
 # Malformed payloads, each with a distinct problem the message must name.
 _MALFORMED = [
@@ -270,3 +258,11 @@ def test_alerts_go_on_across_a_router_restart() -> None:
     finally:
         router.kill()
         router.wait(timeout=10)
+
+
+def test_alerts_with_no_router_says_so_and_exits_1() -> None:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"  # nothing listens there
+    done = subprocess.run([sys.executable, "-m", "adapters.alerts", "--connect", endpoint], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1
+    assert f"opening Zenoh session: client to {endpoint}" in done.stderr
