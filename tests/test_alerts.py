@@ -266,3 +266,37 @@ def test_alerts_with_no_router_says_so_and_exits_1() -> None:
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 1
     assert f"opening Zenoh session: client to {endpoint}" in done.stderr
+
+
+def test_daemon_replay_to_alerts_through_the_router(router: str) -> None:
+    """The daemon (gcs replay --json, publishing over Zenoh) in its own process: what each follower
+    prints equals the daemon's own --json stdout, and HumanSink's lines for the same replay (but the
+    summary's input counters, which hold the daemon's own zenoh_state_dropped)."""
+    cfg = load_config(SEED4_CONFIG.read_text())
+    human_out = io.StringIO()
+    replay(SEED4_TLOG, cfg, Counters(), [HumanSink(human_out, live_table=False)])
+    with _Follower(["--connect", router, "--json", "--station", "seed4"]) as as_json, \
+            _Follower(["--connect", router, "--station", "seed4"]) as human:
+        session = _client(router)
+        try:
+            def both_ready() -> bool:
+                session.put("gcs/seed4/events", b"probe")
+                time.sleep(0.05)
+                return as_json.counters[BAD_PAYLOAD] > 0 and human.counters[BAD_PAYLOAD] > 0
+            _wait_until(both_ready, "the followers to subscribe")
+        finally:
+            session.close()
+        daemon = subprocess.run(
+            [sys.executable, "-m", "adapters.cli", "replay", str(SEED4_TLOG), "--config", str(SEED4_CONFIG),
+             "--speed", "max", "--json", "--log-level", "WARNING", "--set", "zenoh.enabled=true",
+             "--set", "zenoh.station=seed4", "--set", f'zenoh.connect=["{router}"]'],
+            cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert daemon.returncode == 0, daemon.stderr
+        assert '"event": "conflict"' in daemon.stdout and '"event": "summary"' in daemon.stdout
+        _wait_until(lambda: as_json.out.getvalue().count("\n") >= daemon.stdout.count("\n")
+                    and len(human.out.getvalue()) >= len(human_out.getvalue()), "every event to arrive")
+    assert as_json.out.getvalue() == daemon.stdout
+
+    def without_counters(text: str) -> list[str]:  # the daemon's own Zenoh counters vary run to run
+        return [line for line in text.splitlines() if not line.startswith("input counters:")]
+    assert without_counters(human.out.getvalue()) == without_counters(human_out.getvalue())
