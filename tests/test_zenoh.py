@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -18,12 +19,13 @@ import pytest
 import zenoh
 
 from adapters.demo import SEED4_CONFIG, SEED4_TLOG
-from adapters.output import JsonLinesSink
+from adapters.output import Consumer, JsonLinesSink
 from adapters.runner import replay
 from adapters.zenoh_pub import ZenohPublisher
 from adapters.zenoh_session import ENCODING, ZenohError, build_config, open_session
 from gcs.config import Config, ZenohConfig, load_config
 from gcs.counters import Counters
+from gcs.view import CycleView
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,9 +48,8 @@ def wait_accepting(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 
     raise AssertionError(f"gcs router not accepting on port {port}")
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    port = free_port()
+@contextlib.contextmanager
+def router_process(port: int) -> Iterator[str]:
     proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
                             cwd=ROOT, stderr=subprocess.DEVNULL)
     try:
@@ -62,6 +63,12 @@ def router() -> Iterator[str]:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    with router_process(free_port()) as endpoint:
+        yield endpoint
 
 
 def seed4_config(station: str, endpoint: str) -> Config:
@@ -146,6 +153,64 @@ def test_no_router_never_blocks_the_replay_and_is_counted() -> None:
     assert counters["zenoh_open_failed"] >= 1
     assert counters["zenoh_unpublished"] >= len(events)  # counted, not raised
     assert not pub.connected.is_set()
+
+
+class Forward(Consumer):
+    """Hands views to a publisher that outlives one replay (its start/stop are the test's)."""
+
+    def __init__(self, pub: ZenohPublisher) -> None:
+        self.pub = pub
+
+    def on_cycle(self, view: CycleView) -> None:
+        self.pub.on_cycle(view)
+
+
+def summaries_received(endpoint: str, station: str, replay_once: Any, timeout_s: float = 15.0) -> int:
+    """Replay (via ``replay_once``) until a subscriber on ``endpoint`` receives a summary; the attempts."""
+    coll = Collector()
+    session = open_session(ZenohConfig(connect=(endpoint,)))
+    try:
+        sub = session.declare_subscriber(f"gcs/{station}/events", coll)
+        try:
+            deadline = time.monotonic() + timeout_s
+            attempts = 0
+            while time.monotonic() < deadline:
+                attempts += 1
+                replay_once()
+                time.sleep(0.3)
+                with coll.lock:
+                    if any(json.loads(p)["event"] == "summary" for _, _, p, _ in coll.samples):
+                        return attempts
+            raise AssertionError(f"no summary on gcs/{station}/events after {attempts} replays")
+        finally:
+            sub.undeclare()
+    finally:
+        session.close()
+
+
+def test_router_restarted_publishing_resumes_and_the_replay_never_waits() -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    config = seed4_config("st4", endpoint)
+    counters = Counters()
+    pub = ZenohPublisher(config.zenoh, counters, flush_s=0.5)
+
+    def replay_once() -> None:
+        out = io.StringIO()
+        replay(SEED4_TLOG, config, counters, [JsonLinesSink(out), Forward(pub)])
+        assert json.loads(out.getvalue().splitlines()[-1])["event"] == "summary"
+
+    try:
+        with router_process(port):
+            pub.start()
+            summaries_received(endpoint, "st4", replay_once)
+            assert pub.connected.is_set()
+        replay_once()  # the router is down: the replay finishes all the same
+        with router_process(port):  # back on the same port: the same session resumes by itself
+            summaries_received(endpoint, "st4", replay_once)
+    finally:
+        pub.stop()
+    assert counters["zenoh_open_failed"] == 0 and counters["zenoh_publish_failed"] == 0
 
 
 def test_state_queue_drops_the_oldest_state_sample_never_an_alert() -> None:
