@@ -4,7 +4,8 @@ Subscribes to ``gcs/<station>/events`` (every station when ``--station`` is not 
 prints each event as it arrives: the daemon's own human lines (formatted by
 :mod:`adapters.output`, the same code as :class:`~adapters.output.HumanSink`) or, with
 ``--json``, the JSON object exactly as received, one a line.  A malformed payload (bad
-JSON, not an object, an unknown ``event``, missing or mistyped fields) is counted under
+JSON, not an object, an unknown ``event``, missing or mistyped fields, another schema
+version in the Zenoh encoding) is counted under
 ``zenoh_bad_payload`` with a message naming the key and the problem, and ignored.
 
 The session is a Zenoh client with multicast scouting off, connected to the endpoints
@@ -29,7 +30,7 @@ from typing import Any, TextIO
 import zenoh
 
 from adapters.output import HumanSink, _describe
-from adapters.zenoh_session import open_session
+from adapters.zenoh_session import ENCODING, open_session
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
 from gcs.errors import GcsError
@@ -67,8 +68,14 @@ class BadPayloadError(ValueError):
     """A payload that is not a gcs event."""
 
 
-def parse_event(payload: bytes) -> dict[str, Any]:
-    """The event object in ``payload``; raises :class:`BadPayloadError` naming the problem."""
+def parse_event(payload: bytes, encoding: str | None = None) -> dict[str, Any]:
+    """The event object in ``payload``; raises :class:`BadPayloadError` naming the problem.
+
+    ``encoding`` is the sample's Zenoh encoding: one naming a gcs schema (``;gcs/N``) other
+    than ours is refused; one naming none (plain JSON, bytes) is read as schema 1.
+    """
+    if encoding is not None and ";gcs/" in encoding and encoding != ENCODING:
+        raise BadPayloadError(f"encoding {encoding!r}, not {ENCODING!r} (another schema version)")
     try:
         obj = json.loads(payload.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
@@ -121,10 +128,10 @@ class AlertPrinter:
         self.as_json = as_json
         self.counters = counters
 
-    def on_payload(self, key: str, payload: bytes) -> bool:
+    def on_payload(self, key: str, payload: bytes, encoding: str | None = None) -> bool:
         """Print one payload received on ``key``; False (counted, logged) when it is malformed."""
         try:
-            ev = parse_event(payload)
+            ev = parse_event(payload, encoding)
             text = payload.decode("utf-8").strip() + "\n" if self.as_json else human_text(ev)
         except BadPayloadError as exc:
             self.counters.problem(BAD_PAYLOAD, f"bad payload on Zenoh key {key}: {exc}")
@@ -156,10 +163,10 @@ def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threadi
     counters = counters if counters is not None else Counters()
     printer = AlertPrinter(out, bool(args.json), counters)
     cfg = ZenohConfig(enabled=True, mode="client", connect=tuple(args.connect))
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    inbox: queue.Queue[tuple[str, bytes, str]] = queue.Queue()
 
-    def on_sample(sample: zenoh.Sample) -> None:
-        inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+    def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread: hand over only
+        inbox.put((str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding)))
 
     key = events_key(args.station)
     session = open_session(cfg)
@@ -169,10 +176,10 @@ def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threadi
             _log.info("following %s via %s", key, ", ".join(args.connect))
             while not stop.is_set():
                 try:
-                    got_key, payload = inbox.get(timeout=0.1)
+                    got_key, payload, encoding = inbox.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                printer.on_payload(got_key, payload)
+                printer.on_payload(got_key, payload, encoding)
         except KeyboardInterrupt:
             pass
         finally:

@@ -139,6 +139,7 @@ def test_alerts_print_what_the_daemon_prints_and_ignore_bad_payloads(
                     pub.put(line.encode())
                     if k < len(_MALFORMED):
                         pub.put(_MALFORMED[k][0])
+                pub.put(lines[0].encode(), encoding=zenoh.Encoding("application/json;gcs/2"))  # refused
                 other.put(lines[0].encode())  # another station: only the follower of every station sees it
                 pub.put(b'{"event": "end"}')  # the last payload: counted once by each follower
                 expected_human = human_out.getvalue() + human_out.getvalue().splitlines(keepends=True)[0]
@@ -156,8 +157,9 @@ def test_alerts_print_what_the_daemon_prints_and_ignore_bad_payloads(
     messages = [r.getMessage() for r in caplog.records]
     for _, problem in _MALFORMED:
         assert sum(f"bad payload on Zenoh key gcs/seed4/events: {problem}" in m for m in messages) >= 2
+    assert sum("encoding 'application/json;gcs/2', not 'application/json;gcs/1'" in m for m in messages) == 2
     assert as_json.counters.as_dict().keys() == {BAD_PAYLOAD}
-    assert as_json.counters[BAD_PAYLOAD] >= len(_MALFORMED) + 2  # a probe, the malformed ones, the end
+    assert as_json.counters[BAD_PAYLOAD] >= len(_MALFORMED) + 3  # a probe, the malformed ones, gcs/2, the end
 
 
 def test_parse_event_names_the_problem() -> None:
@@ -169,6 +171,10 @@ def test_parse_event_names_the_problem() -> None:
                               "track_lost event field 'time' is nan")]:
         with pytest.raises(BadPayloadError, match=problem.replace("(", r"\(")):
             parse_event(payload)
+    good = b'{"event": "track_new", "time": 1.5, "track": "sys:1"}'
+    assert parse_event(good, "application/json;gcs/1") == parse_event(good, "zenoh/bytes")
+    with pytest.raises(BadPayloadError, match="another schema version"):
+        parse_event(good, "application/json;gcs/2")
 
 
 def _track_new(track: str, time_s: float) -> bytes:
