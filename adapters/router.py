@@ -23,7 +23,10 @@ DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
 
 def run_router(listen: Sequence[str], config_file: str = "", stop: threading.Event | None = None) -> int:
-    """Run the router until ``stop`` is set (by default: until SIGINT or SIGTERM)."""
+    """Run the router until ``stop`` is set (by default: until SIGINT or SIGTERM).
+
+    ``listen`` empty: the endpoints of ``config_file`` (Zenoh's default if it names none).
+    """
     if stop is None:
         stop = threading.Event()
 
@@ -33,7 +36,7 @@ def run_router(listen: Sequence[str], config_file: str = "", stop: threading.Eve
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, handler)
     cfg = ZenohConfig(mode="client", config_file=config_file)
-    session = open_session(cfg, mode="router", connect=[], listen=list(listen))
+    session = open_session(cfg, mode="router", listen=list(listen) if listen else None)
     try:
         _log.info("Zenoh router %s listening on %s", session.zid(), ", ".join(listen) or "(config file)")
         sys.stderr.flush()

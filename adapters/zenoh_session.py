@@ -35,7 +35,11 @@ def _multicast_in(text: str) -> bool:
 
 def build_config(cfg: ZenohConfig, *, mode: str | None = None, connect: Sequence[str] | None = None,
                  listen: Sequence[str] | None = None) -> zenoh.Config:
-    """The ``zenoh.Config`` for ``cfg``; ``mode``/``connect``/``listen`` override the section's."""
+    """The ``zenoh.Config`` for ``cfg``; ``mode``/``connect``/``listen`` override the section's.
+
+    Endpoints from the section are applied when it names some (else ``config_file``'s stay);
+    an override is always applied, ``[]`` meaning none.
+    """
     operation = "opening Zenoh session"
     text = ""
     try:
@@ -54,12 +58,10 @@ def build_config(cfg: ZenohConfig, *, mode: str | None = None, connect: Sequence
         if not _multicast_in(text):
             conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("mode", json.dumps(mode or cfg.mode))
-        ends = list(cfg.connect if connect is None else connect)
-        if ends:
-            conf.insert_json5("connect/endpoints", json.dumps(ends))
-        ends = list(cfg.listen if listen is None else listen)
-        if ends:
-            conf.insert_json5("listen/endpoints", json.dumps(ends))
+        # the section's endpoints when it names some; an explicit override always (even [] : none)
+        for name, section, override in (("connect", cfg.connect, connect), ("listen", cfg.listen, listen)):
+            if override is not None or section:
+                conf.insert_json5(f"{name}/endpoints", json.dumps(list(section if override is None else override)))
     except ZenohError:
         raise
     except Exception as exc:

@@ -235,3 +235,20 @@ def test_session_config() -> None:
         open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{free_port()}",)))
     with pytest.raises(ZenohError, match="config_file"):
         build_config(ZenohConfig(config_file="/nonexistent/zenoh.json5"))
+
+
+def test_router_from_a_zenoh_config_file(tmp_path: Path) -> None:
+    port = free_port()
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text('{ // Zenoh JSON5\n  listen: { endpoints: ["tcp/127.0.0.1:' + str(port) + '"] },\n'
+                    '  scouting: { multicast: { enabled: false } },\n}\n')
+    proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "router", "--config", str(conf)],
+                            cwd=ROOT, stderr=subprocess.DEVNULL)
+    try:
+        wait_accepting(port, proc)
+        session = open_session(ZenohConfig(config_file=str(conf), connect=(f"tcp/127.0.0.1:{port}",)),
+                               listen=[])
+        session.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0
