@@ -1,4 +1,4 @@
-"""The ``gcs`` command line: replay, run, demo, router (and resolve).
+"""The ``gcs`` command line: replay, run, demo, router, alerts (and resolve).
 
 Logs go to stderr; events go to stdout (one JSON object per line with ``--json``,
 otherwise lines and a live table for a person).  Configuration is resolved from the
@@ -115,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default=os.environ.get("GCS_LOG_LEVEL", "INFO"),
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="stderr log level (default INFO)")
 
-    # --- issue 8: the `alerts` subcommand (adapters/alerts.py) is wired here by the lead ---
+    from adapters.alerts import add_alerts_parser
+
+    add_alerts_parser(sub)
 
     try:
         from adapters.resolve_cli import add_resolve_parser
@@ -181,6 +183,10 @@ def _run(args: argparse.Namespace) -> int:
         from adapters.resolve_cli import run_resolve
 
         return run_resolve(args)
+    if args.command == "alerts":
+        from adapters.alerts import run_alerts
+
+        return run_alerts(args, stop=_stop_on_signals())
     if args.command == "router":
         from adapters.router import DEFAULT_LISTEN, run_router
 

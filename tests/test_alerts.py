@@ -182,7 +182,7 @@ def _track_new(track: str, time_s: float) -> bytes:
 
 
 def test_alerts_in_its_own_process_exits_cleanly_on_sigint(router: str) -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "adapters.alerts", "--connect", router, "--json",
+    proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "alerts", "--connect", router, "--json",
                              "--station", "s1"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     got: list[str] = []
     reader = threading.Thread(target=lambda: got.extend(iter(proc.stdout.readline, "")), daemon=True)  # type: ignore[union-attr]
@@ -268,7 +268,7 @@ def test_alerts_go_on_across_a_router_restart() -> None:
 
 def test_alerts_with_no_router_says_so_and_exits_1() -> None:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"  # nothing listens there
-    done = subprocess.run([sys.executable, "-m", "adapters.alerts", "--connect", endpoint], cwd=ROOT,
+    done = subprocess.run([sys.executable, "-m", "adapters.cli", "alerts", "--connect", endpoint], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 1
     assert f"opening Zenoh session: client to {endpoint}" in done.stderr
