@@ -1,0 +1,169 @@
+"""The JSON Schema of every gcs payload (``docs/schema/events.schema.json``) against what gcs emits.
+
+Every event of the seed4 replay, hand-built instances of every event class (the closed-loop ones:
+command, ack, release, alarm; the closed-loop plan form) validate; mutated ones do not, so the schema
+can fail; and every event class has a branch in the schema, so the two cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import inspect
+import json
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+
+import gcs.events
+from adapters.demo import SEED4_CONFIG, SEED4_TLOG
+from adapters.zenoh_session import SCHEMA_VERSION
+from gcs.config import load_config
+from gcs.resolution import PlanEvent
+from gcs.resolver import Plan
+from gcs.resolver.model import UavPlan
+from tests.test_replay import run_replay
+
+SCHEMA_PATH = Path(__file__).resolve().parents[1] / "docs" / "schema" / "events.schema.json"
+SCHEMA: dict[str, Any] = json.loads(SCHEMA_PATH.read_text())
+VALIDATOR = jsonschema.Draft202012Validator(SCHEMA)
+T = 1_700_000_000.5
+
+
+def _plan(plan_id: str = "") -> PlanEvent:
+    u = UavPlan("sys:1", 12.5, np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]]), np.array([15.0, 0.0]),
+                np.array([0.0, 0.0]), 1)
+    plan = Plan("improved+", 7, True, 12.5, 12.5, 1050.0, 3, (20.0, 12.5), (u,), "converged")
+    return PlanEvent(T, ("sys:1",), ("icao:ABC123",), (("icao:ABC123", "sys:1"),), 90.0, plan,
+                     plan_id=plan_id, reason="conflict" if plan_id else "", start_s=T + 1.0 if plan_id else None)
+
+
+#: Hand-built instances of every event class, with their optional and nullable fields both ways.
+HAND: dict[type, list[Any]] = {
+    gcs.events.TrackEvent: [gcs.events.TrackEvent("track_new", T, "sys:1"),
+                            gcs.events.TrackEvent("track_lost", T, "icao:ABC123")],
+    gcs.events.ConflictEvent: [gcs.events.ConflictEvent(T, "sys:1", "sys:2", 10.0, 50.0, 30.0, 120.0, True)],
+    gcs.events.ConflictCleared: [gcs.events.ConflictCleared(T, "sys:1", "sys:2"),
+                                 gcs.events.ConflictCleared(T, "sys:1", "sys:2", "track_lost")],
+    gcs.events.CommandEvent: [
+        gcs.events.CommandEvent(T, "sys:1", "takeover", "sys:1@1700000000.5", mode="GUIDED", restore_mode="AUTO"),
+        gcs.events.CommandEvent(T, "sys:1", "setpoint", "sys:1@1700000000.5", step=0, course_deg=90.0,
+                                speed_mps=15.0, at_s=T + 1.0),
+        gcs.events.CommandEvent(T, "sys:1", "hold", "sys:1@1700000000.5")],
+    gcs.events.AckEvent: [gcs.events.AckEvent(T, "sys:1", "MAV_CMD_DO_SET_MODE", "ACCEPTED")],
+    gcs.events.ReleaseEvent: [gcs.events.ReleaseEvent(T, "sys:1", "sys:1@1700000000.5", "AUTO", "plan_done")],
+    gcs.events.AlarmEvent: [gcs.events.AlarmEvent(T, "sys:1", "pilot_took_over", "mode changed to LOITER"),
+                            gcs.events.AlarmEvent(T, None, "infeasible", "no conflict-free plan")],
+    gcs.events.SummaryEvent: [gcs.events.SummaryEvent(T, 10, 5, 3, 2, 1, (("bad_crc", 2), ("unknown_msg", 1))),
+                              gcs.events.SummaryEvent(None, 0, 0, 0, 0, 0)],
+    PlanEvent: [_plan(), _plan("sys:1@1700000000.5")],
+}
+
+
+def errors(d: dict[str, Any]) -> list[str]:
+    return [e.message for e in VALIDATOR.iter_errors(d)]
+
+
+def event_classes() -> list[type]:
+    """Every event class: the dataclasses of gcs.events with a JSON form, and the plan event."""
+    found = [c for _, c in inspect.getmembers(gcs.events, inspect.isclass)
+             if c.__module__ == gcs.events.__name__ and dataclasses.is_dataclass(c) and hasattr(c, "to_dict")]
+    return [*found, PlanEvent]
+
+
+def branch_kinds() -> set[str]:
+    kinds: set[str] = set()
+    for ref in SCHEMA["oneOf"]:
+        branch = SCHEMA["$defs"][ref["$ref"].rsplit("/", 1)[1]]
+        ev = branch["properties"]["event"]
+        kinds |= {ev["const"]} if "const" in ev else set(ev["enum"])
+    return kinds
+
+
+def test_schema_is_draft_2020_12_version_1() -> None:
+    jsonschema.Draft202012Validator.check_schema(SCHEMA)
+    assert SCHEMA["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    assert SCHEMA["$id"].endswith(f"/{SCHEMA_VERSION}")
+    assert SCHEMA["version"] == SCHEMA_VERSION
+    assert set(SCHEMA["properties"]["event"]["enum"]) == branch_kinds()
+
+
+def test_every_event_class_has_a_branch_and_a_hand_built_instance() -> None:
+    classes = event_classes()
+    assert len(classes) >= 9
+    assert set(classes) == set(HAND), "an event class without hand-built instances here"
+    kinds = {inst.to_dict()["event"] for c in classes for inst in HAND[c]}
+    assert kinds <= branch_kinds(), f"event kinds without a schema branch: {kinds - branch_kinds()}"
+    assert branch_kinds() - kinds == {"health"}  # the one payload that is not an event class (Zenoh only)
+
+
+@pytest.mark.parametrize("inst", [i for v in HAND.values() for i in v], ids=lambda i: type(i).__name__)
+def test_hand_built_events_validate(inst: Any) -> None:
+    d = json.loads(json.dumps(inst.to_dict()))
+    assert errors(d) == []
+
+
+def test_health_sample_validates() -> None:
+    health = {"event": "health", "time": T, "cycle_s": None, "tracks": 4, "conflicts": 1,
+              "counters": {"bad_crc": 1}, "links": {}, "dropped": 0}
+    assert errors(health) == []
+    assert errors({**health, "cycle_s": 1.0}) == []
+    assert errors({**health, "tracks": "4"})
+
+
+@pytest.fixture(scope="module")
+def seed4_events() -> list[dict[str, Any]]:
+    events, _ = run_replay(SEED4_TLOG, load_config(SEED4_CONFIG.read_text()))
+    return events
+
+
+def test_every_event_of_the_seed4_replay_validates(seed4_events: list[dict[str, Any]]) -> None:
+    assert {"track_new", "conflict", "conflict_cleared", "plan", "summary"} <= {e["event"] for e in seed4_events}
+    for e in seed4_events:
+        assert errors(e) == [], e["event"]
+
+
+def _mutations(d: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """A missing required field, a wrong type, an unknown field, an unknown kind."""
+    out: list[tuple[str, dict[str, Any]]] = []
+    for key in d:
+        if key == "event":
+            continue
+        missing = copy.deepcopy(d)
+        del missing[key]
+        branch = next(SCHEMA["$defs"][r["$ref"].rsplit("/", 1)[1]] for r in SCHEMA["oneOf"]
+                      if d["event"] in json.dumps(SCHEMA["$defs"][r["$ref"].rsplit("/", 1)[1]]["properties"]["event"]))
+        if key in branch["required"]:
+            out.append((f"missing {key}", missing))
+        wrong = copy.deepcopy(d)
+        wrong[key] = {"not": "this"}
+        out.append((f"wrong type {key}", wrong))
+    out.append(("extra field", {**d, "extra_field_m": 1.0}))
+    out.append(("unknown kind", {**d, "event": "bogus"}))
+    return out
+
+
+@pytest.mark.parametrize("inst", [i for v in HAND.values() for i in v], ids=lambda i: type(i).__name__)
+def test_mutated_events_do_not_validate(inst: Any) -> None:
+    d = json.loads(json.dumps(inst.to_dict()))
+    muts = _mutations(d)
+    assert any(m.startswith("missing") for m, _ in muts)
+    for what, bad in muts:
+        assert errors(bad), f"{d['event']}: {what} validated"
+
+
+def test_mutated_replay_events_do_not_validate(seed4_events: list[dict[str, Any]]) -> None:
+    conflict = next(e for e in seed4_events if e["event"] == "conflict")
+    plan = next(e for e in seed4_events if e["event"] == "plan")
+    assert errors({**conflict, "d_cpa_m": "512"})
+    assert errors({**conflict, "confirmed": 1})
+    assert errors({k: v for k, v in conflict.items() if k != "t_cpa_s"})
+    bad_plan = copy.deepcopy(plan)
+    bad_plan["uavs"][0]["path_m"][0] = [1.0]
+    assert errors(bad_plan)
+    bad_plan = copy.deepcopy(plan)
+    del bad_plan["uavs"][0]["course_deg"]
+    assert errors(bad_plan)
