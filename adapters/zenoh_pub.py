@@ -8,6 +8,11 @@ state samples (one per track per cycle, and the health sample) go to a bounded q
 A worker thread opens the session and publishes; while no router is reachable it retries
 (counted as ``zenoh_open_failed``), and the queues wait.  A publishing error is counted
 (``zenoh_publish_failed``), never raised into the run.
+
+The worker also declares a queryable on ``gcs/<station>/snapshot``.  ``on_cycle`` keeps the
+state it answers from (tracks of this cycle, open conflicts, active plans, vehicles under
+command) in fresh lists and swaps the reference under a lock (copy-on-write); the Zenoh
+callback only takes that reference, serialises it and replies: it never touches the monitor.
 """
 
 from __future__ import annotations
@@ -67,7 +72,14 @@ class ZenohPublisher(Consumer):
         self.published = 0
         self.unpublished = 0
         self.max_alert_depth = 0
-        self.connected = threading.Event()  # set once a session is open (tests, health)
+        self.connected = threading.Event()  # set once a session is open and the queryable declared
+        # The snapshot's state (on_cycle only): open conflicts by pair, latest plan by cluster.
+        self._open_conflicts: dict[tuple[str, str], dict[str, Any]] = {}
+        self._plans: dict[str, dict[str, Any]] = {}
+        self._snap_lock = threading.Lock()
+        self._snap: dict[str, Any] = {"schema": SCHEMA_VERSION, "station": cfg.station, "time": None,
+                                      "tracks": [], "conflicts": [], "plans": [], "commanded": []}
+        self.queries = 0
 
     # -- the cycle side: enqueue only -------------------------------------------------------
     def on_cycle(self, view: CycleView) -> None:
@@ -84,7 +96,9 @@ class ZenohPublisher(Consumer):
                 alerts.append(_Item(f"{p}/conflicts/{d['a']}~{d['b']}", None))
             elif kind == "plan":
                 alerts.append(_Item(f"{p}/plans/{'+'.join(d['cluster'])}", text))
-        state = self._track_samples(view)
+        tracks = self._track_dicts(view)
+        self._update_snapshot(view, tracks)
+        state = [_Item(f"{p}/tracks/{d['track']}", _dumps(d)) for d in tracks]
         now = time.monotonic()
         cycle_s = None if self._last_cycle_wall is None else now - self._last_cycle_wall
         self._last_cycle_wall = now
@@ -108,7 +122,50 @@ class ZenohPublisher(Consumer):
             self._state.extend(state)
             self._cond.notify()
 
-    def _track_samples(self, view: CycleView) -> list[_Item]:
+    def _update_snapshot(self, view: CycleView, tracks: list[dict[str, Any]]) -> None:
+        """The snapshot as of this cycle, built in new containers and swapped in (copy-on-write).
+
+        Open conflicts: the latest ``conflict`` event of each pair not yet cleared.  Active
+        plans: the latest ``plan`` event of each cluster, dropped when a newer plan shares a
+        member with it (superseded) or when none of its members is in an open conflict or
+        under command any more (finished).
+        """
+        for ev in view.events:
+            d = ev.to_dict()
+            kind = d.get("event")
+            if kind == "conflict":
+                self._open_conflicts[(d["a"], d["b"])] = d
+            elif kind == "conflict_cleared":
+                self._open_conflicts.pop((d["a"], d["b"]), None)
+            elif kind == "plan":
+                members = set(d["cluster"])
+                for cluster in [c for c, old in self._plans.items() if members & set(old["cluster"])]:
+                    del self._plans[cluster]
+                self._plans["+".join(d["cluster"])] = d
+        commanded = view.commanded
+        in_conflict = {t for pair in self._open_conflicts for t in pair}
+        for cluster in [c for c, old in self._plans.items()
+                        if not set(old["cluster"]) & (in_conflict | commanded)]:
+            del self._plans[cluster]
+        snap = {"schema": SCHEMA_VERSION, "station": self.cfg.station, "time": round(view.time_s, 3),
+                "tracks": tracks, "conflicts": [self._open_conflicts[k] for k in sorted(self._open_conflicts)],
+                "plans": [self._plans[k] for k in sorted(self._plans)], "commanded": sorted(commanded)}
+        with self._snap_lock:
+            self._snap = snap
+
+    def snapshot(self) -> dict[str, Any]:
+        """The latest snapshot object (what the queryable answers); do not modify it."""
+        with self._snap_lock:
+            return self._snap
+
+    def _on_query(self, query: zenoh.Query) -> None:  # on a Zenoh thread: quick, never the monitor
+        try:
+            query.reply(f"{self.prefix}/snapshot", _dumps(self.snapshot()), encoding=zenoh.Encoding(ENCODING))
+            self.queries += 1
+        except Exception as exc:  # zenoh.ZError: counted, never raised into Zenoh
+            self.counters.problem("zenoh_publish_failed", f"Zenoh: answering {self.prefix}/snapshot: {exc}")
+
+    def _track_dicts(self, view: CycleView) -> list[dict[str, Any]]:
         snap = view.snapshot
         out = []
         for k, tid in enumerate(snap.ids):
@@ -118,7 +175,7 @@ class ZenohPublisher(Consumer):
                  "alt_m": round(float(snap.alt_m[k]), 2), "vel_east_mps": round(float(ve), 3),
                  "vel_north_mps": round(float(vn), 3), "vs_mps": round(float(snap.vs_mps[k]), 3),
                  "age_s": round(float(snap.age_s[k]), 3)}
-            out.append(_Item(f"{self.prefix}/tracks/{tid}", _dumps(d)))
+            out.append(d)
         return out
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -161,7 +218,6 @@ class ZenohPublisher(Consumer):
                         return None
                 self._abandon.wait(self.retry_s)
                 continue
-            self.connected.set()
             return session
         return None
 
@@ -178,7 +234,13 @@ class ZenohPublisher(Consumer):
         if session is None:
             return
         enc = zenoh.Encoding(ENCODING)
+        queryable: zenoh.Queryable[None] | None = None
         try:
+            try:
+                queryable = session.declare_queryable(f"{self.prefix}/snapshot", self._on_query)
+            except Exception as exc:  # zenoh.ZError: counted, publishing goes on without it
+                self.counters.problem("zenoh_publish_failed", f"Zenoh: declaring {self.prefix}/snapshot: {exc}")
+            self.connected.set()
             while not self._abandon.is_set():
                 item = self._next()
                 if item is None:
@@ -192,7 +254,11 @@ class ZenohPublisher(Consumer):
                 except Exception as exc:  # zenoh.ZError: counted, the run goes on
                     self.counters.problem("zenoh_publish_failed", f"Zenoh: publishing {item.key}: {exc}")
         finally:
-            session.close()
+            try:
+                if queryable is not None:
+                    queryable.undeclare()
+            finally:
+                session.close()
 
 
 __all__ = ["SCHEMA_VERSION", "ZenohPublisher"]

@@ -252,3 +252,74 @@ def test_router_from_a_zenoh_config_file(tmp_path: Path) -> None:
     finally:
         proc.terminate()
         assert proc.wait(10) == 0
+
+
+def open_conflicts(json_text: str) -> list[dict[str, Any]]:
+    """The latest conflict event of each pair not cleared, by pair, from --json lines so far."""
+    latest: dict[tuple[str, str], dict[str, Any]] = {}
+    for line in json_text.splitlines():
+        e = json.loads(line)
+        if e["event"] == "conflict":
+            latest[(e["a"], e["b"])] = e
+        elif e["event"] == "conflict_cleared":
+            latest.pop((e["a"], e["b"]), None)
+    return [latest[k] for k in sorted(latest)]
+
+
+def query_snapshot(session: zenoh.Session, station: str, timeout_s: float = 15.0) -> tuple[dict[str, Any], str]:
+    """Query gcs/<station>/snapshot until it answers (the queryable may still be propagating)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in session.get(f"gcs/{station}/snapshot", timeout=2.0):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_string()), str(reply.ok.encoding)
+        time.sleep(0.1)
+    raise AssertionError(f"gcs/{station}/snapshot did not answer")
+
+
+class SnapshotProbe(Consumer):
+    """After the publisher has seen a view, queries the snapshot: at the first cycle with an open
+    conflict (mid-run) and at the run's last view (the publisher answers until it stops)."""
+
+    def __init__(self, pub: ZenohPublisher, session: zenoh.Session, json_out: io.StringIO, station: str) -> None:
+        self.pub, self.session, self.json_out, self.station = pub, session, json_out, station
+        self.got: dict[str, tuple[dict[str, Any], str, list[dict[str, Any]], CycleView]] = {}
+
+    def on_cycle(self, view: CycleView) -> None:
+        expected = open_conflicts(self.json_out.getvalue())
+        when = "end" if view.summary is not None else "mid" if expected and "mid" not in self.got else None
+        if when is None:
+            return
+        assert self.pub.connected.wait(15), "the publisher never connected"
+        snap, enc = query_snapshot(self.session, self.station)
+        self.got[when] = (snap, enc, expected, view)
+
+
+def test_snapshot_mid_run_and_at_the_end_has_the_open_conflicts(router: str) -> None:
+    config = seed4_config("st5", router)
+    out = io.StringIO()
+    counters = Counters()
+    pub = ZenohPublisher(config.zenoh, counters)
+    session = open_session(config.zenoh)
+    try:
+        probe = SnapshotProbe(pub, session, out, "st5")
+        replay(SEED4_TLOG, config, counters, [JsonLinesSink(out), pub, probe])
+    finally:
+        session.close()
+    assert set(probe.got) == {"mid", "end"}
+    events = [json.loads(line) for line in out.getvalue().splitlines()]
+    for when, (snap, enc, expected, view) in probe.got.items():
+        assert enc == ENCODING
+        assert set(snap) == {"schema", "station", "time", "tracks", "conflicts", "plans", "commanded"}
+        assert snap["schema"] == 1 and snap["station"] == "st5" and snap["time"] == round(view.time_s, 3)
+        assert snap["conflicts"] == expected, when  # exactly what --json says is open at that time
+        assert [t["track"] for t in snap["tracks"]] == list(view.snapshot.ids)
+        assert snap["commanded"] == sorted(view.commanded)
+        plans_so_far = [e for e in events if e["event"] == "plan" and e["time"] <= snap["time"]]
+        open_ids = {t for c in snap["conflicts"] for t in (c["a"], c["b"])} | set(snap["commanded"])
+        for plan in snap["plans"]:  # the latest plan of its cluster, still relevant
+            same = [p for p in plans_so_far if p["cluster"] == plan["cluster"]]
+            assert same and plan == same[-1]
+            assert set(plan["cluster"]) & open_ids
+    assert probe.got["mid"][0]["conflicts"]  # mid-run there is something open
+    assert pub.queries >= 2 and counters["zenoh_publish_failed"] == 0
