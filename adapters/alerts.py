@@ -8,6 +8,14 @@ JSON, not an object, an unknown ``event``, missing or mistyped fields, another s
 version in the Zenoh encoding) is counted under
 ``zenoh_bad_payload`` with a message naming the key and the problem, and ignored.
 
+It starts with the snapshot: once subscribed it queries ``gcs/<station>/snapshot`` (waiting
+at most ``--snapshot-timeout`` s; no station answering is fine) and prints each answering
+station's open conflicts first (the human lines of their ``conflict`` events, or with
+``--json`` the snapshot object itself, one line), then the live events.  The snapshot stands
+for everything up to its ``time``: a live event of that station whose ``time`` is not after
+the snapshot's is not printed (it was already published before the snapshot was taken, so
+the snapshot holds its effect); they are counted in ``AlertPrinter.skipped``.
+
 The session is a Zenoh client with multicast scouting off, connected to the endpoints
 named on the command line; it is closed in ``finally`` (a callback subscriber still
 alive at exit hangs the interpreter).
@@ -30,7 +38,7 @@ from typing import Any, TextIO
 import zenoh
 
 from adapters.output import HumanSink, _describe
-from adapters.zenoh_session import ENCODING, open_session
+from adapters.zenoh_session import ENCODING, SCHEMA_VERSION, open_session
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
 from gcs.errors import GcsError
@@ -120,18 +128,79 @@ def events_key(station: str | None) -> str:
     return f"gcs/{station or '*'}/events"
 
 
+def snapshot_key(station: str | None) -> str:
+    """The key expression of one station's snapshot queryable, or of every station's (``None``)."""
+    return f"gcs/{station or '*'}/snapshot"
+
+
+def parse_snapshot(payload: bytes, encoding: str | None = None) -> dict[str, Any]:
+    """The snapshot object in ``payload`` (its conflicts checked as conflict events); raises
+    :class:`BadPayloadError` naming the problem."""
+    if encoding is not None and ";gcs/" in encoding and encoding != ENCODING:
+        raise BadPayloadError(f"encoding {encoding!r}, not {ENCODING!r} (another schema version)")
+    try:
+        obj = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise BadPayloadError(f"not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise BadPayloadError(f"snapshot is not a JSON object but {type(obj).__name__}")
+    if obj.get("schema") != SCHEMA_VERSION:
+        raise BadPayloadError(f"snapshot schema {obj.get('schema')!r}, not {SCHEMA_VERSION}")
+    if not isinstance(obj.get("station"), str):
+        raise BadPayloadError("snapshot without a station name")
+    t = obj.get("time")
+    if t is not None and (not isinstance(t, _NUM) or isinstance(t, bool) or not math.isfinite(t)):
+        raise BadPayloadError(f"snapshot time is {t!r}")
+    for name in ("tracks", "conflicts", "plans", "commanded"):
+        if not isinstance(obj.get(name), list):
+            raise BadPayloadError(f"snapshot field {name!r} is not a list")
+    for c in obj["conflicts"]:
+        ev = parse_event(json.dumps(c).encode())
+        if ev["event"] != "conflict":
+            raise BadPayloadError(f"snapshot conflict is a {ev['event']} event")
+    return obj
+
+
 class AlertPrinter:
-    """Turns received payloads into output lines; counts and drops the malformed ones."""
+    """Turns received payloads into output lines; counts and drops the malformed ones.
+
+    ``snapshot_time`` holds, per station, the time of the snapshot printed: a later live
+    event of that station at or before it is not printed again (counted in ``skipped``).
+    """
 
     def __init__(self, out: TextIO, as_json: bool, counters: Counters) -> None:
         self.out = out
         self.as_json = as_json
         self.counters = counters
+        self.snapshot_time: dict[str, float] = {}
+        self.skipped = 0
+
+    def on_snapshot(self, key: str, payload: bytes, encoding: str | None = None) -> bool:
+        """Print one station's snapshot (its open conflicts); False (counted) when malformed."""
+        try:
+            snap = parse_snapshot(payload, encoding)
+            if self.as_json:
+                text = payload.decode("utf-8").strip() + "\n"
+            else:
+                text = "".join(human_text(c) for c in snap["conflicts"])
+        except BadPayloadError as exc:
+            self.counters.problem(BAD_PAYLOAD, f"bad snapshot from Zenoh key {key}: {exc}")
+            return False
+        if snap["time"] is not None:
+            self.snapshot_time[snap["station"]] = float(snap["time"])
+        self.out.write(text)
+        self.out.flush()
+        return True
 
     def on_payload(self, key: str, payload: bytes, encoding: str | None = None) -> bool:
         """Print one payload received on ``key``; False (counted, logged) when it is malformed."""
         try:
             ev = parse_event(payload, encoding)
+            parts = key.split("/")
+            before = self.snapshot_time.get(parts[1]) if len(parts) > 2 else None
+            if before is not None and ev["time"] is not None and ev["time"] <= before:
+                self.skipped += 1  # the snapshot printed already holds it
+                return True
             text = payload.decode("utf-8").strip() + "\n" if self.as_json else human_text(ev)
         except BadPayloadError as exc:
             self.counters.problem(BAD_PAYLOAD, f"bad payload on Zenoh key {key}: {exc}")
@@ -150,6 +219,8 @@ def add_alerts_parser(sub: Any) -> argparse.ArgumentParser:
                    help="Zenoh endpoint of a router, e.g. tcp/HOST:7447 (repeatable)")
     p.add_argument("--station", default=None, help="the station to follow (default: every station)")
     p.add_argument("--json", action="store_true", help="JSON lines, exactly the objects received")
+    p.add_argument("--snapshot-timeout", type=float, default=3.0, metavar="S",
+                   help="wait at most S s for the stations' snapshots at start (default 3)")
     p.add_argument("--log-level", default=os.environ.get("GCS_LOG_LEVEL", "INFO"), choices=["DEBUG", "INFO", "WARNING", "ERROR"],
                    help="stderr log level (default INFO)")
     p.set_defaults(func=run_alerts)
@@ -174,6 +245,7 @@ def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threadi
         subscriber = session.declare_subscriber(key, on_sample)
         try:
             _log.info("following %s via %s", key, ", ".join(args.connect))
+            fetch_snapshots(session, snapshot_key(args.station), float(args.snapshot_timeout), printer)
             while not stop.is_set():
                 try:
                     got_key, payload, encoding = inbox.get(timeout=0.1)
@@ -187,6 +259,23 @@ def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threadi
     finally:
         session.close()
     return 0
+
+
+def fetch_snapshots(session: zenoh.Session, key: str, timeout_s: float, printer: AlertPrinter) -> int:
+    """Query ``key`` and print every snapshot answered within ``timeout_s``; how many were printed."""
+    printed = 0
+    try:
+        for reply in session.get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                sample = reply.ok
+                printed += printer.on_snapshot(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
+            elif reply.err is not None:
+                _log.warning("snapshot query %s: error reply %s", key, reply.err.payload.to_string())
+    except Exception as exc:  # zenoh.ZError: following the live events still makes sense
+        _log.warning("snapshot query %s failed: %s", key, exc)
+    if not printed:
+        _log.info("no snapshot from %s: following the live events only", key)
+    return printed
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import io
 import json
 import logging
+import math
 import signal
 import socket
 import subprocess
@@ -14,16 +17,29 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
 
-from adapters.alerts import BAD_PAYLOAD, BadPayloadError, add_alerts_parser, parse_event, run_alerts
+from adapters.alerts import (
+    BAD_PAYLOAD,
+    AlertPrinter,
+    BadPayloadError,
+    add_alerts_parser,
+    fetch_snapshots,
+    human_text,
+    parse_event,
+    run_alerts,
+    snapshot_key,
+)
 from adapters.demo import SEED4_CONFIG, SEED4_TLOG
-from adapters.output import HumanSink, JsonLinesSink
+from adapters.output import Consumer, HumanSink, JsonLinesSink
 from adapters.runner import replay
-from gcs.config import load_config
+from adapters.zenoh_pub import ZenohPublisher
+from gcs.config import ZenohConfig, load_config
 from gcs.counters import Counters
+from gcs.view import CycleView
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -306,3 +322,88 @@ def test_daemon_replay_to_alerts_through_the_router(router: str) -> None:
     def without_counters(text: str) -> list[str]:  # the daemon's own Zenoh counters vary run to run
         return [line for line in text.splitlines() if not line.startswith("input counters:")]
     assert without_counters(human.out.getvalue()) == without_counters(human_out.getvalue())
+
+
+class _StartFollowersMidRun(Consumer):
+    """At the first cycle with two open conflicts (else one), after the publisher has seen it,
+    starts a human and a --json follower and holds the cycle until both printed the snapshot."""
+
+    def __init__(self, pub: ZenohPublisher, json_out: io.StringIO, stack: contextlib.ExitStack) -> None:
+        self.pub, self.json_out, self.stack = pub, json_out, stack
+        self.started_at: float | None = None
+        self.open: list[dict[str, Any]] = []
+        self.human: _Follower | None = None
+        self.as_json: _Follower | None = None
+        self._one_open_at: float | None = None
+
+    def on_cycle(self, view: CycleView) -> None:
+        if self.started_at is not None:
+            return
+        latest: dict[tuple[str, str], dict[str, Any]] = {}
+        for line in self.json_out.getvalue().splitlines():
+            e = json.loads(line)
+            if e["event"] == "conflict":
+                latest[(e["a"], e["b"])] = e
+            elif e["event"] == "conflict_cleared":
+                latest.pop((e["a"], e["b"]), None)
+        if len(latest) < 2 and not (latest and view.summary is not None):
+            return
+        assert self.pub.connected.wait(15), "the publisher never connected"
+        self.started_at = round(view.time_s, 3)
+        self.open = [latest[k] for k in sorted(latest)]
+        argv = ["--connect", self.pub.cfg.connect[0], "--station", "seed4"]
+        # The queryable may still be propagating to the router: retry until a snapshot is printed.
+        expected = "".join(human_text(c) for c in self.open)
+        for _ in range(5):
+            self.human = self.stack.enter_context(_Follower(argv))
+            self.as_json = self.stack.enter_context(_Follower([*argv, "--json"]))
+            try:
+                _wait_until(lambda: self.human is not None and self.as_json is not None
+                            and self.human.out.getvalue() == expected and self.as_json.out.getvalue() != "",
+                            "the followers to print the snapshot", timeout_s=6.0)
+                return
+            except AssertionError:
+                self.human.stop.set()
+                self.as_json.stop.set()
+        raise AssertionError("no follower printed the snapshot")
+
+
+def test_alerts_started_mid_run_print_the_open_conflicts_first(router: str) -> None:
+    cfg = load_config(SEED4_CONFIG.read_text())
+    cfg = dataclasses.replace(cfg, zenoh=ZenohConfig(enabled=True, station="seed4", connect=(router,)))
+    out = io.StringIO()
+    counters = Counters()
+    pub = ZenohPublisher(cfg.zenoh, counters)
+    with contextlib.ExitStack() as stack:
+        mid = _StartFollowersMidRun(pub, out, stack)
+        replay(SEED4_TLOG, cfg, counters, [JsonLinesSink(out), pub, mid])
+        assert mid.human is not None and mid.as_json is not None and mid.started_at is not None
+        human, as_json = mid.human, mid.as_json
+        lines = out.getvalue().splitlines()
+        later = [line for line in lines if (json.loads(line)["time"] or math.inf) > mid.started_at]
+        assert later and json.loads(later[-1])["event"] == "summary"
+        want_human = "".join(human_text(c) for c in mid.open) + "".join(human_text(json.loads(x)) for x in later)
+        _wait_until(lambda: len(human.out.getvalue()) >= len(want_human)
+                    and as_json.out.getvalue().count("\n") >= 1 + len(later), "every later event")
+    assert len(mid.open) >= 1
+    assert human.out.getvalue() == want_human  # the open conflicts first, then only the later events
+    first, *rest = as_json.out.getvalue().splitlines()
+    snap = json.loads(first)
+    assert snap["schema"] == 1 and snap["station"] == "seed4" and snap["time"] == mid.started_at
+    assert snap["conflicts"] == mid.open
+    assert rest == later
+    assert human.counters.as_dict() == {} and as_json.counters.as_dict() == {}
+
+
+def test_alerts_with_no_snapshot_follow_the_live_events(router: str) -> None:
+    counters = Counters()
+    out = io.StringIO()
+    printer = AlertPrinter(out, False, counters)
+    session = _client(router)
+    try:
+        assert fetch_snapshots(session, snapshot_key("nobody"), 1.0, printer) == 0
+    finally:
+        session.close()
+    assert out.getvalue() == "" and printer.snapshot_time == {}
+    assert not printer.on_snapshot("gcs/x/snapshot", b'{"schema": 2}')
+    assert counters[BAD_PAYLOAD] == 1
