@@ -1,6 +1,6 @@
 """The JSON Schema of every gcs payload (``docs/schema/events.schema.json``) against what gcs emits.
 
-Every event of the seed4 replay, hand-built instances of every event class (the closed-loop ones:
+Every event of the seed4 replay and of a real closed-loop run, hand-built instances of every event class (the closed-loop ones:
 command, ack, release, alarm; the closed-loop plan form) validate; mutated ones do not, so the schema
 can fail; and every event class has a branch in the schema, so the two cannot drift apart.
 """
@@ -124,6 +124,19 @@ def test_every_event_of_the_seed4_replay_validates(seed4_events: list[dict[str, 
     assert {"track_new", "conflict", "conflict_cleared", "plan", "summary"} <= {e["event"] for e in seed4_events}
     for e in seed4_events:
         assert errors(e) == [], e["event"]
+
+
+@pytest.mark.slow
+def test_every_event_of_a_closed_loop_run_validates(tmp_path: Path) -> None:
+    """A real closed-loop run (simulator and gcs as processes): its commands, acks, releases validate."""
+    from tests.closed_loop_harness import TABLE1, closed_loop
+
+    run = closed_loop(tmp_path, TABLE1.read_text())
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert {"plan", "command", "ack", "release", "summary"} <= {e["event"] for e in run.events}
+    assert any("plan_id" in e for e in run.of("plan"))
+    for e in run.events:
+        assert errors(e) == [], e
 
 
 def _mutations(d: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
