@@ -80,5 +80,6 @@ def open_session(cfg: ZenohConfig, *, mode: str | None = None, connect: Sequence
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        where = ", ".join(cfg.connect if connect is None else connect) or "no endpoint"
+        where = ", ".join(cfg.connect if connect is None else connect) or (
+            f"the endpoints of {cfg.config_file}" if cfg.config_file else "no endpoint")
         raise ZenohError("opening Zenoh session", f"{mode or cfg.mode} to {where}: {exc}") from None
