@@ -82,14 +82,7 @@ def parse_event(payload: bytes, encoding: str | None = None) -> dict[str, Any]:
     ``encoding`` is the sample's Zenoh encoding: one naming a gcs schema (``;gcs/N``) other
     than ours is refused; one naming none (plain JSON, bytes) is read as schema 1.
     """
-    if encoding is not None and ";gcs/" in encoding and encoding != ENCODING:
-        raise BadPayloadError(f"encoding {encoding!r}, not {ENCODING!r} (another schema version)")
-    try:
-        obj = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as exc:
-        raise BadPayloadError(f"not JSON ({exc})") from None
-    if not isinstance(obj, dict):
-        raise BadPayloadError(f"not a JSON object but {type(obj).__name__}")
+    obj = _json_object(payload, encoding, "")
     kind = obj.get("event")
     if not isinstance(kind, str) or kind not in _FIELDS:
         raise BadPayloadError(f"unknown event {kind!r}")
@@ -133,9 +126,8 @@ def snapshot_key(station: str | None) -> str:
     return f"gcs/{station or '*'}/snapshot"
 
 
-def parse_snapshot(payload: bytes, encoding: str | None = None) -> dict[str, Any]:
-    """The snapshot object in ``payload`` (its conflicts checked as conflict events); raises
-    :class:`BadPayloadError` naming the problem."""
+def _json_object(payload: bytes, encoding: str | None, what: str) -> dict[str, Any]:
+    """The JSON object in ``payload`` of our schema's encoding; :class:`BadPayloadError` otherwise."""
     if encoding is not None and ";gcs/" in encoding and encoding != ENCODING:
         raise BadPayloadError(f"encoding {encoding!r}, not {ENCODING!r} (another schema version)")
     try:
@@ -143,7 +135,14 @@ def parse_snapshot(payload: bytes, encoding: str | None = None) -> dict[str, Any
     except (UnicodeDecodeError, ValueError) as exc:
         raise BadPayloadError(f"not JSON ({exc})") from None
     if not isinstance(obj, dict):
-        raise BadPayloadError(f"snapshot is not a JSON object but {type(obj).__name__}")
+        raise BadPayloadError(f"{what}not a JSON object but {type(obj).__name__}")
+    return obj
+
+
+def parse_snapshot(payload: bytes, encoding: str | None = None) -> dict[str, Any]:
+    """The snapshot object in ``payload`` (its conflicts checked as conflict events); raises
+    :class:`BadPayloadError` naming the problem."""
+    obj = _json_object(payload, encoding, "snapshot is ")
     if obj.get("schema") != SCHEMA_VERSION:
         raise BadPayloadError(f"snapshot schema {obj.get('schema')!r}, not {SCHEMA_VERSION}")
     if not isinstance(obj.get("station"), str):

@@ -10,7 +10,6 @@ import json
 import logging
 import math
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -40,11 +39,11 @@ from adapters.zenoh_pub import ZenohPublisher
 from gcs.config import ZenohConfig, load_config
 from gcs.counters import Counters
 from gcs.view import CycleView
+from tests import simproc
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # `gcs router` (adapters/router.py) in its own process, until it is killed.
-_ROUTER = "import sys; from adapters.router import run_router; sys.exit(run_router(['tcp/127.0.0.1:' + sys.argv[1]]))"
 
 # Malformed payloads, each with a distinct problem the message must name.
 _MALFORMED = [
@@ -58,11 +57,6 @@ _MALFORMED = [
 ]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def _wait_until(cond: Callable[[], bool], what: str, timeout_s: float = 15.0) -> None:
@@ -75,21 +69,9 @@ def _wait_until(cond: Callable[[], bool], what: str, timeout_s: float = 15.0) ->
 
 @pytest.fixture
 def router() -> Iterator[str]:
-    port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-c", _ROUTER, str(port)], cwd=ROOT)
-    try:
-        def listening() -> bool:
-            assert proc.poll() is None, "the router exited"
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            except OSError:
-                return False
-            return True
-        _wait_until(listening, "the router to listen")
+    port = simproc.free_port()
+    with simproc.router_process(port):
         yield f"tcp/127.0.0.1:{port}"
-    finally:
-        proc.kill()
-        proc.wait(timeout=10)
 
 
 def _client(endpoint: str) -> zenoh.Session:
@@ -233,21 +215,11 @@ def test_alerts_in_its_own_process_exits_cleanly_on_sigint(router: str) -> None:
 
 
 def test_alerts_go_on_across_a_router_restart() -> None:
-    port = _free_port()
+    port = simproc.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
 
     def start_router() -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen([sys.executable, "-c", _ROUTER, str(port)], cwd=ROOT)
-
-        def listening() -> bool:
-            assert proc.poll() is None, "the router exited"
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            except OSError:
-                return False
-            return True
-        _wait_until(listening, "the router to listen")
-        return proc
+        return simproc.start_router(port)
 
     router = start_router()
     try:
@@ -283,7 +255,7 @@ def test_alerts_go_on_across_a_router_restart() -> None:
 
 
 def test_alerts_with_no_router_says_so_and_exits_1() -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"  # nothing listens there
+    endpoint = f"tcp/127.0.0.1:{simproc.free_port()}"  # nothing listens there
     done = subprocess.run([sys.executable, "-m", "adapters.cli", "alerts", "--connect", endpoint], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 1

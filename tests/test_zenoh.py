@@ -6,9 +6,6 @@ import contextlib
 import dataclasses
 import io
 import json
-import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -26,48 +23,20 @@ from adapters.zenoh_session import ENCODING, ZenohError, build_config, open_sess
 from gcs.config import Config, ZenohConfig, load_config
 from gcs.counters import Counters
 from gcs.view import CycleView
+from tests import simproc
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_accepting(port: int, proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, "gcs router exited at start"
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.1)
-    raise AssertionError(f"gcs router not accepting on port {port}")
-
-
 @contextlib.contextmanager
 def router_process(port: int) -> Iterator[str]:
-    proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
-                            cwd=ROOT, stderr=subprocess.DEVNULL)
-    try:
-        wait_accepting(port, proc)
+    with simproc.router_process(port):
         yield f"tcp/127.0.0.1:{port}"
-    finally:
-        proc.terminate()
-        try:
-            assert proc.wait(10) == 0, "gcs router did not stop cleanly on SIGTERM"
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
 
 
 @pytest.fixture(scope="module")
 def router() -> Iterator[str]:
-    with router_process(free_port()) as endpoint:
+    with router_process(simproc.free_port()) as endpoint:
         yield endpoint
 
 
@@ -143,7 +112,7 @@ def test_replay_publishes_exactly_the_json_events_in_order(router: str) -> None:
 
 
 def test_no_router_never_blocks_the_replay_and_is_counted() -> None:
-    config = seed4_config("st2", f"tcp/127.0.0.1:{free_port()}")  # nobody listens there
+    config = seed4_config("st2", f"tcp/127.0.0.1:{simproc.free_port()}")  # nobody listens there
     out = io.StringIO()
     counters = Counters()
     pub = ZenohPublisher(config.zenoh, counters, retry_s=0.2, flush_s=0.5)
@@ -189,7 +158,7 @@ def summaries_received(endpoint: str, station: str, replay_once: Any, timeout_s:
 
 
 def test_router_restarted_publishing_resumes_and_the_replay_never_waits() -> None:
-    port = free_port()
+    port = simproc.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     config = seed4_config("st4", endpoint)
     counters = Counters()
@@ -214,9 +183,9 @@ def test_router_restarted_publishing_resumes_and_the_replay_never_waits() -> Non
 
 
 def test_state_queue_drops_the_oldest_state_sample_never_an_alert() -> None:
-    config = dataclasses.replace(seed4_config("st3", f"tcp/127.0.0.1:{free_port()}"),
+    config = dataclasses.replace(seed4_config("st3", f"tcp/127.0.0.1:{simproc.free_port()}"),
                                  zenoh=ZenohConfig(enabled=True, station="st3", state_queue=3,
-                                                   connect=(f"tcp/127.0.0.1:{free_port()}",)))
+                                                   connect=(f"tcp/127.0.0.1:{simproc.free_port()}",)))
     out = io.StringIO()
     counters = Counters()
     pub = ZenohPublisher(config.zenoh, counters, retry_s=0.2, flush_s=0.2)
@@ -232,26 +201,20 @@ def test_session_config() -> None:
     assert json.loads(conf.get_json("mode")) == "peer"
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
     with pytest.raises(ZenohError, match="opening Zenoh session"):
-        open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{free_port()}",)))
+        open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{simproc.free_port()}",)))
     with pytest.raises(ZenohError, match="config_file"):
         build_config(ZenohConfig(config_file="/nonexistent/zenoh.json5"))
 
 
 def test_router_from_a_zenoh_config_file(tmp_path: Path) -> None:
-    port = free_port()
+    port = simproc.free_port()
     conf = tmp_path / "zenoh.json5"
     conf.write_text('{ // Zenoh JSON5\n  listen: { endpoints: ["tcp/127.0.0.1:' + str(port) + '"] },\n'
                     '  scouting: { multicast: { enabled: false } },\n}\n')
-    proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "router", "--config", str(conf)],
-                            cwd=ROOT, stderr=subprocess.DEVNULL)
-    try:
-        wait_accepting(port, proc)
+    with simproc.router_process(port, "--config", str(conf)):
         session = open_session(ZenohConfig(config_file=str(conf), connect=(f"tcp/127.0.0.1:{port}",)),
                                listen=[])
         session.close()
-    finally:
-        proc.terminate()
-        assert proc.wait(10) == 0
 
 
 def open_conflicts(json_text: str) -> list[dict[str, Any]]:

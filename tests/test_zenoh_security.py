@@ -12,9 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import shutil
-import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -28,6 +26,7 @@ import zenoh
 from adapters.zenoh_session import ENCODING, ZenohError, open_session
 from gcs.config import ZenohConfig
 from gcs.events import ConflictEvent
+from tests import simproc
 
 ROOT = Path(__file__).resolve().parents[1]
 OPENSSL = shutil.which("openssl") or "/usr/bin/openssl"
@@ -71,12 +70,6 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
         make_cert(d, name, "ca")
     make_cert(d, "mallory", "otherca")
     return d
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def router_json5(pki: Path, port: int, acl: str = "") -> str:
@@ -125,27 +118,8 @@ def client_config(d: Path, pki: Path, port: int, name: str | None, *, root_ca: s
 def router(d: Path, text: str, port: int) -> Iterator[None]:
     conf = d / f"router-{port}.json5"
     conf.write_text(text)
-    proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "router", "--config", str(conf)],
-                            cwd=ROOT, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + DEADLINE_S
-        while True:
-            assert proc.poll() is None, "gcs router exited at start"
-            try:
-                with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                    break
-            except OSError:
-                assert time.monotonic() < deadline, f"gcs router not listening on {port}"
-                time.sleep(0.1)
+    with simproc.router_process(port, "--config", str(conf)):
         yield
-    finally:
-        proc.terminate()
-        try:
-            assert proc.wait(10) == 0, "gcs router did not stop cleanly on SIGTERM"
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
 
 
 class Inbox:
@@ -176,7 +150,7 @@ def publish_until(pub: zenoh.Session, done: Any) -> None:
 
 
 def test_mutual_tls_admits_a_ca_signed_client_and_refuses_the_others(tmp_path: Path, pki: Path) -> None:
-    port = free_port()
+    port = simproc.free_port()
     with router(tmp_path, router_json5(pki, port), port):
         station = open_session(client_config(tmp_path, pki, port, "station"))
         alice = open_session(client_config(tmp_path, pki, port, "alice"))
@@ -207,7 +181,7 @@ def test_mutual_tls_admits_a_ca_signed_client_and_refuses_the_others(tmp_path: P
 
 
 def test_acl_denies_one_subscriber_silently(tmp_path: Path, pki: Path) -> None:
-    port = free_port()
+    port = simproc.free_port()
     with router(tmp_path, router_json5(pki, port, ACL_DENY_BOB), port):
         sessions = [open_session(client_config(tmp_path, pki, port, n)) for n in ("station", "alice", "bob")]
         station, alice, bob = sessions
