@@ -167,6 +167,13 @@ class ZenohConfig:
     config_file: str = _f("", doc="Zenoh JSON5 configuration applied first (TLS, ACL, ...); empty: none")
     state_queue: int = _f(1000, lo=1, hi=1_000_000, doc="state samples waiting to be published at most "
                           "(the oldest is dropped, counted; alerts are never dropped)")
+    share_tracks: bool = _f(False, doc="publish this station's tracks and take the other stations' tracks "
+                            "(and their plans, as intent) as traffic")
+    sector_deg: tuple[float, ...] = _f((), kind="floats", doc="this daemon's sector: [lat_min, lon_min, lat_max, "
+                                       "lon_max] (a box) or [lat1, lon1, lat2, lon2, lat3, lon3, ...] (a polygon); "
+                                       "empty: the whole airspace")
+    sector_margin_m: float | None = _f(None, lo=0.0, optional=True, doc="tracks taken beyond the sector border; "
+                                       "auto: R_TA of Eq. 1 (more for tracks faster than v_mh)")
 
 
 def _daemon_resolver() -> ResolverParams:
@@ -288,6 +295,7 @@ def _check(cfg: Config, source: str) -> Config:
     if not station or any(ch in station for ch in "/*$#?~ \t\n"):
         raise ConfigError("zenoh.station", f"must be one key-expression chunk (no '/', '*', '$', '#', '?', "
                           f"'~' or spaces), got {station!r}", source)
+    _check_sector(cfg.zenoh.sector_deg, source)
     reserved = sorted(set(cfg.fleet.sysids) & {245, 255})
     if reserved:
         raise ConfigError("fleet.sysids", f"system {reserved[0]} is a ground station's id (gcs is 255, its MAVSDK "
@@ -295,6 +303,21 @@ def _check(cfg: Config, source: str) -> Config:
     if len(set(cfg.fleet.sysids)) != len(cfg.fleet.sysids):
         raise ConfigError("fleet.sysids", f"lists a system twice: {list(cfg.fleet.sysids)}", source)
     return cfg
+
+
+def _check_sector(v: tuple[float, ...], source: str) -> None:
+    """A sector is empty, a lat/lon box (4 numbers) or a polygon (3 or more lat/lon vertices)."""
+    key = "zenoh.sector_deg"
+    if not v:
+        return
+    if len(v) != 4 and (len(v) < 6 or len(v) % 2):
+        raise ConfigError(key, f"expected [lat_min, lon_min, lat_max, lon_max] or 3 or more lat, lon pairs, "
+                          f"got {len(v)} numbers", source)
+    for k in range(0, len(v), 2):
+        if not (-90.0 <= v[k] <= 90.0 and -180.0 <= v[k + 1] <= 180.0):
+            raise ConfigError(key, f"vertex {k // 2} ({v[k]}, {v[k + 1]}) is not a latitude, longitude", source)
+    if len(v) == 4 and not (v[0] < v[2] and v[1] < v[3]):
+        raise ConfigError(key, f"a box needs lat_min < lat_max and lon_min < lon_max, got {list(v)}", source)
 
 
 def config_from_mapping(data: Mapping[str, Any], base: Config | None = None, source: str = "config") -> Config:

@@ -5,7 +5,9 @@ POSITION_TARGET_GLOBAL_INT) into these, in SI units, at the edge.  Live links an
 same objects, so everything downstream is blind to where data came from.
 
 Track ids: ``sys:<sysid>`` for a vehicle's own GLOBAL_POSITION_INT, and
-``icao:<6 uppercase hex digits>`` for ADS-B traffic.
+``icao:<6 uppercase hex digits>`` for ADS-B traffic.  Another station's vehicle, shared over
+Zenoh, is ``sys:<sysid>@<station>`` (sysid 1 at A and at B are different aircraft); an ADS-B
+target keeps its ICAO id whoever saw it, so two stations' reports of it are one track.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ class Source(StrEnum):
 
     GLOBAL_POSITION = "global_position_int"
     ADSB = "adsb_vehicle"
+    SHARED = "shared"  # another station's track, over Zenoh ([zenoh] share_tracks)
 
 
 class AltitudeKind(StrEnum):
@@ -34,6 +37,11 @@ def vehicle_track_id(sysid: int) -> str:
 
 def adsb_track_id(icao_address: int) -> str:
     return f"icao:{icao_address & 0xFFFFFF:06X}"
+
+
+def shared_track_id(track_id: str, station: str) -> str:
+    """The id here of a track that ``station`` published as ``track_id``: vehicles get the station."""
+    return f"{track_id}@{station}" if track_id.startswith("sys:") else track_id
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,5 +138,26 @@ class AckReport:
     result: str  # MAV_RESULT name without the prefix, e.g. "ACCEPTED"
 
 
+@dataclass(frozen=True, slots=True)
+class IntentReport:
+    """Another station's plan for one of its vehicles (``gcs/<station>/plans/<cluster>`` over Zenoh).
+
+    Step ``k`` is flown from ``start_s + k * step_s`` for ``step_s`` at ``speed_mps[k]`` on
+    ``heading_deg[k]``, seed convention: counter-clockwise from east (+x), on the publishing
+    station's east/north axes.  After the last step the vehicle is taken to fly on as its
+    track says.  Empty ``heading_deg``: the vehicle flies no published plan any more (the
+    plan ended or was withdrawn).
+    """
+
+    track_id: str  # the foreign vehicle's track id here, e.g. "sys:1@B"
+    time_s: float  # when it was received (the run's clock)
+    station: str  # the publishing station
+    plan_id: str  # the plan's id there ("" for an advisory plan)
+    start_s: float  # UNIX s: when step 0 starts
+    step_s: float
+    heading_deg: tuple[float, ...]  # seed convention: counter-clockwise from east
+    speed_mps: tuple[float, ...]
+
+
 Report = (PositionReport | HeartbeatReport | TargetReport | ParamReport | MissionCurrentReport | LandedReport
-          | AckReport)
+          | AckReport | IntentReport)
