@@ -11,6 +11,7 @@ the monitor: :meth:`Monitor.view` turns a cycle into a read-only
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from gcs.events import Event, TrackEvent
 from gcs.lifecycle import ActiveConflict, ConflictLifecycle, PairKey, Prediction
 from gcs.model import AckReport, HeartbeatReport, PositionReport, Report, TargetReport, vehicle_track_id
 from gcs.orders import Orders
+from gcs.sectors import Sector, SectorSplit
 from gcs.tracks import TrackSnapshot, TrackStore
 from gcs.vehicles import VehicleRegistry
 from gcs.view import CycleView, TrackInfos, empty_snapshot
@@ -81,6 +83,7 @@ class Monitor:
         self._acks: list[AckReport] = []
         self._fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
         self._known: set[str] = set()  # tracks announced (track_new) and not yet lost
+        self.split: SectorSplit | None = None  # [zenoh] sector_deg: built once the station frame is known
         self.cycles = 0
 
     @property
@@ -133,7 +136,13 @@ class Monitor:
             if tid not in self._known:
                 self._known.add(tid)
                 events.append(TrackEvent("track_new", now_s, tid))
-        found = detect(snap.pos_m, snap.vel_mps, snap.alt_m, snap.vs_mps, self.params)
+        split = self._split()
+        if split is None:
+            found = detect(snap.pos_m, snap.vel_mps, snap.alt_m, snap.vs_mps, self.params)
+        else:  # a sector: detect among the tracks it takes, rows mapped back to the snapshot's
+            rows = split.take(snap)
+            sub = detect(snap.pos_m[rows], snap.vel_mps[rows], snap.alt_m[rows], snap.vs_mps[rows], self.params)
+            found = dataclasses.replace(sub, i=rows[sub.i], j=rows[sub.j])
         detected: dict[PairKey, Prediction] = {}
         ids = snap.ids
         for k in range(len(found)):
@@ -141,9 +150,12 @@ class Monitor:
             key = (a, b) if a < b else (b, a)
             detected[key] = Prediction(float(found.t_in_s[k]), float(found.t_out_s[k]),
                                        float(found.t_cpa_s[k]), float(found.d_cpa_m[k]))
+        before = tuple(self.lifecycle.active) if split is not None else ()
         upd = self.lifecycle.update(now_s, detected, snap.dropped)
-        events.extend(upd.events)
         active = tuple(self.lifecycle.active[k] for k in sorted(self.lifecycle.active))
+        if split is not None:  # only the conflicts this daemon reports (gcs/sectors.py)
+            upd, active = split.claim(before, upd, active)
+        events.extend(upd.events)
         orders: Orders | None = None
         goals_m: Mapping[str, tuple[float, float]] | None = None
         if self.controller is not None:
@@ -156,6 +168,14 @@ class Monitor:
             events.extend(self.handler.on_confirmed(now_s, upd.newly_confirmed, active, snap, goals))
         self.cycles += 1
         return CycleResult(now_s, tuple(events), snap, found, active, orders, goals_m)
+
+    def _split(self) -> SectorSplit | None:
+        """The sector split of ``[zenoh] sector_deg`` (None: the whole airspace), once the frame is known."""
+        if self.split is None and self.config.zenoh.sector_deg and self.store.frame is not None:
+            z = self.config.zenoh
+            self.split = SectorSplit(Sector.from_config(z.sector_deg, self.store.frame), self.params,
+                                     self.config.detection.cycle_s, z.sector_margin_m)
+        return self.split
 
     def view(self, result: CycleResult | None, events: Sequence[Event] | None = None,
              time_s: float | None = None) -> CycleView:
