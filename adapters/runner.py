@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol, Self
+from typing import Any, Protocol, Self, runtime_checkable
 
 from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
@@ -302,6 +302,9 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
         links = LinkSet(list(urls), clock, counters, on_sent=recorder.sent, max_queued=2 * MAX_QUEUED, **kwargs)
         links.add_listener(recorder.received)  # before the links start: every packet is recorded at receipt
         stack.enter_context(links)
+        for consumer in consumers:
+            if isinstance(consumer, LinksAware):
+                consumer.use_links(lambda: link_status(links))
         uplinks = list(_uplinks(config, links, clock, counters, recorder))
         if uplinks and config.resolution.lead_s < config.resolution.deadline_s * time_scale:
             _log.warning("resolution.lead_s (%g s) is shorter than a solve may take (deadline_s %g s x time scale "
@@ -337,6 +340,20 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             _log.info("record: %d packets stamped a little later than their own time, to keep the record "
                       "in order (and the run saw them at that time)", recorder.clamped)
         return pipe.finish()
+
+
+@runtime_checkable
+class LinksAware(Protocol):
+    """A consumer that reports the links' state (the Zenoh publisher's health sample)."""
+
+    def use_links(self, status: Callable[[], dict[str, Any]]) -> None: ...
+
+
+def link_status(links: LinkSet) -> dict[str, Any]:
+    """Each link's state, by name: its URL, whether a packet sent now would reach a peer, the
+    messages received and sent, and the sysids heard heartbeating as an autopilot there."""
+    return {link.name: {"url": link.url, "connected": link.connected, "packets_in": link.received,
+                        "packets_out": link.sent, "vehicles": sorted(link.vehicles)} for link in links.links}
 
 
 class UplinkConsumer(Consumer):

@@ -13,6 +13,14 @@ The worker also declares a queryable on ``gcs/<station>/snapshot``.  ``on_cycle`
 state it answers from (tracks of this cycle, open conflicts, active plans, vehicles under
 command) in fresh lists and swaps the reference under a lock (copy-on-write); the Zenoh
 callback only takes that reference, serialises it and replies: it never touches the monitor.
+
+Track samples carry WGS84 ``lat_deg``/``lon_deg`` and the velocity on the track's own
+north/east axes, so that another station can turn them into position reports
+(``[zenoh] share_tracks``).  Tracks that came from another station (``Source.SHARED``) are
+not published again (no echo loop), but stay in the snapshot.  A lost track's key is
+deleted, through the alert queue, after any sample of it.  A client session with no router
+connected holds the alerts (they go out once it is back) and lets the state queue drop its
+oldest: what it could not publish is counted, the cycle never waits.
 """
 
 from __future__ import annotations
@@ -22,15 +30,18 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from adapters.output import Consumer
 from adapters.zenoh_session import ENCODING, SCHEMA_VERSION, ZenohError, open_session
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
+from gcs.model import Source
 from gcs.view import CycleView
 
 _log = logging.getLogger("gcs.zenoh")
@@ -40,6 +51,9 @@ _log = logging.getLogger("gcs.zenoh")
 class _Item:
     key: str
     payload: str | None  # None: delete the key
+
+
+LinkStatus = Callable[[], dict[str, Any]]  # the links' state for the health sample, called once a cycle
 
 
 def _dumps(d: dict[str, Any]) -> str:
@@ -52,11 +66,16 @@ class ZenohPublisher(Consumer):
 
     ``retry_s`` is the wait between two attempts to open the session; ``flush_s`` how long
     ``stop`` waits for the queues to drain (what is left is counted as ``zenoh_unpublished``).
+    ``links`` returns the links' state for the health sample's ``links`` (``{}`` without it: a
+    replay); a live run hands it over later with :meth:`use_links`.  ``poll_s``: how often a
+    client session with no router connected looks again.
     """
 
     def __init__(self, cfg: ZenohConfig, counters: Counters, *, retry_s: float = 1.0,
-                 flush_s: float = 3.0) -> None:
+                 flush_s: float = 3.0, links: LinkStatus | None = None, poll_s: float = 0.05) -> None:
         self.cfg = cfg
+        self._links = links
+        self.poll_s = poll_s
         self.counters = counters
         self.prefix = f"gcs/{cfg.station}"
         self.retry_s = retry_s
@@ -80,11 +99,25 @@ class ZenohPublisher(Consumer):
         self._snap: dict[str, Any] = {"schema": SCHEMA_VERSION, "station": cfg.station, "time": None,
                                       "tracks": [], "conflicts": [], "plans": [], "commanded": []}
         self.queries = 0
+        self._published_tracks: set[str] = set()  # tracks/<id> keys put and not yet deleted (on_cycle only)
+        self.outages = 0  # times the client session found no router connected
+        self.held_max = 0  # alerts waiting at most while no router was connected
+
+    @property
+    def pending(self) -> int:
+        """Samples waiting in the two queues."""
+        with self._cond:
+            return len(self._alerts) + len(self._state)
+
+    def use_links(self, status: LinkStatus) -> None:
+        """The links' state for the health sample from now on (``run_live`` calls it with its links)."""
+        self._links = status
 
     # -- the cycle side: enqueue only -------------------------------------------------------
     def on_cycle(self, view: CycleView) -> None:
         p = self.prefix
         alerts: list[_Item] = []
+        lost: set[str] = set()
         for ev in view.events:
             d = ev.to_dict()
             text = _dumps(d)
@@ -96,17 +129,30 @@ class ZenohPublisher(Consumer):
                 alerts.append(_Item(f"{p}/conflicts/{d['a']}~{d['b']}", None))
             elif kind == "plan":
                 alerts.append(_Item(f"{p}/plans/{'+'.join(d['cluster'])}", text))
+            elif kind == "track_lost":
+                key = f"{p}/tracks/{d['track']}"
+                if key in self._published_tracks:  # never put (a shared track, no altitude): nothing to delete
+                    self._published_tracks.discard(key)
+                    lost.add(key)
+                    alerts.append(_Item(key, None))
         tracks = self._track_dicts(view)
         self._update_snapshot(view, tracks)
-        state = [_Item(f"{p}/tracks/{d['track']}", _dumps(d)) for d in tracks]
+        state = []
+        for d in tracks:
+            if d["source"] != Source.SHARED:  # another station's track: never published back (no echo loop)
+                key = f"{p}/tracks/{d['track']}"
+                self._published_tracks.add(key)
+                state.append(_Item(key, _dumps(d)))
         now = time.monotonic()
         cycle_s = None if self._last_cycle_wall is None else now - self._last_cycle_wall
         self._last_cycle_wall = now
         health = {"event": "health", "time": round(view.time_s, 3), "cycle_s": cycle_s,
                   "tracks": len(view.snapshot.ids), "conflicts": len(view.active),
-                  "counters": dict(view.counters), "links": {}, "dropped": self.dropped}
+                  "counters": dict(view.counters), "links": self._link_status(), "dropped": self.dropped}
         state.append(_Item(f"{p}/health", _dumps(health)))
         with self._cond:
+            if lost:  # a sample of a lost track still waiting would put the key back after its delete
+                self._state = deque(item for item in self._state if item.key not in lost)
             self._alerts.extend(alerts)
             self.max_alert_depth = max(self.max_alert_depth, len(self._alerts))
             room = self.cfg.state_queue - len(self._state)
@@ -121,6 +167,15 @@ class ZenohPublisher(Consumer):
                 self.counters.count("zenoh_state_dropped", over)
             self._state.extend(state)
             self._cond.notify()
+
+    def _link_status(self) -> dict[str, Any]:
+        if self._links is None:
+            return {}
+        try:
+            return self._links()
+        except Exception as exc:  # the links are read from their own threads: never let that stop the cycle
+            self.counters.problem("zenoh_links_status_failed", f"Zenoh: reading the links' state: {exc}")
+            return {}
 
     def _update_snapshot(self, view: CycleView, tracks: list[dict[str, Any]]) -> None:
         """The snapshot as of this cycle, built in new containers and swapped in (copy-on-write).
@@ -166,17 +221,43 @@ class ZenohPublisher(Consumer):
             self.counters.problem("zenoh_publish_failed", f"Zenoh: answering {self.prefix}/snapshot: {exc}")
 
     def _track_dicts(self, view: CycleView) -> list[dict[str, Any]]:
+        """One sample per snapshot track: station ENU (east/north of the origin), WGS84 lat/lon of
+        that point at ``alt_m`` (the exact inverse of the store's projection), and the velocity on
+        the track's own north/east axes (true north at the track), all extrapolated to the cycle."""
         snap = view.snapshot
+        n = len(snap.ids)
+        if n == 0 or view.origin is None:
+            return []
+        east, north = snap.pos_m[:, 0], snap.pos_m[:, 1]
+        lat, lon = view.origin.geodetic_at_altitude(east, north, snap.alt_m)
+        v_n, v_e = self._own_velocity(view.origin, lat, lon, snap.vel_mps[:, 0], snap.vel_mps[:, 1], snap.vs_mps)
+        t = round(view.time_s, 3)
+        cols = zip(snap.ids, np.round(east, 2).tolist(), np.round(north, 2).tolist(), np.round(lat, 8).tolist(),
+                   np.round(lon, 8).tolist(), np.round(snap.alt_m, 2).tolist(), np.round(v_n, 3).tolist(),
+                   np.round(v_e, 3).tolist(), np.round(snap.vs_mps, 3).tolist(), np.round(snap.age_s, 3).tolist(),
+                   strict=True)
         out = []
-        for k, tid in enumerate(snap.ids):
-            ve, vn = snap.vel_mps[k]
-            d = {"event": "track", "time": round(view.time_s, 3), "track": tid,
-                 "east_m": round(float(snap.pos_m[k, 0]), 2), "north_m": round(float(snap.pos_m[k, 1]), 2),
-                 "alt_m": round(float(snap.alt_m[k]), 2), "vel_east_mps": round(float(ve), 3),
-                 "vel_north_mps": round(float(vn), 3), "vs_mps": round(float(snap.vs_mps[k]), 3),
-                 "age_s": round(float(snap.age_s[k]), 3)}
-            out.append(d)
+        infos = view.tracks
+        for tid, e, nn, la, lo, alt, vn, ve, vs, age in cols:
+            info = infos[tid]
+            out.append({"event": "track", "time": t, "track": tid, "source": str(info.source),
+                        "callsign": info.callsign, "lat_deg": la, "lon_deg": lo, "alt_m": alt,
+                        "alt_kind": str(info.alt_kind), "east_m": e, "north_m": nn, "vel_north_mps": vn,
+                        "vel_east_mps": ve, "vs_mps": vs, "age_s": age})
         return out
+
+    @staticmethod
+    def _own_velocity(origin: Any, lat: Any, lon: Any, v_east: Any, v_north: Any,
+                      vs: Any) -> tuple[Any, Any]:
+        """North/east on the track's own axes whose station-frame east/north (with the track's
+        own climb rate ``vs`` as its up, as the store rotates a report) are ``v_east``/``v_north``.
+
+        The station-frame up the store dropped is rebuilt from a first guess: one step makes the
+        error second order in the tilt between the two verticals (well under 1 mm/s at 100 km)."""
+        n0, e0, _ = origin.velocity_from_frame(lat, lon, v_east, v_north, vs)
+        _, _, up = origin.velocity_to_frame(lat, lon, n0, e0, vs)
+        n1, e1, _ = origin.velocity_from_frame(lat, lon, v_east, v_north, up)
+        return n1, e1
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -229,6 +310,33 @@ class ZenohPublisher(Consumer):
                 self._cond.wait()
             return self._alerts.popleft() if self._alerts else self._state.popleft()
 
+    def _routed(self, session: zenoh.Session) -> bool:
+        """Whether a put now can reach anybody: a client session needs a router connected (a peer
+        session publishes regardless)."""
+        if self.cfg.mode != "client":
+            return True
+        try:
+            return bool(list(session.info.routers_zid()))
+        except Exception:  # zenoh.ZError: a closing session
+            return False
+
+    def _await_router(self, session: zenoh.Session) -> None:
+        """No router connected: hold the alerts (they are never dropped) while the state queue drops
+        its oldest (counted), until one is back or the publisher is abandoned at stop."""
+        self.outages += 1
+        with self._cond:
+            waiting = len(self._alerts)
+        self.counters.problem("zenoh_no_router", f"Zenoh: no router connected at {', '.join(self.cfg.connect)}: "
+                              f"holding the alerts ({waiting} waiting) until one is back, state samples drop-oldest")
+        while not self._abandon.is_set() and not self._routed(session):
+            with self._cond:
+                self.held_max = max(self.held_max, len(self._alerts))
+            self._abandon.wait(self.poll_s)
+        if not self._abandon.is_set():
+            with self._cond:
+                waiting = len(self._alerts)
+            _log.info("Zenoh: a router is connected again; publishing the %d alerts held", waiting)
+
     def _work(self) -> None:
         session = self._open()
         if session is None:
@@ -242,6 +350,9 @@ class ZenohPublisher(Consumer):
                 self.counters.problem("zenoh_publish_failed", f"Zenoh: declaring {self.prefix}/snapshot: {exc}")
             self.connected.set()
             while not self._abandon.is_set():
+                if not self._routed(session):
+                    self._await_router(session)
+                    continue
                 item = self._next()
                 if item is None:
                     return

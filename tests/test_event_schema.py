@@ -97,7 +97,7 @@ def test_every_event_class_has_a_branch_and_a_hand_built_instance() -> None:
     assert set(classes) == set(HAND), "an event class without hand-built instances here"
     kinds = {inst.to_dict()["event"] for c in classes for inst in HAND[c]}
     assert kinds <= branch_kinds(), f"event kinds without a schema branch: {kinds - branch_kinds()}"
-    assert branch_kinds() - kinds == {"health"}  # the one payload that is not an event class (Zenoh only)
+    assert branch_kinds() - kinds == {"health", "track"}  # the payloads that are not event classes (Zenoh only)
 
 
 @pytest.mark.parametrize("inst", [i for v in HAND.values() for i in v], ids=lambda i: type(i).__name__)
@@ -139,6 +139,16 @@ def test_every_event_of_a_closed_loop_run_validates(tmp_path: Path) -> None:
         assert errors(e) == [], e
 
 
+def branch_of(d: dict[str, Any]) -> dict[str, Any]:
+    """The schema branch of an event object (by its ``event``)."""
+    for ref in SCHEMA["oneOf"]:
+        branch = SCHEMA["$defs"][ref["$ref"].rsplit("/", 1)[1]]
+        ev = branch["properties"]["event"]
+        if d["event"] == ev.get("const") or d["event"] in ev.get("enum", ()):
+            return branch
+    raise KeyError(d["event"])
+
+
 def _mutations(d: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     """A missing required field, a wrong type, an unknown field, an unknown kind."""
     out: list[tuple[str, dict[str, Any]]] = []
@@ -147,9 +157,7 @@ def _mutations(d: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
             continue
         missing = copy.deepcopy(d)
         del missing[key]
-        branch = next(SCHEMA["$defs"][r["$ref"].rsplit("/", 1)[1]] for r in SCHEMA["oneOf"]
-                      if d["event"] in json.dumps(SCHEMA["$defs"][r["$ref"].rsplit("/", 1)[1]]["properties"]["event"]))
-        if key in branch["required"]:
+        if key in branch_of(d)["required"]:
             out.append((f"missing {key}", missing))
         wrong = copy.deepcopy(d)
         wrong[key] = {"not": "this"}
@@ -180,3 +188,85 @@ def test_mutated_replay_events_do_not_validate(seed4_events: list[dict[str, Any]
     bad_plan = copy.deepcopy(plan)
     del bad_plan["uavs"][0]["course_deg"]
     assert errors(bad_plan)
+
+
+# -- Zenoh payloads: track samples, health and the snapshot reply, from a replay through a real router
+
+SNAPSHOT_VALIDATOR = jsonschema.Draft202012Validator({"$defs": SCHEMA["$defs"], "$ref": "#/$defs/snapshot"})
+
+
+@pytest.fixture(scope="module")
+def zenoh_samples() -> dict[str, Any]:
+    """Every sample of a seed4 replay published through ``gcs router`` (its own process), and the
+    snapshot replies queried mid-run and at the end."""
+    import io
+
+    from adapters.output import JsonLinesSink
+    from adapters.runner import replay
+    from adapters.zenoh_pub import ZenohPublisher
+    from adapters.zenoh_session import open_session
+    from gcs.counters import Counters
+    from tests import simproc
+    from tests.test_zenoh import Collector, SnapshotProbe, seed4_config
+
+    port = simproc.free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with simproc.router_process(port):
+        config = seed4_config("schema", endpoint)
+        coll = Collector()
+        session = open_session(config.zenoh)
+        try:
+            sub = session.declare_subscriber("gcs/schema/**", coll)
+            try:
+                import time
+
+                time.sleep(0.3)
+                out = io.StringIO()
+                counters = Counters()
+                pub = ZenohPublisher(config.zenoh, counters)
+                probe = SnapshotProbe(pub, session, out, "schema")
+                replay(SEED4_TLOG, config, counters, [JsonLinesSink(out), pub, probe])
+                time.sleep(0.5)
+            finally:
+                sub.undeclare()
+        finally:
+            session.close()
+    samples = [json.loads(p) for kind, _, p, _ in coll.samples if kind == "SampleKind.PUT"]
+    return {"samples": samples, "snapshots": [snap for snap, _, _, _ in probe.got.values()]}
+
+
+def test_real_zenoh_samples_validate(zenoh_samples: dict[str, Any]) -> None:
+    samples = zenoh_samples["samples"]
+    kinds = {d["event"] for d in samples}
+    assert {"track", "health", "conflict", "plan", "summary"} <= kinds
+    for d in samples:
+        assert errors(d) == [], d
+    snaps = zenoh_samples["snapshots"]
+    assert len(snaps) == 2 and any(s["conflicts"] for s in snaps) and all(s["tracks"] for s in snaps)
+    for snap in snaps:
+        assert list(SNAPSHOT_VALIDATOR.iter_errors(snap)) == []
+        assert errors(snap), "a snapshot is not an event"
+
+
+def test_mutated_zenoh_samples_do_not_validate(zenoh_samples: dict[str, Any]) -> None:
+    track = next(d for d in zenoh_samples["samples"] if d["event"] == "track")
+    health = next(d for d in zenoh_samples["samples"] if d["event"] == "health" and d["cycle_s"] is not None)
+    for d in (track, health):
+        muts = _mutations(d)
+        assert sum(m.startswith("missing") for m, _ in muts) == len(d) - 1  # every field is required
+        for what, bad in muts:
+            assert errors(bad), f"{d['event']}: {what} validated"
+    assert errors({**track, "lat_deg": 91.0}) and errors({**track, "source": "radar"})
+    assert errors({**track, "callsign": 7}) and errors({**track, "event": "track_new"})
+    live = {"udpin:0.0.0.0:14550": {"url": "udpin:0.0.0.0:14550", "connected": True, "packets_in": 3,
+                                    "packets_out": 2, "vehicles": [1]}}
+    assert errors({**health, "links": live}) == []
+    assert errors({**health, "links": {"x": {**live["udpin:0.0.0.0:14550"], "connected": "yes"}}})
+    snap = zenoh_samples["snapshots"][0]
+    bad_snaps = [{k: v for k, v in snap.items() if k != key} for key in snap]
+    bad_snaps += [{**snap, key: {"not": "this"}} for key in snap]
+    bad_snaps += [{**snap, "extra_field": 1}, {**snap, "schema": 2},
+                  {**snap, "tracks": [{**snap["tracks"][0], "lat_deg": "30"}]},
+                  {**snap, "conflicts": [{**snap["tracks"][0]}]}]
+    for bad in bad_snaps:
+        assert list(SNAPSHOT_VALIDATOR.iter_errors(bad)), bad
