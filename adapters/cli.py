@@ -151,6 +151,10 @@ def _consumers(args: argparse.Namespace, config: Config | None = None,
         from adapters.zenoh_pub import ZenohPublisher
 
         out.append(ZenohPublisher(config.zenoh, counters))
+        if config.zenoh.share_tracks:  # the other stations' tracks and plans (drained by the pipeline)
+            from adapters.zenoh_sub import ZenohSubscriber
+
+            out.append(ZenohSubscriber(config.zenoh, counters, timeout_s=config.detection.track_timeout_s))
     return out
 
 

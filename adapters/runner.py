@@ -34,6 +34,7 @@ from gcs.closed_loop import ClosedLoop
 from gcs.config import Config
 from gcs.counters import Counters
 from gcs.events import SummaryEvent
+from gcs.model import Report
 from gcs.monitor import ConfirmedConflictHandler, CycleResult, Monitor
 from gcs.resolution import ResolutionHandler
 from gcs.scheduler import Scheduler
@@ -91,6 +92,10 @@ class Pipeline:
         self._handler = handler
         self._solve_clock = solve_clock
         self.consumers = tuple(consumers)
+        # Consumers that also bring reports (the Zenoh subscriber of the other stations' tracks,
+        # [zenoh] share_tracks): drained into the monitor before each cycle, on the run's clock.
+        self._drains: list[Callable[[float], Sequence[Report]]] = [
+            d for c in self.consumers if callable(d := getattr(c, "drain", None))]
         self.recorder = recorder
         self.stats = RunStats()
         self.segment = 0  # segments ended so far (new_segment)
@@ -204,6 +209,11 @@ class Pipeline:
         self._new_core()
 
     def _advance(self, now_s: float, inclusive: bool = False) -> None:
+        nxt = self.scheduler.next_cycle_s
+        if self._drains and (nxt is None or nxt <= now_s):  # a cycle may be due: the shared reports first
+            for drain in self._drains:
+                for report in drain(now_s):
+                    self.monitor.ingest(report)
         for res in self.scheduler.advance(now_s, inclusive):
             self._last = res
             self._publish(self.monitor.view(res))
