@@ -106,7 +106,8 @@ def plot_plan(problem: Problem, plan: Plan, out: str | Path) -> None:
             ax.add_patch(Circle((float(p[0]), float(p[1])), params.separation_m / 2, color=c, alpha=0.06, lw=0))
     t = np.arange(params.steps + 1) * params.step_s
     for x in problem.intruders:
-        track = np.asarray(x.start_m) + np.outer(t, x.velocity_mps)
+        turns = [lt for lt, _ in x.legs if lt < t[-1]]  # along its legs, if it has any
+        track = np.array([x.position_at(float(tk)) for tk in sorted({*t.tolist(), *turns})])
         ax.plot(track[:, 0], track[:, 1], "--", color="k", lw=1, label=f"{x.id} (intruder)")
         for p in track:
             ax.add_patch(Circle((float(p[0]), float(p[1])), params.separation_m / 2, color="k", alpha=0.05, lw=0))

@@ -39,6 +39,7 @@ kilometres is below 0.1 degrees).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -52,6 +53,7 @@ from gcs.lifecycle import ActiveConflict
 from gcs.model import AckReport, vehicle_track_id
 from gcs.orders import Autopilot, OrderKind, Orders, Setpoint, VehicleOrder
 from gcs.resolution import PlanEvent, ResolutionHandler, clusters
+from gcs.resolver import Intruder
 from gcs.tracks import TrackSnapshot
 from gcs.vehicles import Vehicle, VehicleRegistry
 
@@ -110,6 +112,7 @@ class _Plan:
     arrive_s: dict[str, float | None]
     intruders: dict[str, tuple[Vec2, Vec2]]  # intruder -> (position at request_s, velocity)
     horizon_replanned: bool = False
+    intruder_paths: dict[str, Intruder] = field(default_factory=dict)  # those on a published plan, from t0_s
     intruder_off: dict[str, int] = field(default_factory=dict)
     steady: frozenset[str] = frozenset()  # commanded, but told to keep their velocity (suspected of not following)
 
@@ -469,7 +472,9 @@ class ClosedLoop:
                 continue
             k = snap.index(t)
             dt = time_s - plan.request_s
-            err = math.hypot(float(snap.pos_m[k, 0]) - (x + vx * dt), float(snap.pos_m[k, 1]) - (y + vy * dt))
+            path = plan.intruder_paths.get(t)  # another station's vehicle: where its published plan puts it
+            ex, ey = (x + vx * dt, y + vy * dt) if path is None else path.position_at(time_s - plan.t0_s)
+            err = math.hypot(float(snap.pos_m[k, 0]) - ex, float(snap.pos_m[k, 1]) - ey)
             if err > self.res.conformance_m:
                 plan.intruder_off[t] = plan.intruder_off.get(t, 0) + 1
                 if plan.intruder_off[t] >= self.res.conformance_cycles:
@@ -645,7 +650,7 @@ class ClosedLoop:
         if ev is None:
             return ()
         plan_id = f"{'+'.join(ev.cluster)}@{time_s:.3f}"
-        ev = PlanEvent(ev.time_s, ev.cluster, ev.intruders, ev.trigger, ev.step_s, ev.plan, plan_id, reason, start_s)
+        ev = dataclasses.replace(ev, plan_id=plan_id, reason=reason, start_s=start_s)
         if not ev.plan.feasible:
             self._alarm(events, time_s, None, "infeasible",
                         f"no conflict-free plan for {', '.join(ev.cluster)} within the deadline (min separation "
@@ -682,7 +687,8 @@ class ClosedLoop:
             arrive[t] = None
         plan = _Plan(ev, "active", time_s, start_s, ev.step_s, steps,
                      {u.id: np.asarray(u.path_m, dtype=float) for u in ev.plan.uavs}, bridge, setpoints, arrive,
-                     intruders, steady=suspects)
+                     intruders, steady=suspects,
+                     intruder_paths={x.id: x for x in ev.models if x.id in ev.intents})
         for old in self.active_plans():
             if set(old.members) & (set(ev.cluster) | suspects):
                 old.status = "superseded"

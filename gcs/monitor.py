@@ -24,8 +24,17 @@ from gcs.config import Config
 from gcs.counters import Counters
 from gcs.detection import Conflicts, DetectionParams, detect
 from gcs.events import Event, TrackEvent
+from gcs.intents import IntentBook, IntentUser
 from gcs.lifecycle import ActiveConflict, ConflictLifecycle, PairKey, Prediction
-from gcs.model import AckReport, HeartbeatReport, PositionReport, Report, TargetReport, vehicle_track_id
+from gcs.model import (
+    AckReport,
+    HeartbeatReport,
+    IntentReport,
+    PositionReport,
+    Report,
+    TargetReport,
+    vehicle_track_id,
+)
 from gcs.orders import Orders
 from gcs.sectors import Sector, SectorSplit
 from gcs.tracks import TrackSnapshot, TrackStore
@@ -83,6 +92,10 @@ class Monitor:
         self._acks: list[AckReport] = []
         self._fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
         self._known: set[str] = set()  # tracks announced (track_new) and not yet lost
+        # other stations' published plans: the planner keeps clear of their vehicles along them
+        self.intents = IntentBook.from_config(config, counters)
+        if isinstance(handler, IntentUser):
+            handler.use_intents(self.intents)
         self.split: SectorSplit | None = None  # [zenoh] sector_deg: built once the station frame is known
         self.cycles = 0
 
@@ -102,6 +115,8 @@ class Monitor:
             self.vehicles.ingest(report)
         elif isinstance(report, AckReport):
             self._acks.append(report)
+        elif isinstance(report, IntentReport):
+            self.intents.ingest(report)
         else:
             self.vehicles.ingest(report)
 

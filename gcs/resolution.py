@@ -8,7 +8,9 @@ In the cycle where pairs become confirmed it
    builds a resolver :class:`~gcs.resolver.Problem`: the cluster's fleet vehicles are
    planned; every other track that could come within reach during the plan's horizon
    (ADS-B traffic, vehicles not in the fleet, and fleet vehicles outside the cluster,
-   which fly on unperturbed) is a constant-velocity intruder the plan must keep clear of.
+   which fly on unperturbed) is an intruder the plan must keep clear of: at constant
+   velocity, or, for another station's vehicle with a live published plan (intent,
+   :mod:`gcs.intents`), along that plan's path.
    If no conflict-free plan exists that way, the fleet vehicles among those intruders
    join the cluster and the problem is solved again, jointly;
 3. solves it and emits a :class:`PlanEvent`.
@@ -46,8 +48,9 @@ import numpy as np
 from gcs.config import Config
 from gcs.events import Event
 from gcs.geodesy import seed_to_compass_deg
+from gcs.intents import IntentBook, intent_intruder
 from gcs.lifecycle import ActiveConflict
-from gcs.model import vehicle_track_id
+from gcs.model import IntentReport, vehicle_track_id
 from gcs.resolver import Intruder, Plan, Problem, Resolver, UavState, make_resolver
 from gcs.tracks import TrackSnapshot
 
@@ -68,13 +71,16 @@ class PlanEvent:
 
     time_s: float
     cluster: tuple[str, ...]  # the fleet vehicles planned, sorted
-    intruders: tuple[str, ...]  # tracks kept clear of, flying on at constant velocity
+    intruders: tuple[str, ...]  # tracks kept clear of, flying on at constant velocity (or along ``intents``)
     trigger: tuple[tuple[str, str], ...]  # the confirmed conflicts of the cluster
     step_s: float
     plan: Plan
     plan_id: str = ""  # closed loop: the plan's id (cluster@time); "" when only advising
     reason: str = ""  # closed loop: why it was planned (conflict, new_conflict, conformance, ...)
     start_s: float | None = None  # closed loop: when step 0 starts (UNIX s); None: at time_s
+    intents: tuple[str, ...] = ()  # the intruders kept clear of along their station's published plan
+    # the intruders as the plan modelled them (positions relative to t0_s), ``intruders`` order; not in to_dict
+    models: tuple[Intruder, ...] = ()
 
     @property
     def t0_s(self) -> float:
@@ -89,8 +95,9 @@ class PlanEvent:
         if self.plan_id:
             head.update(plan_id=self.plan_id, reason=self.reason, start=_r(self.t0_s))
         return {**head, "cluster": list(self.cluster),
-                "intruders": list(self.intruders), "trigger": [list(t) for t in self.trigger],
-                "step_s": self.step_s, **body}
+                "intruders": list(self.intruders),
+                **({"intents": list(self.intents)} if self.intents else {}),
+                "trigger": [list(t) for t in self.trigger], "step_s": self.step_s, **body}
 
 
 def fallback_separation_m(config: Config) -> float | None:
@@ -138,9 +145,12 @@ def clusters(conflicts: Sequence[ActiveConflict]) -> list[tuple[str, ...]]:
 class ResolutionHandler:
     """Plans for confirmed conflicts that involve fleet vehicles."""
 
-    def __init__(self, config: Config, now_s: Callable[[], float] | None = None) -> None:
+    def __init__(self, config: Config, now_s: Callable[[], float] | None = None,
+                 intents: IntentBook | None = None) -> None:
         self.config = config
         self.fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
+        # other stations' published plans (the monitor's book, through use_intents, when there is one)
+        self.intents = intents if intents is not None else IntentBook.from_config(config)
         self.resolver = make_resolver(config.resolution.algorithm, config.resolver)
         # When no plan keeps resolver.separation_m, one that keeps less, but still more than the
         # alert zone, beats a best-effort plan that enters it.
@@ -159,6 +169,10 @@ class ResolutionHandler:
         self.max_cycle_plans = 0
         self.skipped = 0  # advisory clusters not planned because their cycle's budget was spent
         self._in_cycle = False
+
+    def use_intents(self, book: IntentBook) -> None:
+        """Keep clear of foreign vehicles along the intents in ``book`` (the monitor's)."""
+        self.intents = book
 
     def on_confirmed(self, time_s: float, newly_confirmed: Sequence[ActiveConflict],
                      active: Sequence[ActiveConflict], snapshot: TrackSnapshot,
@@ -264,12 +278,15 @@ class ResolutionHandler:
             # hover): it stays where it is, a stationary obstacle the others keep clear of.
             holding = [t for t in cluster if goals[t] is None]
             cluster = tuple(t for t in cluster if goals[t] is not None)
-            others = sorted(set(self._within_reach(cluster, snapshot)) | set(holding)) if cluster else []
             if not cluster:
                 return None
+            intents = {t: r for t, r in self.intents.live(snapshot.time_s).items()
+                       if t in snapshot.ids and t not in self.fleet}
+            others = sorted(set(self._within_reach(cluster, snapshot, intents)) | set(holding))
+            models = tuple(self._intruder(t, snapshot, intents.get(t)) for t in others)
             problem = Problem(uavs=tuple(self._uav(t, snapshot, g, caps.get(t)) for t, g in goals.items()
                                          if g is not None),
-                              intruders=tuple(self._intruder(t, snapshot) for t in others), params=params)
+                              intruders=models, params=params)
             seed = (self.config.resolution.seed + zlib.crc32((",".join(cluster) + f"@{time_s:.3f}").encode())) \
                 % (2**31)
             plan = self._solve(self.resolver, problem, seed)
@@ -293,7 +310,8 @@ class ResolutionHandler:
                  "plan for %s: %s, total delay %.0f m, min separation %.0f m, %d iterations (%s)",
                  ", ".join(cluster), "conflict-free" if plan.feasible else "NOT conflict-free",
                  plan.total_delay_m, plan.min_separation_m, plan.iterations_run, plan.stop_reason)
-        return PlanEvent(time_s, cluster, tuple(others), trigger, params.step_s, plan)
+        return PlanEvent(time_s, cluster, tuple(others), trigger, params.step_s, plan,
+                         intents=tuple(x.id for x in problem.intruders if x.id in intents), models=problem.intruders)
 
     def _goal(self, track_id: str, snap: TrackSnapshot, goals_m: Mapping[str, Vec2]) -> Vec2 | None:
         """Where a fleet vehicle is going; None when it holds position with no target elsewhere."""
@@ -318,18 +336,23 @@ class ResolutionHandler:
         heading = math.atan2(vn, ve) if speed >= 0.1 else math.atan2(goal[1] - y, goal[0] - x)
         return UavState(track_id, (x, y), goal, heading, speed, max_speed_mps=max_speed_mps)
 
-    @staticmethod
-    def _intruder(track_id: str, snap: TrackSnapshot) -> Intruder:
+    def _intruder(self, track_id: str, snap: TrackSnapshot, intent: IntentReport | None = None) -> Intruder:
+        """The track at the problem's t0 (``snap.time_s``): at constant velocity, or along ``intent``."""
         k = snap.index(track_id)
-        return Intruder(track_id, (float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1])),
-                        (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1])))
+        pos = (float(snap.pos_m[k, 0]), float(snap.pos_m[k, 1]))
+        vel = (float(snap.vel_mps[k, 0]), float(snap.vel_mps[k, 1]))
+        if intent is None:
+            return Intruder(track_id, pos, vel)
+        return intent_intruder(track_id, pos, vel, snap.time_s, intent, self.config.resolver.horizon_s)
 
-    def _within_reach(self, cluster: tuple[str, ...], snap: TrackSnapshot) -> list[str]:
+    def _within_reach(self, cluster: tuple[str, ...], snap: TrackSnapshot,
+                      intents: Mapping[str, IntentReport] | None = None) -> list[str]:
         """Tracks outside the cluster that could come within separation of it during the horizon.
 
         Horizontally: closer than separation + horizon x (the fastest planned speed + the
-        track's speed).  Vertically: their altitudes may come within D_ver (the resolver is
-        horizontal, so a target that stays vertically clear is no constraint).
+        track's speed, or the fastest speed of its published plan if that is more).
+        Vertically: their altitudes may come within D_ver (the resolver is horizontal, so a
+        target that stays vertically clear is no constraint).
         """
         if not len(snap):
             return []
@@ -337,6 +360,9 @@ class ResolutionHandler:
         horizon = params.horizon_s
         idx = np.array([snap.index(t) for t in cluster])
         speed = np.hypot(snap.vel_mps[:, 0], snap.vel_mps[:, 1])
+        for t, r in (intents or {}).items():
+            k = snap.index(t)
+            speed[k] = max(float(speed[k]), max(r.speed_mps, default=0.0))
         reach = params.separation_m + horizon * (max(params.speeds_mps) + speed)
         d = np.min(np.hypot(snap.pos_m[:, None, 0] - snap.pos_m[None, idx, 0],
                             snap.pos_m[:, None, 1] - snap.pos_m[None, idx, 1]), axis=1)

@@ -17,11 +17,14 @@ model from scratch:
 * separation, continuously, two ways: the exact closest approach of each pair's linear
   relative motion within each step, and positions sampled every ``step_s / samples``.
   Pairs are UAV-UAV and UAV-intruder, only while both are present (a UAV leaves the
-  airspace the moment it arrives; intruders fly on at constant velocity throughout).
+  airspace the moment it arrives; intruders fly on at constant velocity throughout, or,
+  with ``legs = [{t_s, velocity_mps}, ...]``, along that piecewise-linear path: the referee
+  integrates it itself, and splits a step wherever the intruder's velocity changes in it).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -143,6 +146,44 @@ def load_scenario(text: str) -> dict[str, Any]:
     return doc
 
 
+@dataclass(frozen=True)
+class _Path:
+    """An intruder's path: it flies ``vels[i]`` from ``times[i]`` (s after t0) on, from ``points[i]``."""
+
+    times: list[float]
+    points: list[complex]
+    vels: list[complex]
+
+    @classmethod
+    def of(cls, x: dict[str, Any]) -> _Path:
+        times, points, vels = [0.0], [complex(*x["start_m"])], [complex(*x["velocity_mps"])]
+        for leg in x.get("legs", []):
+            t = float(leg["t_s"])
+            points.append(points[-1] + vels[-1] * (t - times[-1]))
+            times.append(t)
+            vels.append(complex(*leg["velocity_mps"]))
+        return cls(times, points, vels)
+
+    def _leg(self, t: float) -> int:
+        i = 0
+        while i + 1 < len(self.times) and self.times[i + 1] <= t:
+            i += 1
+        return i
+
+    def at(self, t: float) -> complex:
+        i = self._leg(t)
+        return self.points[i] + self.vels[i] * (t - self.times[i])
+
+    def velocity(self, t: float) -> complex:
+        return self.vels[self._leg(t)]
+
+    def turns(self, lo: float, hi: float) -> list[float]:
+        return [t for t in self.times if lo < t < hi]
+
+    def sample(self, t: np.ndarray) -> np.ndarray:
+        return np.array([self.at(float(tk)) for tk in t])
+
+
 def _sampled(scn: dict[str, Any], segs: list[list[_Segment | None]], samples: int) -> float:
     r = scn["resolver"]
     step_s = float(r["step_s"])
@@ -153,8 +194,7 @@ def _sampled(scn: dict[str, Any], segs: list[list[_Segment | None]], samples: in
         for s in (row[k] for row in segs):
             tracks.append(None if s is None else (s.start + s.vel * np.minimum(tau, s.t_end), tau <= s.t_end))
         for x in scn["intruder"]:
-            t = k * step_s + tau
-            tracks.append((complex(*x["start_m"]) + complex(*x["velocity_mps"]) * t, np.ones_like(tau, dtype=bool)))
+            tracks.append((_Path.of(x).sample(k * step_s + tau), np.ones_like(tau, dtype=bool)))
         for i in range(len(segs)):
             a = tracks[i]
             for j in range(i + 1, len(tracks)):
@@ -177,6 +217,7 @@ def check_plan(scenario_text: str, plan: dict[str, Any], samples: int = 400) -> 
         return verdict
     segs = [_uav_segments(scn, u, pu, verdict) for u, pu in zip(scn["uav"], plan["uavs"], strict=True)]
     step_s = float(r["step_s"])
+    paths = [_Path.of(x) for x in scn["intruder"]]
     for k in range(r["steps"]):
         now = [row[k] for row in segs]
         for i, a in enumerate(now):
@@ -186,10 +227,13 @@ def check_plan(scenario_text: str, plan: dict[str, Any], samples: int = 400) -> 
                 if b is not None:
                     verdict.min_separation_m = min(verdict.min_separation_m,
                                                    _cpa(a.start - b.start, a.vel - b.vel, min(a.t_end, b.t_end)))
-            for x in scn["intruder"]:
-                xp = complex(*x["start_m"]) + complex(*x["velocity_mps"]) * (k * step_s)
-                verdict.min_separation_m = min(verdict.min_separation_m,
-                                               _cpa(a.start - xp, a.vel - complex(*x["velocity_mps"]), a.t_end))
+            t0 = k * step_s
+            for x in paths:  # split where the intruder turns within the segment: linear between the cuts
+                cuts = [0.0, *(t - t0 for t in x.turns(t0, t0 + a.t_end)), a.t_end]
+                for lo, hi in itertools.pairwise(cuts):
+                    rel = a.start + a.vel * lo - x.at(t0 + lo)
+                    verdict.min_separation_m = min(verdict.min_separation_m,
+                                                   _cpa(rel, a.vel - x.velocity(t0 + (lo + hi) / 2), hi - lo))
     verdict.sampled_min_separation_m = _sampled(scn, segs, samples)
     if verdict.sampled_min_separation_m < verdict.min_separation_m - 1e-6:
         verdict.problems.append(f"referee disagrees with itself: sampled {verdict.sampled_min_separation_m} < exact "

@@ -29,6 +29,22 @@ def uav_positions(problem: Problem, plan: Plan, t_s: np.ndarray) -> tuple[np.nda
     return np.stack(pos, axis=1), np.stack(present, axis=1)
 
 
+def intruder_positions(start_m: object, velocity_mps: object, legs: object, t_s: np.ndarray) -> np.ndarray:
+    """(len(t), 2) positions of an intruder that flies ``velocity_mps`` from ``start_m`` at t = 0 and
+    each leg's ``(t_s, velocity)`` from its time on: integrated here, leg by leg."""
+    times = [0.0] + [float(lt) for lt, _ in legs]  # type: ignore[attr-defined]
+    vels = [np.asarray(velocity_mps, dtype=float)] + [np.asarray(v, dtype=float) for _, v in legs]  # type: ignore[attr-defined]
+    out = np.zeros((t_s.size, 2))
+    here = np.asarray(start_m, dtype=float)
+    for i, (t0, v) in enumerate(zip(times, vels, strict=True)):
+        t1 = times[i + 1] if i + 1 < len(times) else np.inf
+        inside = (t_s >= t0) & (t_s < t1)
+        out[inside] = here + np.outer(t_s[inside] - t0, v)
+        if np.isfinite(t1):
+            here = here + v * (t1 - t0)
+    return out
+
+
 def sampled_min_separation(problem: Problem, plan: Plan, dt_s: float = 0.25) -> float:
     """Minimum distance over all UAV-UAV and UAV-intruder pairs, sampled every ``dt_s``."""
     horizon = problem.params.steps * problem.params.step_s
@@ -44,7 +60,7 @@ def sampled_min_separation(problem: Problem, plan: Plan, dt_s: float = 0.25) -> 
             if both.any():
                 best = min(best, float(d[both].min()))
         for x in problem.intruders:
-            xp = np.asarray(x.start_m) + np.outer(t, x.velocity_mps)
+            xp = intruder_positions(x.start_m, x.velocity_mps, x.legs, t)
             d = np.hypot(*(pos[:, i] - xp).T)
             if present[:, i].any():
                 best = min(best, float(d[present[:, i]].min()))

@@ -59,7 +59,8 @@ HAND: dict[type, list[Any]] = {
                             gcs.events.AlarmEvent(T, None, "infeasible", "no conflict-free plan")],
     gcs.events.SummaryEvent: [gcs.events.SummaryEvent(T, 10, 5, 3, 2, 1, (("bad_crc", 2), ("unknown_msg", 1))),
                               gcs.events.SummaryEvent(None, 0, 0, 0, 0, 0)],
-    PlanEvent: [_plan(), _plan("sys:1@1700000000.5")],
+    PlanEvent: [_plan(), _plan("sys:1@1700000000.5"),
+                dataclasses.replace(_plan(), intruders=("icao:ABC123", "sys:1@B"), intents=("sys:1@B",))],
 }
 
 

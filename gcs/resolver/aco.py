@@ -59,7 +59,13 @@ from gcs.resolver.model import (
     ResolverParams,
     UavPlan,
 )
-from gcs.resolver.separation import move_min_distances, pair_columns, pair_min_distances, segment_min_distance
+from gcs.resolver.separation import (
+    move_min_distances,
+    pair_columns,
+    pair_min_distances,
+    piece_min_distances,
+    segment_min_distance,
+)
 from gcs.resolver.sequential import replan, sequential_plans
 from gcs.resolver.work import WorkMeter
 
@@ -431,12 +437,22 @@ def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solu
     move = advance(geom.subset(group), state, np.ascontiguousarray(every))  # row c: manoeuvre c
     p0, v, t = move.start.pos_m.T, move.vel_mps.T, move.t_end_s.T  # (s, K)
     others = np.flatnonzero(active & ~near)
-    fixed_pos = np.concatenate([pos[others], geom.intruder_start_m + geom.intruder_velocity_mps * (k * geom.step_s)])
-    fixed_vel = np.concatenate([base.vel_mps[0, k, others], geom.intruder_velocity_mps])
-    fixed_t = np.concatenate([base.t_end_s[0, k, others], np.full(geom.intruder_start_m.shape, geom.step_s)])
-    unary: BoolArray = np.asarray((segment_min_distance(p0[..., None] - fixed_pos, v[..., None] - fixed_vel,
-                                                        np.minimum(t[..., None], fixed_t)) > sep).all(axis=-1),
-                                  dtype=bool)  # (s, K)
+    unary: BoolArray
+    if geom.intruder_pieces is None:
+        fixed_pos = np.concatenate([pos[others], geom.intruder_start_m + geom.intruder_velocity_mps * (k * geom.step_s)])
+        fixed_vel = np.concatenate([base.vel_mps[0, k, others], geom.intruder_velocity_mps])
+        fixed_t = np.concatenate([base.t_end_s[0, k, others], np.full(geom.intruder_start_m.shape, geom.step_s)])
+        unary = np.asarray((segment_min_distance(p0[..., None] - fixed_pos, v[..., None] - fixed_vel,
+                                                 np.minimum(t[..., None], fixed_t)) > sep).all(axis=-1),
+                           dtype=bool)  # (s, K)
+    else:  # an intruder's velocity may change inside the step: its pieces, each from its own start
+        i_pos, i_vel, i_from, i_to = geom.intruder_pieces.at_step(k)
+        fixed_pos = np.concatenate([pos[others], i_pos])
+        fixed_vel = np.concatenate([base.vel_mps[0, k, others], i_vel])
+        fixed_from = np.concatenate([np.zeros(others.size), i_from])
+        fixed_t = np.concatenate([base.t_end_s[0, k, others], i_to])
+        unary = np.asarray(piece_min_distances(p0[..., None], v[..., None], t[..., None], fixed_pos, fixed_vel,
+                                               fixed_from, fixed_t) > sep, dtype=bool)  # (s, K)
     compat: BoolArray = np.asarray(segment_min_distance(
         p0[:, None, :, None] - p0[None, :, None, :], v[:, None, :, None] - v[None, :, None, :],
         np.minimum(t[:, None, :, None], t[None, :, None, :])) > sep, dtype=bool)  # (s, s, K, K)

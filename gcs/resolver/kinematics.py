@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Problem
+from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Intruder, Problem
 
 SEPARATION_MARGIN_M = 1e-6  # against rounding: a plan must clear separation_m by 1 um to count as conflict-free
 
@@ -66,6 +66,10 @@ class Geometry:
     separation_m: float  # the problem's, plus SEPARATION_MARGIN_M: what every check must exceed
     pair_a: IntArray  # (n (n - 1) / 2,) the UAV pairs i < j, np.triu_indices order
     pair_b: IntArray
+    # Intruders on a piecewise-linear path (any with legs): every intruder's straight pieces within each
+    # step; None when all fly at constant velocity (then intruder_start_m + intruder_velocity_mps * t is
+    # exact, and the separation code takes its constant-velocity path, unchanged).
+    intruder_pieces: IntruderPieces | None = None
 
     @classmethod
     def from_problem(cls, problem: Problem) -> Geometry:
@@ -94,6 +98,8 @@ class Geometry:
             separation_m=p.separation_m + SEPARATION_MARGIN_M,
             pair_a=pair_a,
             pair_b=pair_b,
+            intruder_pieces=IntruderPieces.of(problem.intruders, p.steps, p.step_s)
+            if any(x.legs for x in problem.intruders) else None,
         )
 
     def subset(self, uavs: IntArray) -> Geometry:
@@ -123,6 +129,57 @@ class Geometry:
         if self.uniform_speed_mps is not None:  # no limit tells the UAVs apart: one (K,) lookup, as fast as ever
             return np.asarray(self.uniform_speed_mps[choice], dtype=float)
         return np.asarray(self.speed_mps[np.arange(self.n), choice], dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class IntruderPieces:
+    """Each intruder's path within each step, as straight pieces, (steps, q, J) arrays.
+
+    Piece ``j`` of intruder ``x`` in step ``k`` is flown from ``t_from_s`` to ``t_to_s``
+    (seconds after the step's start, within ``[0, step_s]``), from ``pos_m`` (its position
+    at ``t_from_s``) at ``vel_mps``.  Where an intruder's velocity changes inside a step,
+    that step's segment is split there (nothing is sampled).  ``J`` is the most pieces any
+    intruder has in any step; an intruder with fewer repeats its last piece (the same
+    minimum again).
+    """
+
+    pos_m: ComplexArray
+    vel_mps: ComplexArray
+    t_from_s: FloatArray
+    t_to_s: FloatArray
+
+    @classmethod
+    def of(cls, intruders: tuple[Intruder, ...], steps: int, step_s: float) -> IntruderPieces:
+        rows: list[list[list[tuple[complex, complex, float, float]]]] = []
+        for x in intruders:
+            marks = x.breakpoints()
+            per_step = []
+            for k in range(steps):
+                lo, hi = k * step_s, (k + 1) * step_s
+                pieces = []
+                for i, (t, (px, py), (vx, vy)) in enumerate(marks):
+                    end = marks[i + 1][0] if i + 1 < len(marks) else np.inf
+                    a, b = max(t, lo), min(end, hi)
+                    if b > a:  # the breakpoints partition time: every step gets at least one piece
+                        v = complex(vx, vy)
+                        # a constant-velocity intruder's piece is exactly the old start + v * k * step_s
+                        pieces.append((complex(px, py) + v * (a - t), v, a - lo, b - lo))
+                per_step.append(pieces)
+            rows.append(per_step)
+        width = max((len(p) for r in rows for p in r), default=1)
+        shape = (steps, len(intruders), width)
+        pos_m, vel_mps = np.zeros(shape, dtype=complex), np.zeros(shape, dtype=complex)
+        t_from, t_to = np.zeros(shape), np.zeros(shape)
+        for q, per_step in enumerate(rows):
+            for k, pieces in enumerate(per_step):
+                padded = pieces + [pieces[-1]] * (width - len(pieces))
+                for j, (p0, v0, a0, b0) in enumerate(padded):
+                    pos_m[k, q, j], vel_mps[k, q, j], t_from[k, q, j], t_to[k, q, j] = p0, v0, a0, b0
+        return cls(pos_m, vel_mps, t_from, t_to)
+
+    def at_step(self, k: int) -> tuple[ComplexArray, ComplexArray, FloatArray, FloatArray]:
+        """Step ``k``'s pieces, flattened intruder-major: ``(q * J,)`` start, velocity, from, to."""
+        return (self.pos_m[k].ravel(), self.vel_mps[k].ravel(), self.t_from_s[k].ravel(), self.t_to_s[k].ravel())
 
 
 def _uniform(table: FloatArray) -> FloatArray | None:

@@ -141,13 +141,49 @@ class UavState:
         return allowed or (float(limit),)
 
 
+Leg = tuple[float, Vec2]  # (t_s after the problem's t0, the velocity flown from then on)
+
+
 @dataclass(frozen=True)
 class Intruder:
-    """Non-cooperative traffic: not planned, flies on at constant ``velocity_mps`` (vx east, vy north)."""
+    """Traffic we do not plan but keep clear of: at ``start_m`` at the problem's t0, flying
+    ``velocity_mps`` (vx east, vy north).
+
+    Without ``legs`` it flies on at that constant velocity (the default: non-cooperative
+    traffic).  With ``legs`` its path is piecewise linear: each leg ``(t_s, velocity)``
+    is the velocity it flies from ``t_s`` seconds after t0 until the next leg (the last
+    leg for ever); ``velocity_mps`` is flown from t0 to the first leg.  That is, for
+    example, another station's vehicle flying its published plan (:mod:`gcs.intents`).
+    Leg times are finite, > 0 and strictly increasing; a bad leg raises ``ValueError``.
+    """
 
     id: str
     start_m: Vec2
     velocity_mps: Vec2
+    legs: tuple[Leg, ...] = ()
+
+    def __post_init__(self) -> None:
+        last = 0.0
+        for i, leg in enumerate(self.legs):
+            t, v = leg
+            if not (math.isfinite(t) and t > last and len(v) == 2 and all(math.isfinite(c) for c in v)):
+                raise ValueError(f"intruder {self.id!r}: legs[{i}] = {leg!r}: needs a finite time after "
+                                 f"{last!r} s (times > 0, increasing) and a finite (vx, vy)")
+            last = t
+
+    def breakpoints(self) -> tuple[tuple[float, Vec2, Vec2], ...]:
+        """``(t_s, position, velocity)`` at t0 and at each leg: the path is linear between them."""
+        out = [(0.0, (float(self.start_m[0]), float(self.start_m[1])),
+                (float(self.velocity_mps[0]), float(self.velocity_mps[1])))]
+        for t, v in self.legs:
+            t0, (x, y), (vx, vy) = out[-1]
+            out.append((float(t), (x + vx * (t - t0), y + vy * (t - t0)), (float(v[0]), float(v[1]))))
+        return tuple(out)
+
+    def position_at(self, t_s: float) -> Vec2:
+        """Where it is ``t_s`` (>= 0) seconds after t0."""
+        t0, (x, y), (vx, vy) = next(b for b in reversed(self.breakpoints()) if b[0] <= t_s or b[0] == 0.0)
+        return x + vx * (t_s - t0), y + vy * (t_s - t0)
 
 
 @dataclass(frozen=True)

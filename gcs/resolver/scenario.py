@@ -21,6 +21,9 @@ counter-clockwise from +x/east)::
     id = "X1"
     start_m = [0.0, 3000.0]
     velocity_mps = [12.0, 6.0]
+    legs = [{ t_s = 600.0, velocity_mps = [0.0, 13.0] }]
+                            # optional: a piecewise-linear path (e.g. another station's published
+                            # plan): from t_s (s after t0, > 0, increasing) it flies that velocity
 
 Strict: an unknown key, a missing field, a wrong type, a duplicate id or a goal equal
 to its start raise :class:`~gcs.errors.ScenarioError` naming the key (and the id).
@@ -41,7 +44,8 @@ from gcs.resolver.model import Intruder, Problem, ResolverParams, UavState, Vec2
 
 _UAV_KEYS = {"id": True, "start_m": True, "goal_m": True, "speed_mps": True, "heading_deg": False, "priority": False,
              "max_speed_mps": False}
-_INTRUDER_KEYS = {"id": True, "start_m": True, "velocity_mps": True}
+_INTRUDER_KEYS = {"id": True, "start_m": True, "velocity_mps": True, "legs": False}
+_LEG_KEYS = {"t_s": True, "velocity_mps": True}
 
 
 def _is_number(value: Any) -> bool:
@@ -134,7 +138,17 @@ def _intruder(source: str, index: int, table: Any) -> Intruder:
     if isinstance(table, Mapping) and isinstance(table.get("id"), str):
         where = f"intruder {table['id']!r}"
     r = _Reader(source, where, table, _INTRUDER_KEYS)
-    return Intruder(r.text("id"), r.point("start_m"), r.point("velocity_mps"))
+    raw = r.table.get("legs", [])
+    if not isinstance(raw, list):
+        r.fail("legs", f"expected a list of {{t_s, velocity_mps}} tables, got {raw!r}")
+    legs: list[tuple[float, Vec2]] = []
+    for i, leg in enumerate(raw):
+        lr = _Reader(source, f"{where}.legs[{i}]", leg, _LEG_KEYS)
+        t = lr.number("t_s")
+        if t <= (legs[-1][0] if legs else 0.0):
+            lr.fail("t_s", f"must be > 0 and after the previous leg's, got {t!r}")
+        legs.append((t, lr.point("velocity_mps")))
+    return Intruder(r.text("id"), r.point("start_m"), r.point("velocity_mps"), tuple(legs))
 
 
 def _array(source: str, doc: Mapping[str, Any], key: str) -> list[Any]:

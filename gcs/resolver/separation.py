@@ -7,6 +7,13 @@ segment ends (after a UAV has arrived it has left the airspace and is no longer
 separated).  The minimum distance over that interval is found in closed form: the
 time of closest approach clamped to ``[0, T]``.  Nothing is sampled.
 
+An intruder with a piecewise-linear path (``Intruder.legs``: e.g. another station's
+vehicle flying its published plan) may change velocity inside a step: that step's
+segment is then split where it does (:class:`~gcs.resolver.kinematics.IntruderPieces`),
+each piece is one linear relative motion, and the step's minimum is the least of the
+pieces' closest approaches (:func:`piece_min_distances`).  Still nothing is sampled.
+When no intruder has legs, the constant-velocity code runs as it always did.
+
 Pairs checked: every UAV-UAV pair and every UAV-intruder pair (intruders among
 themselves are not ours to separate).  Points and velocities are complex
 ``x + 1j * y`` (see :mod:`gcs.resolver.kinematics`).
@@ -36,6 +43,23 @@ def segment_min_distance(rel_pos_m: ComplexArray, rel_vel_mps: ComplexArray, t_e
     return d
 
 
+def piece_min_distances(pos_m: ComplexArray, vel_mps: ComplexArray, t_end_s: FloatArray,
+                        piece_pos_m: ComplexArray, piece_vel_mps: ComplexArray, piece_from_s: FloatArray,
+                        piece_to_s: FloatArray) -> FloatArray:
+    """The least distance between segments ``pos + vel t`` (``t`` in ``[0, t_end]``) and an obstacle's
+    pieces, the last axis (J): piece ``j`` is at ``piece_pos`` at ``piece_from`` and flies
+    ``piece_vel`` until ``piece_to``.  Everything broadcasts; the result drops the last axis.
+
+    Each piece's overlap with ``[0, t_end]`` is one linear relative motion, measured exactly by
+    :func:`segment_min_distance`; a piece that starts after the segment has ended does not count.
+    """
+    dur = np.minimum(t_end_s, piece_to_s) - piece_from_s
+    d = segment_min_distance(pos_m + vel_mps * piece_from_s - piece_pos_m, vel_mps - piece_vel_mps,
+                             np.maximum(dur, 0.0))
+    out: FloatArray = np.where(dur >= 0.0, d, np.inf).min(axis=-1, initial=np.inf)
+    return out
+
+
 def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArray, t_end_s: FloatArray,
                        present: BoolArray, step: int, columns: IntArray | None = None) -> FloatArray:
     """Minimum distance of every pair during step ``step``, (R, P); ``inf`` for a pair not both present.
@@ -54,6 +78,20 @@ def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArra
     d = np.where(present[:, ia] & present[:, ib], d, np.inf)
     if q == 0:
         return d
+    pieces = geom.intruder_pieces
+    if pieces is not None:  # some intruder on a piecewise-linear path: its pieces within this step
+        p_pos, p_vel = pieces.pos_m[step], pieces.vel_mps[step]  # (q, J)
+        p_from, p_to = pieces.t_from_s[step], pieces.t_to_s[step]
+        if columns is None:
+            d_x = piece_min_distances(pos_m[:, :, None, None], vel_mps[:, :, None, None], t_end_s[:, :, None, None],
+                                      p_pos, p_vel, p_from, p_to)  # (R, n, q)
+            d_x = np.where(present[:, :, None], d_x, np.inf).reshape(pos_m.shape[0], -1)
+        else:
+            i, j = ux // q, ux % q
+            d_x = piece_min_distances(pos_m[:, i, None], vel_mps[:, i, None], t_end_s[:, i, None],
+                                      p_pos[j], p_vel[j], p_from[j], p_to[j])
+            d_x = np.where(present[:, i], d_x, np.inf)
+        return np.concatenate([d, d_x], axis=1)
     intr_pos = geom.intruder_start_m + geom.intruder_velocity_mps * (step * geom.step_s)  # (q,)
     if columns is None:
         d_x = segment_min_distance(pos_m[:, :, None] - intr_pos, vel_mps[:, :, None] - geom.intruder_velocity_mps,
@@ -113,6 +151,12 @@ def flying_on_min_separation(problem: Problem) -> float:
     heading and speed for the whole horizon, goals ignored; intruders as always."""
     geom = Geometry.from_problem(problem)
     vel = np.array([u.speed_mps for u in problem.uavs]) * np.exp(1j * geom.heading0_rad)
+    present = np.ones((1, geom.n), dtype=bool)
+    if geom.intruder_pieces is not None:  # step by step: an intruder's pieces are per step
+        rows = [pair_min_distances(geom, (geom.start_m + vel * (k * geom.step_s))[None], vel[None],
+                                   np.full((1, geom.n), geom.step_s), present, k) for k in range(geom.steps)]
+        d = np.concatenate(rows, axis=1)
+        return float(d.min()) if d.size else float("inf")
     horizon = np.full((1, geom.n), problem.params.horizon_s)
-    d = pair_min_distances(geom, geom.start_m[None], vel[None], horizon, np.ones((1, geom.n), dtype=bool), 0)
+    d = pair_min_distances(geom, geom.start_m[None], vel[None], horizon, present, 0)
     return float(d.min()) if d.size else float("inf")

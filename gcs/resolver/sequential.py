@@ -25,7 +25,7 @@ import numpy as np
 
 from gcs.resolver.kinematics import Geometry, State, advance
 from gcs.resolver.model import ComplexArray, FloatArray, IntArray
-from gcs.resolver.separation import segment_min_distance
+from gcs.resolver.separation import piece_min_distances, segment_min_distance
 
 _KEY_RANGE = 1 << 20  # cell indices and turn counts are packed into one int64 key
 
@@ -56,18 +56,32 @@ class _Layer:
         return cls(row, col, pos[row], vel[row, col], t_end[row, col])
 
 
-def _obstacles(geom: Geometry, routes: list[_Route]) -> tuple[ComplexArray, ComplexArray, FloatArray]:
-    """(steps, m) segment starts, velocities and durations of the intruders and the routes planned so far."""
+def _obstacles(geom: Geometry,
+               routes: list[_Route]) -> tuple[ComplexArray, ComplexArray, FloatArray, FloatArray | None]:
+    """(steps, m) segment starts, velocities, ends and starts (s into the step) of the intruders and the
+    routes planned so far.  The starts are None when every segment starts with its step (no intruder
+    on a piecewise-linear path); otherwise each intruder contributes its pieces within the step."""
     k = np.arange(geom.steps)[:, None]
     q = geom.intruder_start_m.shape[0]
-    pos = [geom.intruder_start_m[None, :] + geom.intruder_velocity_mps[None, :] * (k * geom.step_s)]
-    vel = [np.broadcast_to(geom.intruder_velocity_mps, (geom.steps, q))]
-    t_end = [np.full((geom.steps, q), geom.step_s)]
+    pieces = geom.intruder_pieces
+    if pieces is None:
+        pos = [geom.intruder_start_m[None, :] + geom.intruder_velocity_mps[None, :] * (k * geom.step_s)]
+        vel = [np.broadcast_to(geom.intruder_velocity_mps, (geom.steps, q))]
+        t_end = [np.full((geom.steps, q), geom.step_s)]
+        t_from: list[FloatArray] | None = None
+    else:
+        pos = [pieces.pos_m.reshape(geom.steps, -1)]
+        vel = [pieces.vel_mps.reshape(geom.steps, -1)]
+        t_end = [pieces.t_to_s.reshape(geom.steps, -1)]
+        t_from = [pieces.t_from_s.reshape(geom.steps, -1)]
     for r in routes:
         pos.append(r.pos_m[:, None])
         vel.append(r.vel_mps[:, None])
         t_end.append(r.t_end_s[:, None])
-    return np.concatenate(pos, axis=1), np.concatenate(vel, axis=1), np.concatenate(t_end, axis=1)
+        if t_from is not None:
+            t_from.append(np.zeros((geom.steps, 1)))
+    return (np.concatenate(pos, axis=1), np.concatenate(vel, axis=1), np.concatenate(t_end, axis=1),
+            None if t_from is None else np.concatenate(t_from, axis=1))
 
 
 def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.random.Generator) -> _Route | None:
@@ -75,7 +89,7 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
 
     After an arrival its segments have ``t_end`` 0 (gone from the airspace).
     """
-    obs_pos, obs_vel, obs_t = _obstacles(geom, routes)
+    obs_pos, obs_vel, obs_t, obs_from = _obstacles(geom, routes)
     goal, k_count = geom.goal_m[uav], geom.k
     speed = geom.speed_mps[uav]  # (K,) this UAV's options, within its limit
     reach = speed * geom.step_s
@@ -92,10 +106,16 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
         heading = np.where(capture, np.angle(to_goal), hdg[:, None] + geom.turn_rad)
         vel: ComplexArray = np.asarray(speed * np.exp(1j * heading), dtype=complex)
         t_end = np.where(capture, dist / speed, geom.step_s)
-        live = obs_t[k] > 0
-        d = segment_min_distance(pos[:, None, None] - obs_pos[k, live], vel[..., None] - obs_vel[k, live],
-                                 np.minimum(t_end[..., None], obs_t[k, live]))
-        ok = np.asarray((d > geom.separation_m).all(axis=-1), dtype=bool)
+        if obs_from is None:
+            live = obs_t[k] > 0
+            d = segment_min_distance(pos[:, None, None] - obs_pos[k, live], vel[..., None] - obs_vel[k, live],
+                                     np.minimum(t_end[..., None], obs_t[k, live]))
+            ok = np.asarray((d > geom.separation_m).all(axis=-1), dtype=bool)
+        else:  # obstacle segments that start inside the step (an intruder's velocity changes there)
+            live = obs_t[k] > obs_from[k]
+            d = piece_min_distances(pos[:, None, None], vel[..., None], t_end[..., None], obs_pos[k, live],
+                                    obs_vel[k, live], obs_from[k, live], obs_t[k, live])
+            ok = np.asarray(d > geom.separation_m, dtype=bool)
         arrive = np.flatnonzero((capture & ok).ravel())
         if arrive.size:
             history.append(_Layer.of(arrive[:1] // k_count, arrive[:1] % k_count, pos, vel, t_end))

@@ -1,0 +1,185 @@
+"""Intent: another station's published plan changes how the planner models its vehicle.
+
+The monitor ingests :class:`~gcs.model.IntentReport` into its :class:`~gcs.intents.IntentBook`;
+the :class:`~gcs.resolution.ResolutionHandler` then keeps clear of that vehicle along the
+plan's path.  The plans are judged by the independent referee (``tests/resolver_check.py``)
+against the vehicle's TRUE path, written here from the intent by hand.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from jsonschema import Draft202012Validator
+from resolver_check import check_plan
+
+from gcs.config import load_config
+from gcs.counters import Counters
+from gcs.intents import IntentBook, intent_intruder
+from gcs.lifecycle import ActiveConflict, Prediction
+from gcs.model import IntentReport
+from gcs.monitor import Monitor
+from gcs.resolution import PlanEvent, ResolutionHandler
+from gcs.tracks import TrackSnapshot
+from tests.test_event_schema import SCHEMA
+
+T0 = 1_700_000_100.0  # the cycle (UNIX s)
+CONFIG = """
+[detection]
+horizontal_separation_m = 500.0
+vertical_separation_m = 30.0
+[fleet]
+sysids = [1]
+[zenoh]
+station = "A"
+[resolver]
+steps = 20
+step_s = 60.0
+separation_m = 1000.0
+"""
+
+# Our sys:1 flies east along y = 0 to (15 km, 0).  Station B's sys:1 ("sys:1@B") flies east 4 km south;
+# B's plan (step 60 s, started 30 s ago) has it turn north 330 s from now, mid-step for us, and cross our
+# lane at t0 + 730 s, where our vehicle flying straight at 15 m/s then is.  At constant velocity it never
+# comes near.
+OURS, THEIRS = "sys:1", "sys:1@B"
+THEIR_PLAN = IntentReport(THEIRS, T0 - 1.0, "B", "sys:1@1700000069.000", T0 - 30.0, 60.0,
+                          (0.0,) * 6 + (90.0,) * 14, (10.0,) * 20)
+TRUE_PATH = """
+[[intruder]]
+id = "sys:1@B"
+start_m = [7650.0, -4000.0]
+velocity_mps = [10.0, 0.0]
+legs = [{ t_s = 330.0, velocity_mps = [0.0, 10.0] }, { t_s = 1170.0, velocity_mps = [10.0, 0.0] }]
+"""  # B's plan ends at t0 + 1170 s: from then on the track's own velocity
+
+
+def _snapshot() -> TrackSnapshot:
+    ids = (OURS, THEIRS)
+    pos = np.array([[0.0, 0.0], [7650.0, -4000.0]])
+    vel = np.array([[15.0, 0.0], [10.0, 0.0]])
+    zero = np.zeros(2)
+    return TrackSnapshot(T0, ids, pos, np.full(2, 100.0), vel, zero, zero, ())
+
+
+def _conflict() -> ActiveConflict:
+    return ActiveConflict(OURS, THEIRS, T0, 3, True, Prediction(700.0, 760.0, 730.0, 0.0), T0, 700.0, 0.0)
+
+
+def _plan(handler: ResolutionHandler) -> PlanEvent:
+    c = _conflict()
+    (ev,) = handler.on_confirmed(T0, [c], [c], _snapshot(), {OURS: (15_000.0, 0.0)})
+    assert isinstance(ev, PlanEvent)
+    return ev
+
+
+def _truth(resolver_steps: int = 20) -> str:
+    return (f"[resolver]\nsteps = {resolver_steps}\nstep_s = 60.0\nseparation_m = 1000.0\n\n"
+            '[[uav]]\nid = "sys:1"\nstart_m = [0.0, 0.0]\ngoal_m = [15000.0, 0.0]\nspeed_mps = 15.0\n'
+            f"heading_deg = 0.0\n{TRUE_PATH}")
+
+
+def _setup() -> tuple[Monitor, ResolutionHandler, Counters]:
+    config = load_config(CONFIG)
+    counters = Counters()
+    handler = ResolutionHandler(config)
+    return Monitor(config, counters, handler), handler, counters
+
+
+def test_an_ingested_intent_changes_the_plans_intruder_model() -> None:
+    monitor, handler, counters = _setup()
+    blind = _plan(handler)
+    assert blind.intruders == (THEIRS,) and blind.intents == ()
+    assert "intents" not in blind.to_dict()  # the event's form is as before when no intent is used
+    assert blind.models[0].legs == ()
+    # without the intent the plan is straight, and cuts across B's vehicle's real path
+    claims = {k: v for k, v in blind.plan.to_dict().items() if k not in ("feasible", "min_separation_m")}
+    verdict = check_plan(_truth(), claims)  # (its own claims were about the constant-velocity model)
+    assert not verdict.problems and not verdict.conflict_free
+
+    monitor.ingest(THEIR_PLAN)
+    assert len(monitor.intents) == 1
+    aware = _plan(handler)
+    assert aware.intruders == (THEIRS,) and aware.intents == (THEIRS,)
+    assert aware.to_dict()["intents"] == [THEIRS]
+    model = aware.models[0]
+    assert model.start_m == (7650.0, -4000.0)  # the track's position at the problem's t0
+    assert model.velocity_mps == pytest.approx((10.0, 0.0))
+    assert [t for t, _ in model.legs] == pytest.approx([330.0, 1170.0])  # steps at one heading merge
+    assert model.legs[0][1] == pytest.approx((0.0, 10.0), abs=1e-12)
+    assert model.legs[1][1] == (10.0, 0.0)  # after B's plan: the track's own velocity
+    assert aware.plan.feasible
+    verdict = check_plan(_truth(), aware.plan.to_dict())
+    assert not verdict.problems, verdict.problems
+    assert verdict.conflict_free  # the referee, against the true path, in continuous time
+    assert counters.total() == 0
+
+
+def test_the_plan_event_with_intents_validates() -> None:
+    monitor, handler, _ = _setup()
+    monitor.ingest(THEIR_PLAN)
+    body = _plan(handler).to_dict()
+    assert not list(Draft202012Validator(SCHEMA).iter_errors(body))
+    bad = body | {"intents": "sys:1@B"}
+    assert list(Draft202012Validator(SCHEMA).iter_errors(bad))
+
+
+def test_intents_for_our_own_fleet_are_ignored() -> None:
+    monitor, handler, counters = _setup()
+    # station B claims to know where OUR sys:1 is going: not taken
+    monitor.ingest(IntentReport(OURS, T0 - 1.0, "B", "x", T0 - 30.0, 60.0, (90.0,) * 20, (10.0,) * 20))
+    # and our own station's plans coming back over the network are not intents either
+    monitor.ingest(IntentReport("sys:1@A", T0 - 1.0, "A", "x", T0 - 30.0, 60.0, (90.0,) * 20, (10.0,) * 20))
+    assert len(monitor.intents) == 0
+    assert counters["intent_own_fleet"] == 2
+    assert _plan(handler).intents == ()
+
+
+def test_withdrawn_and_ended_intents_are_gone() -> None:
+    monitor, handler, _ = _setup()
+    monitor.ingest(THEIR_PLAN)
+    monitor.ingest(IntentReport(THEIRS, T0 - 0.5, "B", THEIR_PLAN.plan_id, T0 - 0.5, 0.0, (), ()))  # withdrawn
+    assert len(monitor.intents) == 0
+    assert _plan(handler).intents == ()
+    monitor.ingest(THEIR_PLAN)  # older than the withdrawal: stale, not taken
+    assert len(monitor.intents) == 0
+    book = monitor.intents
+    later = IntentReport(THEIRS, T0, "B", "p", T0 - 30.0, 60.0, (0.0, 90.0), (10.0, 10.0))
+    assert book.ingest(later)
+    assert THEIRS in book.live(T0 + 89.0)
+    assert book.live(T0 + 90.0) == {}  # its last step ended: expired
+    assert len(book) == 0
+
+
+@pytest.mark.parametrize(("report", "why"), [
+    (IntentReport(THEIRS, T0, "B", "p", T0, 60.0, (0.0, 1.0), (10.0,)), "headings but"),
+    (IntentReport(THEIRS, T0, "B", "p", T0, 0.0, (0.0,), (10.0,)), "step_s"),
+    (IntentReport(THEIRS, T0, "B", "p", T0, 60.0, (math.nan,), (10.0,)), "heading_deg"),
+    (IntentReport(THEIRS, T0, "B", "p", T0, 60.0, (0.0,), (1e6,)), "speed_mps"),
+    (IntentReport(THEIRS, T0, "B", "p", math.inf, 60.0, (0.0,), (10.0,)), "start_s"),
+    (IntentReport("sys:1@C", T0, "B", "p", T0, 60.0, (0.0,), (10.0,)), "its own vehicles"),
+    (IntentReport("icao:ABC123", T0, "B", "p", T0, 60.0, (0.0,), (10.0,)), "its own vehicles"),
+])
+def test_bad_intents_are_counted_and_ignored(report: IntentReport, why: str, caplog: pytest.LogCaptureFixture) -> None:
+    counters = Counters()
+    book = IntentBook({OURS}, "A", counters)
+    assert not book.ingest(report)
+    assert len(book) == 0 and counters["intent_bad"] == 1
+    assert why in caplog.text
+
+
+def test_intent_intruder_from_the_step_in_progress_to_the_tracks_own_velocity() -> None:
+    # B's plan: started 30 s ago, 3 steps of 60 s: east, north, west (speeds 10, 5, 10)
+    r = IntentReport(THEIRS, T0, "B", "p", T0 - 30.0, 60.0, (0.0, 90.0, 180.0), (10.0, 5.0, 10.0))
+    x = intent_intruder(THEIRS, (1.0, 2.0), (3.0, 4.0), T0, r, horizon_s=1000.0)
+    assert x.start_m == (1.0, 2.0) and x.velocity_mps == (10.0, 0.0)
+    assert [t for t, _ in x.legs] == [30.0, 90.0, 150.0]
+    assert [v for _, v in x.legs] == [pytest.approx((0.0, 5.0), abs=1e-12), pytest.approx((-10.0, 0.0), abs=1e-12),
+                                      (3.0, 4.0)]
+    assert x.position_at(200.0) == pytest.approx((1.0 + 300.0 - 600.0 + 150.0, 2.0 + 300.0 + 200.0))
+    # a plan that starts later: the track's velocity until then; legs beyond the horizon are dropped
+    late = IntentReport(THEIRS, T0, "B", "p", T0 + 100.0, 60.0, (90.0,) * 30, (10.0,) * 30)
+    y = intent_intruder(THEIRS, (0.0, 0.0), (3.0, 4.0), T0, late, horizon_s=1200.0)
+    assert y.velocity_mps == (3.0, 4.0) and [t for t, _ in y.legs] == [100.0]
