@@ -15,14 +15,16 @@ import pytest
 from jsonschema import Draft202012Validator
 from resolver_check import check_plan
 
+from gcs.closed_loop import ClosedLoop
 from gcs.config import load_config
 from gcs.counters import Counters
 from gcs.intents import IntentBook, intent_intruder
 from gcs.lifecycle import ActiveConflict, Prediction
-from gcs.model import IntentReport
+from gcs.model import HeartbeatReport, IntentReport
 from gcs.monitor import Monitor
 from gcs.resolution import PlanEvent, ResolutionHandler
 from gcs.tracks import TrackSnapshot
+from gcs.vehicles import VehicleRegistry
 from tests.test_event_schema import SCHEMA
 
 T0 = 1_700_000_100.0  # the cycle (UNIX s)
@@ -183,3 +185,58 @@ def test_intent_intruder_from_the_step_in_progress_to_the_tracks_own_velocity() 
     late = IntentReport(THEIRS, T0, "B", "p", T0 + 100.0, 60.0, (90.0,) * 30, (10.0,) * 30)
     y = intent_intruder(THEIRS, (0.0, 0.0), (3.0, 4.0), T0, late, horizon_s=1200.0)
     assert y.velocity_mps == (3.0, 4.0) and [t for t, _ in y.legs] == [100.0]
+
+
+def test_closed_loop_watches_a_vehicle_on_a_published_plan_along_that_plan() -> None:
+    """A foreign vehicle that turns as its station published is not 'off its course'; one that does
+    not turn is (it is then replanned around, as any intruder off its predicted course)."""
+    config = load_config("""
+[detection]
+horizontal_separation_m = 30.0
+lookahead_s = 40.0
+[fleet]
+sysids = [1]
+[zenoh]
+station = "A"
+[resolver]
+step_s = 6.0
+steps = 20
+speeds_mps = [2.5, 5.0, 7.5]
+separation_m = 36.0
+iterations = 60
+[resolution]
+lead_s = 2.0
+conformance_m = 8.0
+conformance_cycles = 2
+""")
+    reg = VehicleRegistry()
+    reg.ingest(HeartbeatReport(OURS, T0, 1, 1, 2, 3, 217, 0, 4, mode="AUTO", armed=True))
+    handler = ResolutionHandler(config)
+    loop = ClosedLoop(config, reg, handler)
+    # B's vehicle flies east 40 m south of our lane, its plan (started 3 s ago, 6 s steps) turns it north
+    # 9 s from now
+    intent = IntentReport(THEIRS, T0, "B", "p", T0 - 3.0, 6.0, (0.0, 0.0) + (90.0,) * 10, (5.0,) * 12)
+    assert handler.intents.ingest(intent)
+
+    def where(t: float, turns: bool) -> tuple[float, float]:
+        return (5.0 * t, -40.0) if t < 9.0 or not turns else (45.0, -40.0 + 5.0 * (t - 9.0))
+
+    def snap(t: float, turns: bool) -> TrackSnapshot:
+        ids = (OURS, THEIRS)
+        theirs = where(t, turns)
+        vel = (5.0, 0.0) if t < 9.0 or not turns else (0.0, 5.0)
+        arrays = [np.array([[-60.0 + 5.0 * t, 0.0], theirs]), np.full(2, 100.0), np.array([[5.0, 0.0], vel]),
+                  np.zeros(2), np.zeros(2)]
+        return TrackSnapshot(T0 + t, ids, *arrays, ())
+
+    c = ActiveConflict(OURS, THEIRS, T0 - 2, 3, True, Prediction(5.0, 20.0, 12.0, 0.0), T0, T0 + 5.0, 0.0)
+    events, _ = loop.on_cycle(T0, [c], [c], snap(0.0, True), {OURS: (150.0, 0.0)})
+    (ev,) = [e for e in events if isinstance(e, PlanEvent)]
+    assert ev.intents == (THEIRS,) and ev.to_dict()["intents"] == [THEIRS]
+    plan = loop.plans[ev.plan_id]
+    for turns, deviates in ((True, False), (False, True)):
+        replan: dict[str, str] = {}
+        plan.intruder_off.clear()
+        for t in np.arange(1.0, 30.0, 1.0):
+            loop._watch_intruders(plan, T0 + t, snap(float(t), turns), replan)
+        assert (replan.get(plan.id) == "intruder_deviation") is deviates
