@@ -14,6 +14,8 @@ run's clock, into reports for the monitor:
 * a plan on ``gcs/B/plans/<cluster>`` becomes one :class:`~gcs.model.IntentReport` per uav;
   a deleted plan key, a plan superseded by a newer one of B sharing a member, or a plan whose
   last step has ended gives an ``IntentReport`` with an empty ``heading_deg`` (no plan any more).
+  A plan is put once, when it is made: at start the subscriber also queries the stations'
+  snapshots (``gcs/*/snapshot``) for the plans they are flying already.
 
 Every payload is checked (encoding ``application/json;gcs/1``, a JSON object, the event kind,
 the required fields, finite numbers in sane ranges, the key's station and id matching the
@@ -36,7 +38,7 @@ from typing import Any
 import zenoh
 
 from adapters.output import Consumer
-from adapters.zenoh_session import ENCODING, ZenohError, open_session
+from adapters.zenoh_session import ENCODING, SCHEMA_VERSION, ZenohError, open_session
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
 from gcs.geodesy import EARTH_MEAN_RADIUS_M
@@ -49,6 +51,7 @@ BAD_PAYLOAD = "zenoh_bad_payload"
 DROPPED = "zenoh_shared_dropped"
 TRACKS_KEY = "gcs/*/tracks/*"
 PLANS_KEY = "gcs/*/plans/*"
+SNAPSHOT_KEY = "gcs/*/snapshot"
 
 MAX_ALT_M = 20_000.0  # |altitude MSL| below this
 MAX_SPEED_MPS = 350.0  # horizontal speed, each velocity component and vertical speed below this
@@ -104,6 +107,7 @@ class SharedPlan:
     start_s: float
     step_s: float
     uavs: tuple[UavIntent, ...] | None
+    from_snapshot: bool = False  # an active plan of the station's snapshot, read at start
 
     @property
     def end_s(self) -> float:
@@ -227,7 +231,8 @@ def parse_track(station: str, key: str, track_key: str, obj: dict[str, Any], tim
         alt_kind=AltitudeKind(alt_kind))
 
 
-def parse_plan(station: str, key: str, cluster_key: str, obj: dict[str, Any] | None) -> SharedPlan:
+def parse_plan(station: str, key: str, cluster_key: str, obj: dict[str, Any] | None, *,
+               from_snapshot: bool = False) -> SharedPlan:
     """A validated plan (``obj`` None: the key was deleted)."""
     cluster = tuple(cluster_key.split("+"))
     if not all(valid_vehicle_id(t) for t in cluster):
@@ -267,7 +272,7 @@ def parse_plan(station: str, key: str, cluster_key: str, obj: dict[str, Any] | N
         out.append(UavIntent(uid, heading, speed))
     if len({u.track for u in out}) != len(out):
         raise BadSampleError("a uav is twice in the plan")
-    return SharedPlan(station, key, cluster, time_s, plan_id, start_s, step_s, tuple(out))
+    return SharedPlan(station, key, cluster, time_s, plan_id, start_s, step_s, tuple(out), from_snapshot)
 
 
 def _back(t: SharedTrack) -> tuple[float, float, float, float]:
@@ -297,7 +302,8 @@ class ZenohSubscriber(Consumer):
     """
 
     def __init__(self, cfg: ZenohConfig, counters: Counters, *, timeout_s: float, max_queue: int = 10_000,
-                 max_payload_bytes: int = 1 << 20, max_stations: int = 64, retry_s: float = 1.0) -> None:
+                 max_payload_bytes: int = 1 << 20, max_stations: int = 64, retry_s: float = 1.0,
+                 snapshot_timeout_s: float = 3.0) -> None:
         self.cfg = cfg
         self.counters = counters
         self.station = cfg.station
@@ -306,6 +312,7 @@ class ZenohSubscriber(Consumer):
         self.max_payload_bytes = max_payload_bytes
         self.max_stations = max_stations
         self.retry_s = retry_s
+        self.snapshot_timeout_s = snapshot_timeout_s
         self._queue: deque[SharedTrack | SharedPlan] = deque()
         self._lock = threading.Lock()
         self._stations: set[str] = set()  # other stations seen (the callback's, under the lock)
@@ -350,6 +357,7 @@ class ZenohSubscriber(Consumer):
         try:
             for key in (TRACKS_KEY, PLANS_KEY):
                 subs.append(session.declare_subscriber(key, self._on_sample))
+            self._load_snapshots(session)
             self.connected.set()
             self._stop.wait()
         except Exception as exc:  # zenoh.ZError: counted, the run goes on without shared tracks
@@ -360,6 +368,54 @@ class ZenohSubscriber(Consumer):
                     sub.undeclare()
             finally:
                 session.close()
+
+    def _load_snapshots(self, session: zenoh.Session) -> None:
+        """The plans the other stations are flying already: the ``plans`` of their snapshots
+        (a plan is put once, when it is made; a station started later would not hear of it)."""
+        try:
+            replies = list(session.get(SNAPSHOT_KEY, timeout=self.snapshot_timeout_s))
+        except Exception as exc:  # zenoh.ZError: counted, the live plans still come
+            self.counters.problem("zenoh_subscribe_failed", f"Zenoh: querying {SNAPSHOT_KEY}: {exc}")
+            return
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            key = "?"
+            try:
+                key = str(reply.ok.key_expr)
+                self.offer_snapshot(key, reply.ok.payload.to_bytes(), str(reply.ok.encoding))
+            except Exception as exc:  # never raised: counted
+                self._bad(key, f"{type(exc).__name__}: {exc}")
+
+    def offer_snapshot(self, key: str, payload: bytes, encoding: str) -> int:
+        """Queue the active plans of another station's snapshot (``gcs/<station>/snapshot``); how many."""
+        parts = key.split("/")
+        if len(parts) != 3 or parts[0] != "gcs" or parts[2] != "snapshot" or not _STATION.fullmatch(parts[1]):
+            self._bad(key, "not a gcs/<station>/snapshot key")
+            return 0
+        station = parts[1]
+        if station == self.station:
+            return 0
+        plans: list[SharedPlan] = []
+        try:
+            obj = parse_payload(payload, encoding, self.max_payload_bytes)
+            if obj.get("schema") != SCHEMA_VERSION:
+                raise BadSampleError(f"snapshot schema {str(obj.get('schema'))[:20]!r}, not {SCHEMA_VERSION}")
+            if obj.get("station") != station:
+                raise BadSampleError(f"snapshot of station {str(obj.get('station'))[:80]!r} on {station!r}'s key")
+            items = obj.get("plans")
+            if not isinstance(items, list):
+                raise BadSampleError("snapshot 'plans' is not a list")
+            for d in items:
+                members = d.get("cluster") if isinstance(d, dict) else None
+                if not isinstance(members, list) or not all(isinstance(m, str) for m in members):
+                    raise BadSampleError("a snapshot plan without a cluster")
+                cluster = "+".join(members)
+                plans.append(parse_plan(station, f"gcs/{station}/plans/{cluster}", cluster, d, from_snapshot=True))
+        except BadSampleError as exc:
+            self._bad(key, str(exc))
+            return 0
+        return sum(self._enqueue(station, key, p) for p in plans)
 
     # -- the Zenoh thread: validate and enqueue only ------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -392,6 +448,9 @@ class ZenohSubscriber(Consumer):
         except BadSampleError as exc:
             self._bad(key, str(exc))
             return False
+        return self._enqueue(station, key, item)
+
+    def _enqueue(self, station: str, key: str, item: SharedTrack | SharedPlan) -> bool:
         with self._lock:
             if station not in self._stations:
                 if len(self._stations) >= self.max_stations:
@@ -466,11 +525,18 @@ class ZenohSubscriber(Consumer):
             gone = act or _Active(tuple(shared_track_id(t, p.station) for t in p.cluster), "", now_s)
             out.extend(self._withdraw(p.station, gone, now_s))
             return
-        if self._late(p.key, "plan time", p.time_s, now_s):
-            return
         members = tuple(shared_track_id(u.track, p.station) for u in p.uavs)
+        overlapping = [k for k, a in self._active.items()
+                       if k == key or (k[0] == p.station and set(a.members) & set(members))]
+        if p.from_snapshot:  # flying since before we started: may be old, but not from the future
+            if overlapping or p.end_s <= now_s:
+                return  # a live plan came first (it is newer), or it has been flown meanwhile
+            if self._late(p.key, "plan time", max(p.time_s, now_s), now_s):
+                return
+        elif self._late(p.key, "plan time", p.time_s, now_s):
+            return
         # a newer plan of that station sharing a vehicle supersedes the older (as the publisher's snapshot)
-        for k in [k for k, a in self._active.items() if k == key or (k[0] == p.station and set(a.members) & set(members))]:
+        for k in overlapping:
             out.extend(self._withdraw(p.station, self._active.pop(k), now_s, keep=frozenset(members)))
         if p.end_s <= now_s:  # already flown
             out.extend(IntentReport(tid, now_s, p.station, p.plan_id, p.start_s, p.step_s, (), ()) for tid in members)

@@ -4,6 +4,8 @@ processes where it matters."""
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import json
 import logging
 import math
@@ -19,8 +21,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from adapters.output import Consumer
-from adapters.runner import Pipeline
+from adapters.demo import SEED4_CONFIG, SEED4_TLOG
+from adapters.output import Consumer, JsonLinesSink
+from adapters.runner import Pipeline, replay
 from adapters.zenoh_session import ENCODING, open_session
 from adapters.zenoh_sub import BAD_PAYLOAD, ZenohSubscriber
 from gcs.config import ZenohConfig, load_config
@@ -175,6 +178,39 @@ def test_plans_become_intents_until_deleted_superseded_or_flown(net: Net) -> Non
     assert net.sub.counters[BAD_PAYLOAD] == 0
 
 
+def test_plans_already_flying_are_read_from_the_other_stations_snapshots(router: str) -> None:
+    """A plan is put once: a station started later learns of it from the snapshot queryable."""
+    now = time.time()
+    flying = plan(["sys:4"], now - 60.0, step_s=10.0, headings={"sys:4": [90.0] * 12}, plan_id="sys:4@1")
+    flown = plan(["sys:5"], now - 60.0, step_s=1.0, headings={"sys:5": [0.0] * 3})
+    snaps = {"B": {"schema": 1, "station": "B", "time": now, "tracks": [], "conflicts": [], "plans": [flying, flown],
+                   "commanded": []},
+             "C": {"schema": 1, "station": "D", "time": now, "tracks": [], "conflicts": [], "plans": [flying],
+                   "commanded": []}}  # answered on C's key: refused
+
+    def answer(station: str) -> Callable[[zenoh.Query], None]:
+        def reply(query: zenoh.Query) -> None:
+            query.reply(f"gcs/{station}/snapshot", json.dumps(snaps[station]), encoding=zenoh.Encoding(ENCODING))
+        return reply
+
+    session = open_session(ZenohConfig(enabled=True, station="test", connect=(router,)))
+    queryables = [session.declare_queryable(f"gcs/{st}/snapshot", answer(st)) for st in snaps]
+    counters = Counters()
+    sub = ZenohSubscriber(ZenohConfig(enabled=True, station="A", connect=(router,)), counters, timeout_s=TIMEOUT_S)
+    try:
+        time.sleep(0.5)  # the queryables reach the router
+        with sub:
+            assert sub.connected.wait(15)
+            reports = sub.drain(now + 1.0)
+    finally:
+        for q in queryables:
+            q.undeclare()
+        session.close()
+    got = [(r.track_id, r.plan_id, len(r.heading_deg)) for r in reports if isinstance(r, IntentReport)]
+    assert got == [("sys:4@B", "sys:4@1", 12)]  # flying for 60 s of its 120 s; sys:5's is over: nothing
+    assert counters[BAD_PAYLOAD] == 1
+
+
 def bad_samples(now: float) -> list[tuple[str, bytes | str | dict[str, Any], str, str]]:
     """(key, payload, encoding, what the message says): each is counted and ignored."""
     good = track("sys:9", now)
@@ -242,6 +278,23 @@ def test_a_full_queue_drops_the_oldest_and_counts_it(router: str) -> None:
     assert counters["zenoh_shared_dropped"] == 2 == sub.dropped
 
 
+def test_a_replay_takes_the_shared_tracks_on_its_log_clock(net: Net) -> None:
+    """`gcs replay` drains the subscriber before each cycle too, and judges times on the log clock."""
+    t0 = 1700000000.0  # seed4.tlog starts here
+    net.put("gcs/B/tracks/sys:1", track("sys:1", t0 + 0.5, lat=30.0, lon=120.0, ve=20.0))
+    net.put("gcs/B/tracks/sys:2", track("sys:2", t0 + 500.0, lat=30.0, lon=120.01))  # far from the log's clock
+    net.settle()
+    out = io.StringIO()
+    config = dataclasses.replace(load_config(SEED4_CONFIG.read_text()),
+                                 zenoh=ZenohConfig(enabled=True, station="A", share_tracks=True))
+    replay(SEED4_TLOG, config, net.sub.counters, [JsonLinesSink(out), net.sub])
+    events = [json.loads(line) for line in out.getvalue().splitlines()]
+    shared = [(e["event"], e["track"]) for e in events if e["event"].startswith("track_") and "@" in e["track"]]
+    assert shared == [("track_new", "sys:1@B"), ("track_lost", "sys:1@B")]
+    assert all("sys:1@B" not in p["cluster"] for p in events if p["event"] == "plan")
+    assert events[-1]["counters"][BAD_PAYLOAD] == 1
+
+
 FLEET_CONFIG = """
 [station]
 lat_deg = 47.397742
@@ -284,6 +337,8 @@ def test_a_foreign_sys1_next_to_our_fleet_sys1_is_traffic_never_commanded(net: N
         t0 = time.time()
         pipe.monitor.ingest(HeartbeatReport("sys:1", t0, 1, 1, 2, 3, 217, 4, 4, mode="GUIDED", armed=True))
         pipe.monitor.ingest(ParamReport("sys:1", t0, "WPNAV_SPEED", 600.0))
+        # B's sys:1 flies a published plan (west at 5 m/s): its intent reaches the monitor too
+        net.put("gcs/B/plans/sys:1", plan(["sys:1"], t0, plan_id="sys:1@1", headings={"sys:1": [180.0] * 10}))
         for k in range(12):
             t = t0 + k
             dx = 80.0 - 5.0 * k  # each 80 m from the middle, closing at 5 m/s each
