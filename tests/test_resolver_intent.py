@@ -224,3 +224,24 @@ def test_scenario_file_legs_and_their_errors() -> None:
         parse_scenario(text.replace("t_s = 330.0", "t_s = 330.0, v = 1"), "t.toml")
     with pytest.raises(ScenarioError, match="velocity_mps"):
         parse_scenario(text.replace("velocity_mps = [0.0, 10.0]", "velocity_mps = [0.0]"), "t.toml")
+
+
+def test_column_subsets_and_the_colony_agree_with_the_full_measure() -> None:
+    """The incremental local search measures only some columns: with pieces, they are the full measure's."""
+    from gcs.resolver.aco import simulate
+    from gcs.resolver.separation import pair_columns
+
+    rng = np.random.default_rng(3)
+    uavs = tuple(UavState(f"U{i}", tuple(rng.uniform(-3000, 3000, 2)), tuple(rng.uniform(-9000, 9000, 2)),
+                          0.0, 10.0) for i in range(4))
+    problem = Problem(uavs, (F_TRUE, Intruder("G", (0.0, 0.0), (3.0, 1.0), ((95.0, (-9.0, 4.0)),))),
+                      ResolverParams(steps=6, step_s=60.0))
+    geom = Geometry.from_problem(problem)
+    run = simulate(geom, rng.integers(0, geom.k, (5, geom.steps, geom.n)))
+    for k in range(geom.steps):
+        args = (run.pos_m[:, k], run.vel_mps[:, k], run.t_end_s[:, k], run.active[:, k], k)
+        full = pair_min_distances(geom, *args)
+        assert np.array_equal(full, run.step_min_m[:, k])
+        for uav_set in ([0], [1, 3], [2]):
+            cols = pair_columns(geom, np.array(uav_set))
+            assert np.array_equal(pair_min_distances(geom, *args, columns=cols), full[:, cols])
