@@ -162,6 +162,8 @@ class Monitor:
         ids = snap.ids
         for k in range(len(found)):
             a, b = ids[int(found.i[k])], ids[int(found.j[k])]
+            if "@" in a and "@" in b:  # two other stations' vehicles (sys:N@B): theirs to report, not ours
+                continue
             key = (a, b) if a < b else (b, a)
             detected[key] = Prediction(float(found.t_in_s[k]), float(found.t_out_s[k]),
                                        float(found.t_cpa_s[k]), float(found.d_cpa_m[k]))

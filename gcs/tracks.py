@@ -37,8 +37,9 @@ Rules (see ``docs/tracks.md``):
   are held: when full, the held report that agrees with the fewest others (the oldest
   among them) is let go, ``origin_hold_full``.
 * At most ``max_tracks`` tracks (``MAX_TRACKS``): a report that would start one more
-  is refused, ``track_limit``; tracks already held keep being updated, and MAVLink
-  systems (``sys:*``, at most 256, the fleet among them) are always admitted.
+  is refused, ``track_limit``; tracks already held keep being updated, and this
+  station's MAVLink systems (``sys:N``, at most 256, the fleet among them) are always
+  admitted; another station's (``sys:N@B``, shared over Zenoh) are not.
 * Unknown altitude: the track keeps its previous altitude; a track that has never had
   one is held (counted, shown by :meth:`info`) but left OUT of snapshots, so out of
   detection, until an altitude arrives: ``no_altitude`` per such report.  Vertical
@@ -346,9 +347,11 @@ class TrackStore:
             return False
         if not self._plausible(report):
             return False
-        if len(self._ids) >= self._max_tracks and not report.track_id.startswith(_VEHICLE_PREFIX):
-            self._counters.problem("track_limit", f"{report.track_id}: new track refused, {len(self._ids)} tracks "
-                                   "held (the limit; MAVLink systems are still admitted)")
+        tid = report.track_id
+        own_system = tid.startswith(_VEHICLE_PREFIX) and "@" not in tid  # not another station's sys:N@B
+        if len(self._ids) >= self._max_tracks and not own_system:
+            self._counters.problem("track_limit", f"{tid}: new track refused, {len(self._ids)} tracks "
+                                   "held (the limit; this station's MAVLink systems are still admitted)")
             return False
         return True
 

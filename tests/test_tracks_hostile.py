@@ -372,6 +372,8 @@ def test_the_track_cap_refuses_new_flood_tracks_but_not_vehicles() -> None:
     monitor.ingest(pos("sys:1", T0, 45.0, 7.0))  # the fleet vehicle (any MAVLink system) is still admitted
     monitor.ingest(pos("sys:9", T0, 45.0, 7.001))
     assert "sys:1" in monitor.store and "sys:9" in monitor.store
+    monitor.ingest(pos("sys:1@B", T0, 45.0, 7.002))  # another station's vehicle (share_tracks) is not
+    assert "sys:1@B" not in monitor.store and counters["track_limit"] == 501
     events = list(monitor.cycle(T0).events)
     assert len(track_events(events, "sys:1")) == 1
     # A known track keeps being updated at the cap.
