@@ -8,6 +8,7 @@ against the vehicle's TRUE path, written here from the intent by hand.
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -240,3 +241,68 @@ conformance_cycles = 2
         for t in np.arange(1.0, 30.0, 1.0):
             loop._watch_intruders(plan, T0 + t, snap(float(t), turns), replan)
         assert (replan.get(plan.id) == "intruder_deviation") is deviates
+
+
+def _station(name: str) -> str:
+    return CONFIG.replace('station = "A"', f'station = "{name}"')
+
+
+def test_station_bs_own_avoidance_reaches_our_plan_through_the_subscriber() -> None:
+    """End to end in the core: station B's planner turns its sys:1 away from a target only B sees; B's plan
+    event, as published, goes through our Zenoh subscriber (validated, no session) into our monitor; our
+    plan then keeps clear of B's vehicle along B's planned path (the referee, against B's path points),
+    where the constant-velocity model flies us within 700 m of it."""
+    from adapters.zenoh_session import ENCODING
+    from adapters.zenoh_sub import ZenohSubscriber
+
+    # station B, 5 s ago (within detection.track_timeout_s, as the subscriber requires): its sys:1 eastbound 1.6 km south of our lane, head-on with a target just south
+    ago = 5.0
+    tb = T0 - ago
+    b_snap = TrackSnapshot(tb, ("sys:1", "icao:ABCDEF"), np.array([[7350.0, -1600.0], [15350.0, -2100.0]]),
+                           np.full(2, 100.0), np.array([[15.0, 0.0], [-10.0, 0.0]]), np.zeros(2), np.zeros(2), ())
+    c = ActiveConflict("icao:ABCDEF", "sys:1", tb, 3, True, Prediction(300.0, 400.0, 350.0, 0.0), tb, 300.0, 0.0)
+    (b_plan,) = ResolutionHandler(load_config(_station("B"))).on_confirmed(tb, [c], [c], b_snap,
+                                                                          {"sys:1": (37_350.0, -1600.0)})
+    published = b_plan.to_dict()
+    path = np.array(published["uavs"][0]["path_m"])
+    assert published["uavs"][0]["arrived_step"] is None and max(path[:, 1]) > -1000.0  # B turned north
+    # here, at T0: our sys:1 westbound on y = 0; B's vehicle where its plan has it
+    v0 = (path[1] - path[0]) / 60.0
+    theirs = path[0] + v0 * ago
+    snap = TrackSnapshot(T0, (OURS, THEIRS), np.array([[22_000.0, 0.0], theirs]), np.full(2, 100.0),
+                         np.array([[-15.0, 0.0], v0]), np.zeros(2), np.zeros(2), ())
+    config = load_config(CONFIG)
+    counters = Counters()
+    handler = ResolutionHandler(config)
+    monitor = Monitor(config, counters, handler)
+    ca = _conflict()
+
+    def plan() -> PlanEvent:
+        (ev,) = handler.on_confirmed(T0, [ca], [ca], snap, {OURS: (5000.0, 0.0)})
+        assert isinstance(ev, PlanEvent)
+        return ev
+
+    blind = plan()
+    sub = ZenohSubscriber(config.zenoh, counters, timeout_s=config.detection.track_timeout_s)
+    assert sub.offer("gcs/B/plans/sys:1", False, json.dumps(published).encode(), ENCODING)
+    for report in sub.drain(T0):
+        monitor.ingest(report)
+    aware = plan()
+    assert aware.intents == (THEIRS,) and blind.intents == ()
+    # B's vehicle's true path, from B's published points (after B's plan: its track's velocity)
+    legs = [f"{{ t_s = {60.0 * k - ago!r}, velocity_mps = [{float(d[0]) / 60.0!r}, {float(d[1]) / 60.0!r}] }}"
+            for k, d in enumerate(np.diff(path, axis=0)) if k >= 1]
+    legs.append(f"{{ t_s = {60.0 * 20 - ago!r}, velocity_mps = [{float(v0[0])!r}, {float(v0[1])!r}] }}")
+    truth = (f"[resolver]\nsteps = 20\nstep_s = 60.0\nseparation_m = 1000.0\n\n"
+             '[[uav]]\nid = "sys:1"\nstart_m = [22000.0, 0.0]\ngoal_m = [5000.0, 0.0]\nspeed_mps = 15.0\n'
+             f'heading_deg = 180.0\n\n[[intruder]]\nid = "sys:1@B"\nstart_m = [{float(theirs[0])!r}, '
+             f"{float(theirs[1])!r}]\nvelocity_mps = [{float(v0[0])!r}, {float(v0[1])!r}]\nlegs = [{', '.join(legs)}]\n")
+
+    def judged(ev: PlanEvent) -> float:
+        claims = {k: v for k, v in ev.plan.to_dict().items() if k not in ("feasible", "min_separation_m")}
+        verdict = check_plan(truth, claims)
+        assert not verdict.problems, verdict.problems
+        return min(verdict.min_separation_m, verdict.sampled_min_separation_m)
+
+    assert judged(blind) < 1000.0 < judged(aware)
+    assert aware.plan.feasible
