@@ -234,9 +234,11 @@ def test_column_subsets_and_the_colony_agree_with_the_full_measure() -> None:
     rng = np.random.default_rng(3)
     uavs = tuple(UavState(f"U{i}", tuple(rng.uniform(-3000, 3000, 2)), tuple(rng.uniform(-9000, 9000, 2)),
                           0.0, 10.0) for i in range(4))
-    problem = Problem(uavs, (F_TRUE, Intruder("G", (0.0, 0.0), (3.0, 1.0), ((95.0, (-9.0, 4.0)),))),
+    problem = Problem(uavs, (Intruder("H", (500.0, 500.0), (-4.0, 2.0)), F_TRUE,  # one at constant velocity too
+                             Intruder("G", (0.0, 0.0), (3.0, 1.0), ((95.0, (-9.0, 4.0)),))),
                       ResolverParams(steps=6, step_s=60.0))
     geom = Geometry.from_problem(problem)
+    assert geom.intruder_pieces is not None and geom.intruder_pieces.which.tolist() == [1, 2]
     run = simulate(geom, rng.integers(0, geom.k, (5, geom.steps, geom.n)))
     for k in range(geom.steps):
         args = (run.pos_m[:, k], run.vel_mps[:, k], run.t_end_s[:, k], run.active[:, k], k)

@@ -447,10 +447,12 @@ def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solu
                            dtype=bool)  # (s, K)
     else:  # an intruder's velocity may change inside the step: its pieces, each from its own start
         i_pos, i_vel, i_from, i_to = geom.intruder_pieces.at_step(k)
-        fixed_pos = np.concatenate([pos[others], i_pos])
-        fixed_vel = np.concatenate([base.vel_mps[0, k, others], i_vel])
-        fixed_from = np.concatenate([np.zeros(others.size), i_from])
-        fixed_t = np.concatenate([base.t_end_s[0, k, others], i_to])
+        cv = geom.intruder_pieces.constant
+        fixed_pos = np.concatenate([pos[others], geom.intruder_start_m[cv] + geom.intruder_velocity_mps[cv]
+                                    * (k * geom.step_s), i_pos])
+        fixed_vel = np.concatenate([base.vel_mps[0, k, others], geom.intruder_velocity_mps[cv], i_vel])
+        fixed_from = np.concatenate([np.zeros(others.size + cv.size), i_from])
+        fixed_t = np.concatenate([base.t_end_s[0, k, others], np.full(cv.size, geom.step_s), i_to])
         unary = np.asarray(piece_min_distances(p0[..., None], v[..., None], t[..., None], fixed_pos, fixed_vel,
                                                fixed_from, fixed_t) > sep, dtype=bool)  # (s, K)
     compat: BoolArray = np.asarray(segment_min_distance(

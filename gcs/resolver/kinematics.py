@@ -66,9 +66,9 @@ class Geometry:
     separation_m: float  # the problem's, plus SEPARATION_MARGIN_M: what every check must exceed
     pair_a: IntArray  # (n (n - 1) / 2,) the UAV pairs i < j, np.triu_indices order
     pair_b: IntArray
-    # Intruders on a piecewise-linear path (any with legs): every intruder's straight pieces within each
-    # step; None when all fly at constant velocity (then intruder_start_m + intruder_velocity_mps * t is
-    # exact, and the separation code takes its constant-velocity path, unchanged).
+    # Intruders on a piecewise-linear path (those with legs): their straight pieces within each step; None
+    # when all fly at constant velocity (then intruder_start_m + intruder_velocity_mps * t is exact for
+    # all, and the separation code takes its constant-velocity path, unchanged).
     intruder_pieces: IntruderPieces | None = None
 
     @classmethod
@@ -133,16 +133,20 @@ class Geometry:
 
 @dataclass(frozen=True, eq=False)
 class IntruderPieces:
-    """Each intruder's path within each step, as straight pieces, (steps, q, J) arrays.
+    """The path, within each step, of each intruder with legs, as straight pieces: (steps, p, J) arrays.
 
-    Piece ``j`` of intruder ``x`` in step ``k`` is flown from ``t_from_s`` to ``t_to_s``
-    (seconds after the step's start, within ``[0, step_s]``), from ``pos_m`` (its position
-    at ``t_from_s``) at ``vel_mps``.  Where an intruder's velocity changes inside a step,
-    that step's segment is split there (nothing is sampled).  ``J`` is the most pieces any
-    intruder has in any step; an intruder with fewer repeats its last piece (the same
-    minimum again).
+    ``which`` (p,) are those intruders' indices in the problem; ``slot`` (q,) maps an intruder
+    to its row here (-1 for one at constant velocity, which keeps its one segment per step:
+    ``intruder_start_m + intruder_velocity_mps * t``).  Piece ``j`` of row ``x`` in step ``k``
+    is flown from ``t_from_s`` to ``t_to_s`` (seconds after the step's start, within
+    ``[0, step_s]``), from ``pos_m`` (its position at ``t_from_s``) at ``vel_mps``.  Where an
+    intruder's velocity changes inside a step, that step's segment is split there (nothing is
+    sampled).  ``J`` is the most pieces any of them has in any step; one with fewer repeats its
+    last piece (the same minimum again).
     """
 
+    which: IntArray
+    slot: IntArray
     pos_m: ComplexArray
     vel_mps: ComplexArray
     t_from_s: FloatArray
@@ -150,24 +154,26 @@ class IntruderPieces:
 
     @classmethod
     def of(cls, intruders: tuple[Intruder, ...], steps: int, step_s: float) -> IntruderPieces:
+        which = np.array([i for i, x in enumerate(intruders) if x.legs], dtype=np.int64)
+        slot = np.full(len(intruders), -1, dtype=np.int64)
+        slot[which] = np.arange(which.size)
         rows: list[list[list[tuple[complex, complex, float, float]]]] = []
-        for x in intruders:
-            marks = x.breakpoints()
+        for i in which:
+            marks = intruders[i].breakpoints()
             per_step = []
             for k in range(steps):
                 lo, hi = k * step_s, (k + 1) * step_s
                 pieces = []
-                for i, (t, (px, py), (vx, vy)) in enumerate(marks):
-                    end = marks[i + 1][0] if i + 1 < len(marks) else np.inf
+                for m, (t, (px, py), (vx, vy)) in enumerate(marks):
+                    end = marks[m + 1][0] if m + 1 < len(marks) else np.inf
                     a, b = max(t, lo), min(end, hi)
                     if b > a:  # the breakpoints partition time: every step gets at least one piece
                         v = complex(vx, vy)
-                        # a constant-velocity intruder's piece is exactly the old start + v * k * step_s
                         pieces.append((complex(px, py) + v * (a - t), v, a - lo, b - lo))
                 per_step.append(pieces)
             rows.append(per_step)
         width = max((len(p) for r in rows for p in r), default=1)
-        shape = (steps, len(intruders), width)
+        shape = (steps, which.size, width)
         pos_m, vel_mps = np.zeros(shape, dtype=complex), np.zeros(shape, dtype=complex)
         t_from, t_to = np.zeros(shape), np.zeros(shape)
         for q, per_step in enumerate(rows):
@@ -175,10 +181,16 @@ class IntruderPieces:
                 padded = pieces + [pieces[-1]] * (width - len(pieces))
                 for j, (p0, v0, a0, b0) in enumerate(padded):
                     pos_m[k, q, j], vel_mps[k, q, j], t_from[k, q, j], t_to[k, q, j] = p0, v0, a0, b0
-        return cls(pos_m, vel_mps, t_from, t_to)
+        return cls(which, slot, pos_m, vel_mps, t_from, t_to)
+
+    @property
+    def constant(self) -> IntArray:
+        """The intruders at constant velocity (indices in the problem)."""
+        out: IntArray = np.flatnonzero(self.slot < 0)
+        return out
 
     def at_step(self, k: int) -> tuple[ComplexArray, ComplexArray, FloatArray, FloatArray]:
-        """Step ``k``'s pieces, flattened intruder-major: ``(q * J,)`` start, velocity, from, to."""
+        """Step ``k``'s pieces, flattened row-major: ``(p * J,)`` start, velocity, from, to."""
         return (self.pos_m[k].ravel(), self.vel_mps[k].ravel(), self.t_from_s[k].ravel(), self.t_to_s[k].ravel())
 
 

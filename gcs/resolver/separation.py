@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gcs.resolver.kinematics import Geometry, Move, to_complex
+from gcs.resolver.kinematics import Geometry, IntruderPieces, Move, to_complex
 from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Plan, Problem
 from gcs.resolver.work import charge
 
@@ -79,19 +79,9 @@ def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArra
     if q == 0:
         return d
     pieces = geom.intruder_pieces
-    if pieces is not None:  # some intruder on a piecewise-linear path: its pieces within this step
-        p_pos, p_vel = pieces.pos_m[step], pieces.vel_mps[step]  # (q, J)
-        p_from, p_to = pieces.t_from_s[step], pieces.t_to_s[step]
-        if columns is None:
-            d_x = piece_min_distances(pos_m[:, :, None, None], vel_mps[:, :, None, None], t_end_s[:, :, None, None],
-                                      p_pos, p_vel, p_from, p_to)  # (R, n, q)
-            d_x = np.where(present[:, :, None], d_x, np.inf).reshape(pos_m.shape[0], -1)
-        else:
-            i, j = ux // q, ux % q
-            d_x = piece_min_distances(pos_m[:, i, None], vel_mps[:, i, None], t_end_s[:, i, None],
-                                      p_pos[j], p_vel[j], p_from[j], p_to[j])
-            d_x = np.where(present[:, i], d_x, np.inf)
-        return np.concatenate([d, d_x], axis=1)
+    if pieces is not None:  # some intruders on a piecewise-linear path: their pieces within this step
+        return np.concatenate([d, _mixed_intruder_distances(geom, pieces, pos_m, vel_mps, t_end_s, present, step,
+                                                            None if columns is None else ux)], axis=1)
     intr_pos = geom.intruder_start_m + geom.intruder_velocity_mps * (step * geom.step_s)  # (q,)
     if columns is None:
         d_x = segment_min_distance(pos_m[:, :, None] - intr_pos, vel_mps[:, :, None] - geom.intruder_velocity_mps,
@@ -103,6 +93,40 @@ def pair_min_distances(geom: Geometry, pos_m: ComplexArray, vel_mps: ComplexArra
                                    t_end_s[:, i])
         d_x = np.where(present[:, i], d_x, np.inf)
     return np.concatenate([d, d_x], axis=1)
+
+
+def _mixed_intruder_distances(geom: Geometry, pieces: IntruderPieces, pos_m: ComplexArray, vel_mps: ComplexArray,
+                              t_end_s: FloatArray, present: BoolArray, step: int, ux: IntArray | None) -> FloatArray:
+    """The UAV-intruder columns of :func:`pair_min_distances` (all, or those ``ux``) when some intruders have
+    legs: those at constant velocity by one segment each, those with legs by their pieces."""
+    q, rows = geom.intruder_start_m.shape[0], pos_m.shape[0]
+    cv_pos = geom.intruder_start_m + geom.intruder_velocity_mps * (step * geom.step_s)  # (q,), right for the cv ones
+    p_pos, p_vel = pieces.pos_m[step], pieces.vel_mps[step]  # (p, J)
+    p_from, p_to = pieces.t_from_s[step], pieces.t_to_s[step]
+    if ux is None:
+        out = np.empty((rows, geom.n, q))
+        cv = pieces.constant
+        if cv.size:
+            out[:, :, cv] = segment_min_distance(pos_m[:, :, None] - cv_pos[cv], vel_mps[:, :, None]
+                                                 - geom.intruder_velocity_mps[cv], t_end_s[:, :, None])
+        out[:, :, pieces.which] = piece_min_distances(pos_m[:, :, None, None], vel_mps[:, :, None, None],
+                                                      t_end_s[:, :, None, None], p_pos, p_vel, p_from, p_to)
+        full: FloatArray = np.where(present[:, :, None], out, np.inf).reshape(rows, -1)
+        return full
+    i, j = ux // q, ux % q
+    slot = pieces.slot[j]
+    path, flat = slot >= 0, slot < 0
+    cols = np.empty((rows, ux.size))
+    if flat.any():
+        ic, jc = i[flat], j[flat]
+        cols[:, flat] = segment_min_distance(pos_m[:, ic] - cv_pos[jc], vel_mps[:, ic] - geom.intruder_velocity_mps[jc],
+                                             t_end_s[:, ic])
+    if path.any():
+        ip, sp = i[path], slot[path]
+        cols[:, path] = piece_min_distances(pos_m[:, ip, None], vel_mps[:, ip, None], t_end_s[:, ip, None],
+                                            p_pos[sp], p_vel[sp], p_from[sp], p_to[sp])
+    some: FloatArray = np.where(present[:, i], cols, np.inf)
+    return some
 
 
 def pair_columns(geom: Geometry, uavs: IntArray) -> IntArray:

@@ -64,16 +64,16 @@ def _obstacles(geom: Geometry,
     k = np.arange(geom.steps)[:, None]
     q = geom.intruder_start_m.shape[0]
     pieces = geom.intruder_pieces
-    if pieces is None:
-        pos = [geom.intruder_start_m[None, :] + geom.intruder_velocity_mps[None, :] * (k * geom.step_s)]
-        vel = [np.broadcast_to(geom.intruder_velocity_mps, (geom.steps, q))]
-        t_end = [np.full((geom.steps, q), geom.step_s)]
-        t_from: list[FloatArray] | None = None
-    else:
-        pos = [pieces.pos_m.reshape(geom.steps, -1)]
-        vel = [pieces.vel_mps.reshape(geom.steps, -1)]
-        t_end = [pieces.t_to_s.reshape(geom.steps, -1)]
-        t_from = [pieces.t_from_s.reshape(geom.steps, -1)]
+    pos = [geom.intruder_start_m[None, :] + geom.intruder_velocity_mps[None, :] * (k * geom.step_s)]
+    vel = [np.broadcast_to(geom.intruder_velocity_mps, (geom.steps, q))]
+    t_end = [np.full((geom.steps, q), geom.step_s)]
+    t_from: list[FloatArray] | None = None
+    if pieces is not None:  # the constant-velocity intruders as they are, those with legs by their pieces
+        cv = pieces.constant
+        pos, vel, t_end = [pos[0][:, cv], pieces.pos_m.reshape(geom.steps, -1)], \
+            [vel[0][:, cv], pieces.vel_mps.reshape(geom.steps, -1)], \
+            [t_end[0][:, cv], pieces.t_to_s.reshape(geom.steps, -1)]
+        t_from = [np.zeros((geom.steps, cv.size)), pieces.t_from_s.reshape(geom.steps, -1)]
     for r in routes:
         pos.append(r.pos_m[:, None])
         vel.append(r.vel_mps[:, None])
