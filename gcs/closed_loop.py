@@ -49,6 +49,7 @@ import numpy as np
 
 from gcs.config import Config
 from gcs.events import AckEvent, AlarmEvent, CommandEvent, Event, ReleaseEvent
+from gcs.intents import intent_intruder
 from gcs.lifecycle import ActiveConflict
 from gcs.model import AckReport, vehicle_track_id
 from gcs.orders import Autopilot, OrderKind, Orders, Setpoint, VehicleOrder
@@ -509,6 +510,14 @@ class ClosedLoop:
                     breaks.add(dt)
             if 0.0 < pl.t0_s - time_s < horizon:
                 breaks.add(pl.t0_s - time_s)
+        # another station's vehicle flying its published plan: along that plan (its turns are break times)
+        along: dict[str, Intruder] = {}
+        for t, r in self.planner.intents.live(time_s).items():
+            if t in snap.ids and t not in self.fleet:
+                i = snap.index(t)
+                along[t] = intent_intruder(t, (float(snap.pos_m[i, 0]), float(snap.pos_m[i, 1])),
+                                           (float(snap.vel_mps[i, 0]), float(snap.vel_mps[i, 1])), time_s, r, horizon)
+        breaks.update(lt for x in along.values() for lt, _ in x.legs)
         ts = np.array(sorted(breaks))
         f = np.minimum(ts / arrive, 1.0) if arrive > 0 else np.ones_like(ts)
         own = np.column_stack((p[0] + (goal[0] - p[0]) * f, p[1] + (goal[1] - p[1]) * f))
@@ -524,6 +533,8 @@ class ClosedLoop:
             other_plan = planned.get(t)
             if other_plan is not None:
                 others.append(np.array([other_plan.expected_m(t, time_s + s) for s in ts]))
+            elif t in along:
+                others.append(np.array([along[t].position_at(float(s)) for s in ts]))
             else:
                 others.append(np.column_stack((snap.pos_m[j, 0] + snap.vel_mps[j, 0] * ts,
                                                snap.pos_m[j, 1] + snap.vel_mps[j, 1] * ts)))

@@ -188,10 +188,7 @@ def test_intent_intruder_from_the_step_in_progress_to_the_tracks_own_velocity() 
     assert y.velocity_mps == (3.0, 4.0) and [t for t, _ in y.legs] == [100.0]
 
 
-def test_closed_loop_watches_a_vehicle_on_a_published_plan_along_that_plan() -> None:
-    """A foreign vehicle that turns as its station published is not 'off its course'; one that does
-    not turn is (it is then replanned around, as any intruder off its predicted course)."""
-    config = load_config("""
+LOOP_CONFIG = """
 [detection]
 horizontal_separation_m = 30.0
 lookahead_s = 40.0
@@ -209,11 +206,31 @@ iterations = 60
 lead_s = 2.0
 conformance_m = 8.0
 conformance_cycles = 2
-""")
+"""
+
+
+def _loop() -> tuple[ClosedLoop, ResolutionHandler]:
+    config = load_config(LOOP_CONFIG)
     reg = VehicleRegistry()
     reg.ingest(HeartbeatReport(OURS, T0, 1, 1, 2, 3, 217, 0, 4, mode="AUTO", armed=True))
     handler = ResolutionHandler(config)
-    loop = ClosedLoop(config, reg, handler)
+    return ClosedLoop(config, reg, handler), handler
+
+
+def _loop_snap(t: float, theirs: tuple[float, float], vel: tuple[float, float]) -> TrackSnapshot:
+    """Ours at (-60 + 5 t, 0) eastbound at 5 m/s; B's vehicle as given."""
+    arrays = [np.array([[-60.0 + 5.0 * t, 0.0], theirs]), np.full(2, 100.0), np.array([[5.0, 0.0], vel]),
+              np.zeros(2), np.zeros(2)]
+    return TrackSnapshot(T0 + t, (OURS, THEIRS), *arrays, ())
+
+
+LOOP_CONFLICT = ActiveConflict(OURS, THEIRS, T0 - 2, 3, True, Prediction(5.0, 20.0, 12.0, 0.0), T0, T0 + 5.0, 0.0)
+
+
+def test_closed_loop_watches_a_vehicle_on_a_published_plan_along_that_plan() -> None:
+    """A foreign vehicle that turns as its station published is not 'off its course'; one that does
+    not turn is (it is then replanned around, as any intruder off its predicted course)."""
+    loop, handler = _loop()
     # B's vehicle flies east 40 m south of our lane, its plan (started 3 s ago, 6 s steps) turns it north
     # 9 s from now
     intent = IntentReport(THEIRS, T0, "B", "p", T0 - 3.0, 6.0, (0.0, 0.0) + (90.0,) * 10, (5.0,) * 12)
@@ -223,14 +240,9 @@ conformance_cycles = 2
         return (5.0 * t, -40.0) if t < 9.0 or not turns else (45.0, -40.0 + 5.0 * (t - 9.0))
 
     def snap(t: float, turns: bool) -> TrackSnapshot:
-        ids = (OURS, THEIRS)
-        theirs = where(t, turns)
-        vel = (5.0, 0.0) if t < 9.0 or not turns else (0.0, 5.0)
-        arrays = [np.array([[-60.0 + 5.0 * t, 0.0], theirs]), np.full(2, 100.0), np.array([[5.0, 0.0], vel]),
-                  np.zeros(2), np.zeros(2)]
-        return TrackSnapshot(T0 + t, ids, *arrays, ())
+        return _loop_snap(t, where(t, turns), (5.0, 0.0) if t < 9.0 or not turns else (0.0, 5.0))
 
-    c = ActiveConflict(OURS, THEIRS, T0 - 2, 3, True, Prediction(5.0, 20.0, 12.0, 0.0), T0, T0 + 5.0, 0.0)
+    c = LOOP_CONFLICT
     events, _ = loop.on_cycle(T0, [c], [c], snap(0.0, True), {OURS: (150.0, 0.0)})
     (ev,) = [e for e in events if isinstance(e, PlanEvent)]
     assert ev.intents == (THEIRS,) and ev.to_dict()["intents"] == [THEIRS]
@@ -241,6 +253,21 @@ conformance_cycles = 2
         for t in np.arange(1.0, 30.0, 1.0):
             loop._watch_intruders(plan, T0 + t, snap(float(t), turns), replan)
         assert (replan.get(plan.id) == "intruder_deviation") is deviates
+
+
+def test_release_check_flies_a_foreign_vehicle_along_its_published_plan() -> None:
+    """Whether our vehicle may fly straight to its goal (to be released) is judged with B's vehicle on
+    its published path: it turns north into our lane, which at constant velocity it never reaches."""
+    loop, handler = _loop()
+    c = LOOP_CONFLICT
+    loop.on_cycle(T0, [c], [c], _loop_snap(0.0, (0.0, -40.0), (5.0, 0.0)), {OURS: (150.0, 0.0)})
+    ours = loop.commanded[OURS]
+    # B's vehicle 60 m south, westbound at 5 m/s; its plan: 6 s on, then north at 8 m/s across our lane
+    snap = _loop_snap(1.0, (60.0, -60.0), (-5.0, 0.0))
+    goals = {OURS: (150.0, 0.0)}
+    assert loop._straight_is_clear(ours, T0 + 1.0, snap, goals)  # at constant velocity: 60 m > 36 m, clear
+    assert handler.intents.ingest(IntentReport(THEIRS, T0 + 1.0, "B", "p", T0 + 1.0, 6.0, (180.0, 90.0), (5.0, 8.0)))
+    assert not loop._straight_is_clear(ours, T0 + 1.0, snap, goals)  # along its plan: 17.5 m at t + 13.5 s
 
 
 def _station(name: str) -> str:
