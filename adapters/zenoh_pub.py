@@ -27,12 +27,12 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import zenoh
@@ -41,16 +41,117 @@ from adapters.output import Consumer
 from adapters.zenoh_session import ENCODING, SCHEMA_VERSION, ZenohError, open_session
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
-from gcs.model import Source
+from gcs.geodesy import LocalFrame
+from gcs.model import AltitudeKind, Source
+from gcs.tracks import TrackSnapshot
 from gcs.view import CycleView
 
 _log = logging.getLogger("gcs.zenoh")
 
 
-@dataclass(frozen=True, slots=True)
-class _Item:
+class _Item(NamedTuple):  # a tuple: one per track per cycle, made on the cycle's thread
     key: str
-    payload: str | None  # None: delete the key
+    payload: str | None  # None (and no job): delete the key
+    job: _CycleTracks | None = None  # a track sample: row ``row`` of that cycle's tracks, serialised by the worker
+    row: int = 0
+
+
+_frames = threading.local()  # a LocalFrame per thread and origin (a pyproj Transformer is not thread-safe)
+
+
+def _frame(origin: tuple[float, float, float]) -> LocalFrame:
+    frames: dict[tuple[float, float, float], LocalFrame] | None = getattr(_frames, "by_origin", None)
+    if frames is None:
+        frames = _frames.by_origin = {}
+    frame = frames.get(origin)
+    if frame is None:
+        frame = frames[origin] = LocalFrame(*origin)
+    return frame
+
+
+_TRACK_FIELDS = ("time", "track", "source", "callsign", "lat_deg", "lon_deg", "alt_m", "alt_kind", "east_m",
+                 "north_m", "vel_north_mps", "vel_east_mps", "vs_mps", "age_s")
+# The text json.dumps(d, separators=(", ", ": ")) gives for a sample with finite numbers: floats by repr,
+# strings escaped as json does (ensure_ascii), formatted in one step (a third of the time of json.dumps).
+_TRACK_FORMAT = '{"event": "track", ' + ", ".join(f'"{f}": %s' for f in _TRACK_FIELDS) + "}"
+_q = json.encoder.encode_basestring_ascii
+_CHUNK = 64  # track samples formatted at a time
+
+
+class _CycleTracks:
+    """One cycle's track samples, built once, off the cycle's thread, by whoever needs them first
+    (the worker publishing them, or a snapshot query).  Holds only what cannot change: the view's
+    read-only snapshot arrays, the origin, and each track's (source, callsign, alt_kind)."""
+
+    __slots__ = ("_dicts", "_lock", "_rows", "_texts", "infos", "origin", "snap", "time_s")
+
+    def __init__(self, time_s: float, snap: TrackSnapshot, origin: tuple[float, float, float] | None,
+                 infos: list[tuple[Source, str | None, AltitudeKind]]) -> None:
+        self.time_s, self.snap, self.origin, self.infos = time_s, snap, origin, infos
+        self._rows: list[tuple[Any, ...]] | None = None
+        self._dicts: list[dict[str, Any]] | None = None
+        self._texts: list[str] | None = None
+        self._lock = threading.Lock()
+
+    def dicts(self) -> list[dict[str, Any]]:
+        """The samples as objects (the snapshot's ``tracks``)."""
+        with self._lock:
+            if self._dicts is None:
+                self._dicts = [{"event": "track", **dict(zip(_TRACK_FIELDS, row, strict=True))}
+                               for row in self._values()]
+            return self._dicts
+
+    def text(self, row: int) -> str:
+        """Row ``row``'s sample as JSON text (what ``tracks/<id>`` carries), formatted a chunk of
+        rows at a time (the worker holds the interpreter briefly, the cycle's thread gets it back soon)."""
+        with self._lock:
+            values = self._values()
+            if self._texts is None:
+                self._texts = []
+            texts = self._texts
+            while len(texts) <= row:
+                texts.extend(_TRACK_FORMAT % (repr(r[0]), _q(r[1]), _q(r[2]), "null" if r[3] is None else _q(r[3]),
+                                              *map(repr, r[4:7]), _q(r[7]), *map(repr, r[8:]))
+                             if all(map(math.isfinite, (r[0], *r[4:7], *r[8:]))) else
+                             _dumps({"event": "track", **dict(zip(_TRACK_FIELDS, r, strict=True))})
+                             for r in values[len(texts):len(texts) + _CHUNK])
+            return texts[row]
+
+    def _values(self) -> list[tuple[Any, ...]]:
+        """One row per snapshot track, in ``_TRACK_FIELDS`` order: station ENU (east/north of the
+        origin), the WGS84 lat/lon of that point at ``alt_m`` (the exact inverse of the store's
+        projection), the velocity on the track's own north/east axes (true north at the track), all
+        extrapolated to the cycle.  Called under the lock."""
+        if self._rows is not None:
+            return self._rows
+        snap = self.snap
+        if not snap.ids or self.origin is None:
+            self._rows = []
+            return self._rows
+        frame = _frame(self.origin)
+        east, north = snap.pos_m[:, 0], snap.pos_m[:, 1]
+        lat, lon = frame.geodetic_at_altitude(east, north, snap.alt_m)
+        v_n, v_e = _own_velocity(frame, lat, lon, snap.vel_mps[:, 0], snap.vel_mps[:, 1], snap.vs_mps)
+        t = round(self.time_s, 3)
+        cols = zip(snap.ids, self.infos, np.round(lat, 8).tolist(), np.round(lon, 8).tolist(),
+                   np.round(snap.alt_m, 2).tolist(), np.round(east, 2).tolist(), np.round(north, 2).tolist(),
+                   np.round(v_n, 3).tolist(), np.round(v_e, 3).tolist(), np.round(snap.vs_mps, 3).tolist(),
+                   np.round(snap.age_s, 3).tolist(), strict=True)
+        self._rows = [(t, tid, src.value, callsign, la, lo, alt, kind.value, e, n, vn, ve, vs, age)
+                      for tid, (src, callsign, kind), la, lo, alt, e, n, vn, ve, vs, age in cols]
+        return self._rows
+
+
+def _own_velocity(frame: LocalFrame, lat: Any, lon: Any, v_east: Any, v_north: Any, vs: Any) -> tuple[Any, Any]:
+    """North/east on the track's own axes whose station-frame east/north (with the track's own
+    climb rate ``vs`` as its up, as the store rotates a report) are ``v_east``/``v_north``.
+
+    The station-frame up the store dropped is rebuilt from a first guess: one step makes the
+    error second order in the tilt between the two verticals (well under 1 mm/s at 100 km)."""
+    n0, e0, _ = frame.velocity_from_frame(lat, lon, v_east, v_north, vs)
+    _, _, up = frame.velocity_to_frame(lat, lon, n0, e0, vs)
+    n1, e1, _ = frame.velocity_from_frame(lat, lon, v_east, v_north, up)
+    return n1, e1
 
 
 LinkStatus = Callable[[], dict[str, Any]]  # the links' state for the health sample, called once a cycle
@@ -135,14 +236,17 @@ class ZenohPublisher(Consumer):
                     self._published_tracks.discard(key)
                     lost.add(key)
                     alerts.append(_Item(key, None))
-        tracks = self._track_dicts(view)
-        self._update_snapshot(view, tracks)
+        snap = view.snapshot
+        infos = [(i.source, i.callsign, i.alt_kind) for i in map(view.tracks.__getitem__, snap.ids)]
+        origin = None if view.origin is None else (view.origin.lat_deg, view.origin.lon_deg, view.origin.alt_m)
+        job = _CycleTracks(view.time_s, snap, origin, infos)
+        self._update_snapshot(view, job)
         state = []
-        for d in tracks:
-            if d["source"] != Source.SHARED:  # another station's track: never published back (no echo loop)
-                key = f"{p}/tracks/{d['track']}"
+        for row, (tid, info) in enumerate(zip(snap.ids, infos, strict=True)):
+            if info[0] != Source.SHARED:  # another station's track: never published back (no echo loop)
+                key = f"{p}/tracks/{tid}"
                 self._published_tracks.add(key)
-                state.append(_Item(key, _dumps(d)))
+                state.append(_Item(key, None, job, row))
         now = time.monotonic()
         cycle_s = None if self._last_cycle_wall is None else now - self._last_cycle_wall
         self._last_cycle_wall = now
@@ -155,7 +259,8 @@ class ZenohPublisher(Consumer):
                 self._state = deque(item for item in self._state if item.key not in lost)
             self._alerts.extend(alerts)
             self.max_alert_depth = max(self.max_alert_depth, len(self._alerts))
-            room = self.cfg.state_queue - len(self._state)
+            # At least this cycle's samples fit: the newest cycle is never cut short by a small state_queue.
+            room = max(self.cfg.state_queue, len(state)) - len(self._state)
             over = len(state) - room
             if over > 0:
                 drop_old = min(over, len(self._state))
@@ -177,7 +282,7 @@ class ZenohPublisher(Consumer):
             self.counters.problem("zenoh_links_status_failed", f"Zenoh: reading the links' state: {exc}")
             return {}
 
-    def _update_snapshot(self, view: CycleView, tracks: list[dict[str, Any]]) -> None:
+    def _update_snapshot(self, view: CycleView, tracks: _CycleTracks) -> None:
         """The snapshot as of this cycle, built in new containers and swapped in (copy-on-write).
 
         Open conflicts: the latest ``conflict`` event of each pair not yet cleared.  Active
@@ -211,7 +316,9 @@ class ZenohPublisher(Consumer):
     def snapshot(self) -> dict[str, Any]:
         """The latest snapshot object (what the queryable answers); do not modify it."""
         with self._snap_lock:
-            return self._snap
+            snap = self._snap
+        tracks = snap["tracks"]
+        return {**snap, "tracks": tracks.dicts()} if isinstance(tracks, _CycleTracks) else snap
 
     def _on_query(self, query: zenoh.Query) -> None:  # on a Zenoh thread: quick, never the monitor
         try:
@@ -219,45 +326,6 @@ class ZenohPublisher(Consumer):
             self.queries += 1
         except Exception as exc:  # zenoh.ZError: counted, never raised into Zenoh
             self.counters.problem("zenoh_publish_failed", f"Zenoh: answering {self.prefix}/snapshot: {exc}")
-
-    def _track_dicts(self, view: CycleView) -> list[dict[str, Any]]:
-        """One sample per snapshot track: station ENU (east/north of the origin), WGS84 lat/lon of
-        that point at ``alt_m`` (the exact inverse of the store's projection), and the velocity on
-        the track's own north/east axes (true north at the track), all extrapolated to the cycle."""
-        snap = view.snapshot
-        n = len(snap.ids)
-        if n == 0 or view.origin is None:
-            return []
-        east, north = snap.pos_m[:, 0], snap.pos_m[:, 1]
-        lat, lon = view.origin.geodetic_at_altitude(east, north, snap.alt_m)
-        v_n, v_e = self._own_velocity(view.origin, lat, lon, snap.vel_mps[:, 0], snap.vel_mps[:, 1], snap.vs_mps)
-        t = round(view.time_s, 3)
-        cols = zip(snap.ids, np.round(east, 2).tolist(), np.round(north, 2).tolist(), np.round(lat, 8).tolist(),
-                   np.round(lon, 8).tolist(), np.round(snap.alt_m, 2).tolist(), np.round(v_n, 3).tolist(),
-                   np.round(v_e, 3).tolist(), np.round(snap.vs_mps, 3).tolist(), np.round(snap.age_s, 3).tolist(),
-                   strict=True)
-        out = []
-        infos = view.tracks
-        for tid, e, nn, la, lo, alt, vn, ve, vs, age in cols:
-            info = infos[tid]
-            out.append({"event": "track", "time": t, "track": tid, "source": str(info.source),
-                        "callsign": info.callsign, "lat_deg": la, "lon_deg": lo, "alt_m": alt,
-                        "alt_kind": str(info.alt_kind), "east_m": e, "north_m": nn, "vel_north_mps": vn,
-                        "vel_east_mps": ve, "vs_mps": vs, "age_s": age})
-        return out
-
-    @staticmethod
-    def _own_velocity(origin: Any, lat: Any, lon: Any, v_east: Any, v_north: Any,
-                      vs: Any) -> tuple[Any, Any]:
-        """North/east on the track's own axes whose station-frame east/north (with the track's
-        own climb rate ``vs`` as its up, as the store rotates a report) are ``v_east``/``v_north``.
-
-        The station-frame up the store dropped is rebuilt from a first guess: one step makes the
-        error second order in the tilt between the two verticals (well under 1 mm/s at 100 km)."""
-        n0, e0, _ = origin.velocity_from_frame(lat, lon, v_east, v_north, vs)
-        _, _, up = origin.velocity_to_frame(lat, lon, n0, e0, vs)
-        n1, e1, _ = origin.velocity_from_frame(lat, lon, v_east, v_north, up)
-        return n1, e1
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -342,6 +410,9 @@ class ZenohPublisher(Consumer):
         if session is None:
             return
         enc = zenoh.Encoding(ENCODING)
+        # Zenoh's default for a put is to drop it, silently, when its transmit queue is full: block
+        # instead.  Only the worker waits; the state queue in front of it drops its oldest (counted).
+        block = zenoh.CongestionControl.BLOCK
         queryable: zenoh.Queryable[None] | None = None
         try:
             try:
@@ -357,10 +428,11 @@ class ZenohPublisher(Consumer):
                 if item is None:
                     return
                 try:
-                    if item.payload is None:
-                        session.delete(item.key)
+                    payload = item.payload if item.job is None else item.job.text(item.row)
+                    if payload is None:
+                        session.delete(item.key, congestion_control=block)
                     else:
-                        session.put(item.key, item.payload, encoding=enc)
+                        session.put(item.key, payload, encoding=enc, congestion_control=block)
                     self.published += 1
                 except Exception as exc:  # zenoh.ZError: counted, the run goes on
                     self.counters.problem("zenoh_publish_failed", f"Zenoh: publishing {item.key}: {exc}")
