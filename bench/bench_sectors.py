@@ -25,6 +25,12 @@ from pathlib import Path
 
 from benchdoc import emit, load, machine
 
+from adapters.output import Consumer
+from adapters.runner import replay
+from gcs.config import load_config
+from gcs.counters import Counters
+from gcs.monitor import Monitor
+from gcs.view import CycleView
 from sitl_fixtures.airspace import busy_airspace, config_toml, quadrant_sectors
 from sitl_fixtures.record import record_tlog
 
@@ -44,9 +50,48 @@ def _wait(procs: list[subprocess.Popen[bytes]]) -> list[float]:
         _, status, usage = os.wait4(p.pid, 0)
         p.returncode = os.waitstatus_to_exitcode(status)
         if p.returncode != 0:
-            raise SystemExit(f"{p.args} exited {p.returncode}")
+            raise SystemExit(f"{p.args!r} exited {p.returncode}")
         cpu.append(usage.ru_utime + usage.ru_stime)
     return cpu
+
+
+class _Taken(Consumer):
+    """Counts the tracks a sector daemon takes and the conflicts it reports, per cycle."""
+
+    def __init__(self) -> None:
+        self.cycles = self.tracks = self.taken = self.active = 0
+        self.monitor: Monitor | None = None
+
+    def on_cycle(self, view: CycleView) -> None:
+        self.cycles += 1
+        self.tracks += len(view.snapshot)
+        self.active += len(view.active)
+        split = self.monitor.split if self.monitor is not None else None
+        self.taken += len(split._taken) if split is not None else len(view.snapshot)
+
+
+def cycle_cpu(tlog: Path, toml: str) -> tuple[float, float, float, float]:
+    """In process: CPU s in Monitor.cycle (detection, lifecycle, claims), mean tracks held / taken /
+    conflicts reported per cycle."""
+    spent = [0.0]
+    orig = Monitor.cycle
+    taken = _Taken()
+
+    def timed(self: Monitor, now_s: float):  # type: ignore[no-untyped-def]
+        taken.monitor = self
+        c0 = time.process_time()
+        try:
+            return orig(self, now_s)
+        finally:
+            spent[0] += time.process_time() - c0
+
+    Monitor.cycle = timed  # type: ignore[method-assign]
+    try:
+        replay(tlog, load_config(toml), Counters(), [taken])
+    finally:
+        Monitor.cycle = orig  # type: ignore[method-assign]
+    n = max(1, taken.cycles)
+    return spent[0], taken.tracks / n, taken.taken / n, taken.active / n
 
 
 def _conflicts(path: Path) -> Counter[str]:
@@ -91,6 +136,8 @@ def main() -> None:
         parts = [_conflicts(work / f"{name}.jsonl") for name, _ in quadrant_sectors()]
         union: Counter[str] = sum(parts, Counter())
         equal = union == single
+        inproc = [("whole airspace", *cycle_cpu(tlog, config_toml()))]
+        inproc += [(name, *cycle_cpu(tlog, config_toml(box, name))) for name, box in quadrant_sectors()]
     names = [name for name, _ in quadrant_sectors()]
     rows = [f"| one daemon, whole airspace | {sum(single.values()):,} | {single_wall:.1f} | {single_cpu:.1f} | |",
             f"| four sector daemons + router, at once | {sum(union.values()):,} "
@@ -108,6 +155,13 @@ def main() -> None:
         "`gcs router` process. CPU is each process's user + system time.", "",
         "| run | conflict events | wall s | CPU s (total) | CPU s per daemon |",
         "| --- | ---: | ---: | ---: | --- |", *rows, "",
+        "Where it goes: the detection cycle alone (`Monitor.cycle`: detection, lifecycle and the sector's "
+        "claims), in process, per daemon, with the tracks each holds and takes and the conflicts it reports "
+        "(means per cycle):", "",
+        "| daemon | cycle CPU s | tracks held | tracks taken | active conflicts reported |",
+        "| --- | ---: | ---: | ---: | ---: |",
+        *[f"| {name} | {cpu:.2f} | {held:,.0f} | {took:,.0f} | {act:,.0f} |" for name, cpu, held, took, act in inproc],
+        "",
         f"The four daemons' conflict events equal the single daemon's, pair for pair: **{'yes' if equal else 'NO'}**. "
         "Each sector daemon still decodes the whole log (a replay reads every record), so the split saves "
         "detection and lifecycle work, not decoding: on a real split each daemon hears only its own receivers. "
