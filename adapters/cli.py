@@ -70,6 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=_speed, default=None, metavar="N|max",
                    help="replay at N times real time, or 'max' (default) as fast as possible")
     p.add_argument("--record", metavar="OUT.tlog", help="re-record every packet read to OUT.tlog")
+    shared = p.add_mutually_exclusive_group()
+    shared.add_argument("--shared", metavar="FILE", help="play back the shared input (the other stations' tracks and "
+                        "plans) recorded in FILE; default: LOG.shared.jsonl if it exists (docs/zenoh.md)")
+    shared.add_argument("--no-shared", action="store_true", help="do not play back LOG.shared.jsonl")
     _common(p)
 
     p = sub.add_parser("run", help="watch live MAVLink links",
@@ -141,8 +145,24 @@ def resolve_config(args: argparse.Namespace, base_text: str | None = None) -> Co
     return load_config(text, os.environ, getattr(args, "set", []), source=source)
 
 
+def _shared_input(args: argparse.Namespace) -> Path | None:
+    """``gcs replay``: the shared input to play back (``--shared FILE``, else ``LOG.shared.jsonl``
+    if it exists, none with ``--no-shared``)."""
+    from adapters.shared_record import sidecar_path
+
+    if args.command != "replay" or args.no_shared:
+        return None
+    if args.shared:
+        path = Path(args.shared)
+        if not path.is_file():
+            raise GcsError("--shared", f"no shared input file {path}")
+        return path
+    path = sidecar_path(args.log)
+    return path if path.is_file() else None
+
+
 def _consumers(args: argparse.Namespace, config: Config | None = None,
-               counters: Counters | None = None) -> list[EventConsumer]:
+               counters: Counters | None = None, *, subscribe: bool = True) -> list[EventConsumer]:
     from adapters.output import HumanSink, JsonLinesSink
 
     out: list[EventConsumer] = ([JsonLinesSink(sys.stdout)] if args.json
@@ -151,7 +171,7 @@ def _consumers(args: argparse.Namespace, config: Config | None = None,
         from adapters.zenoh_pub import ZenohPublisher
 
         out.append(ZenohPublisher(config.zenoh, counters))
-        if config.zenoh.share_tracks:  # the other stations' tracks and plans (drained by the pipeline)
+        if config.zenoh.share_tracks and subscribe:  # the other stations' tracks and plans (drained by the pipeline)
             from adapters.zenoh_sub import ZenohSubscriber
 
             out.append(ZenohSubscriber(config.zenoh, counters, timeout_s=config.detection.track_timeout_s))
@@ -218,12 +238,15 @@ def _run(args: argparse.Namespace) -> int:
             sys.stdout.write(describe(config))
             return 0
     counters = Counters()
-    consumers = _consumers(args, config, counters)
+    shared = _shared_input(args)  # played back: the other stations' reports come from it, not from Zenoh
+    if shared is not None:
+        _log.info("playing back the shared input recorded in %s (no Zenoh subscriber for shared tracks)", shared)
+    consumers = _consumers(args, config, counters, subscribe=shared is None)
     if args.command in ("replay", "demo"):
         if args.command == "replay":
             log_path = args.log
         runner.replay(log_path, config, counters, consumers, speed=args.speed,
-                      record=getattr(args, "record", None), stop=stop, reopen=reopen)
+                      record=getattr(args, "record", None), stop=stop, reopen=reopen, shared=shared)
     else:
         runner.run_live(args.connect, config, counters, consumers, record=args.record,
                         duration_s=args.duration_s, stop=stop, time_scale=args.time_scale, reopen=reopen)

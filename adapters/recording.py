@@ -72,9 +72,13 @@ class TlogWriter:
             self._fh = None
 
     def write(self, time_s: float, packet: bytes | bytearray) -> None:
+        self.write_raw(_TS.pack(round(time_s * 1e6)) + packet)
+
+    def write_raw(self, data: bytes | bytearray) -> None:
+        """One record's bytes, in one write (also the shared input's lines: ``adapters.shared_record``)."""
         if self._fh is None:
             raise RuntimeError("TlogWriter.write before start()")
-        self._fh.write(_TS.pack(round(time_s * 1e6)) + packet)  # one write per record
+        self._fh.write(data)  # one write per record
         self.records += 1
         if self._dirty_since is None:
             self._dirty_since = self._monotonic()

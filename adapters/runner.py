@@ -26,6 +26,7 @@ from adapters.decode import Translator
 from adapters.links import GCS_COMPID, GCS_SYSID, LinkSet, tlog_time
 from adapters.output import Consumer, EventConsumer
 from adapters.recording import Recorder, TlogWriter, reopen_record
+from adapters.shared_record import SharedBatch, SharedReader, SharedWriter, sidecar_path
 from adapters.signing import load_signing_key
 from adapters.tlog import TlogReader
 from adapters.uplink import ArduPilotUplink
@@ -81,12 +82,20 @@ class Pipeline:
     :class:`~adapters.recording.Recorder` records each packet at receipt instead).
     :meth:`new_segment` starts a fresh core on a new clock (a replay whose log clock
     starts again), keeping the consumers, counters and stats.
+
+    Shared input (``docs/zenoh.md``, "Recording and replaying shared input"): every batch of
+    reports a consumer's ``drain`` brings (or ``shared_input`` plays back) is handed to
+    ``shared_record`` as a :class:`~adapters.shared_record.SharedBatch` keyed by the cycle it is
+    ingested before; ``shared_input()``, if given, gives the recorded batches in order, and each
+    is ingested just before its cycle (after the packets the live run had taken by then).
     """
 
     def __init__(self, config: Config, counters: Counters, consumers: Sequence[EventConsumer],
                  handler: ConfirmedConflictHandler | None = None,
                  solve_clock: Callable[[], float] | None = None, *,
-                 recorder: Callable[[float, bytes], None] | None = None) -> None:
+                 recorder: Callable[[float, bytes], None] | None = None,
+                 shared_record: Callable[[SharedBatch], None] | None = None,
+                 shared_input: Callable[[], SharedBatch | None] | None = None) -> None:
         self.config = config
         self.counters = counters
         self._handler = handler
@@ -97,6 +106,10 @@ class Pipeline:
         self._drains: list[Callable[[float], Sequence[Report]]] = [
             d for c in self.consumers if callable(d := getattr(c, "drain", None))]
         self.recorder = recorder
+        self.shared_record = shared_record
+        self._shared_input = shared_input
+        self._shared_next: SharedBatch | None = None  # read from shared_input, not yet ingested
+        self.taken = 0  # packets taken and translated (not gcs's own read back): orders the shared batches
         self.stats = RunStats()
         self.segment = 0  # segments ended so far (new_segment)
         self._ended_reports = 0  # the reports and cycles of the segments ended
@@ -165,6 +178,7 @@ class Pipeline:
             self.stats.last_s = t_s if last is None or t_s > last else last
             if self.recorder is not None:
                 self.recorder(t_s, received.packet)
+            self.taken += 1
             if received.msg is not None:
                 report = self.translator.translate(received.msg, t_s, getattr(received, "link", None))
                 if report is not None:
@@ -176,6 +190,7 @@ class Pipeline:
         """The source has ended: end the segment (:meth:`end_segment`), then publish the
         summary in a last view.  Returns the summary (its JSON form without the ``event`` key)."""
         self.end_segment(end_s)
+        self._shared_unplayed()
         summary = SummaryEvent(self.stats.last_s, self.stats.records, self._ended_reports + self.monitor.reports,
                                self._ended_cycles + self.monitor.cycles, len(self.monitor.store),
                                len(self.monitor.lifecycle.active), tuple(self.counters.as_dict().items()))
@@ -209,14 +224,67 @@ class Pipeline:
         self._new_core()
 
     def _advance(self, now_s: float, inclusive: bool = False) -> None:
-        nxt = self.scheduler.next_cycle_s
-        if self._drains and (nxt is None or nxt <= now_s):  # a cycle may be due: the shared reports first
-            for drain in self._drains:
-                for report in drain(now_s):
-                    self.monitor.ingest(report)
+        if self._drains:
+            if self.scheduler.next_cycle_s is None:  # schedule the first cycle (this runs none): a batch's key
+                self.scheduler.advance(now_s, inclusive)
+            nxt = self.scheduler.next_cycle_s
+            if nxt is not None and nxt <= now_s:  # a cycle is due: the shared reports first
+                for drain in self._drains:
+                    self._ingest_shared(nxt, drain(now_s))
+        if self._shared_input is not None:
+            self._play_shared(now_s, inclusive)
         for res in self.scheduler.advance(now_s, inclusive):
-            self._last = res
-            self._publish(self.monitor.view(res))
+            self._cycled(res)
+
+    def _cycled(self, res: CycleResult) -> None:
+        self._last = res
+        self._publish(self.monitor.view(res))
+
+    def _ingest_shared(self, cycle_s: float, reports: Sequence[Report]) -> None:
+        for report in reports:
+            self.monitor.ingest(report)
+        if reports and self.shared_record is not None:
+            self.shared_record(SharedBatch(cycle_s, self.taken, tuple(reports)))
+
+    def _play_shared(self, now_s: float, inclusive: bool) -> None:
+        """Ingest the recorded batches due by ``now_s``, each just before the cycle it was recorded
+        before: the cycles before it are run first (one ``_advance`` may run several cycles), and
+        one recorded among packets stamped at its very cycle waits for the packets taken before it."""
+        while self._shared_input is not None:
+            batch = self._shared_next
+            if batch is None:
+                batch = self._shared_next = self._shared_input()
+                if batch is None:
+                    self._shared_input = None  # played to the end
+                    return
+            nxt, c = self.scheduler.next_cycle_s, batch.cycle_s
+            if c > now_s:
+                return  # not yet: its cycle is not due
+            if nxt is None or c >= nxt:
+                # The cycles before it (a scheduler not started yet starts with it; half a cycle before it,
+                # so that the grid index is exact whatever the rounding of c / cycle_s).
+                for res in self.scheduler.advance(c - self.scheduler.cycle_s / 2):
+                    self._cycled(res)
+                if self.taken < batch.packets and c == now_s and not inclusive:
+                    return  # the live run took it after packets stamped at its cycle, still to come
+            else:
+                self.counters.problem("shared_playback_late", f"shared input {batch.where}: recorded before the cycle "
+                                      f"at {c!r}, but the replay is at the cycle at {nxt!r}: ingested now")
+            self._shared_next = None
+            nxt = self.scheduler.next_cycle_s
+            self._ingest_shared(c if nxt is None else nxt, batch.reports)
+
+    def _shared_unplayed(self) -> None:
+        """At the end: recorded batches never due (the sidecar is not this log's) are counted."""
+        batch, self._shared_next = self._shared_next, None
+        if batch is None and self._shared_input is not None:
+            batch = self._shared_input()
+        if batch is not None:
+            self.counters.problem("shared_playback_unplayed", f"shared input {batch.where}: recorded before the "
+                                  f"cycle at {batch.cycle_s!r}, after the log's end: never ingested")
+            while self._shared_input is not None and self._shared_input() is not None:
+                self.counters.count("shared_playback_unplayed")
+        self._shared_input = None
 
     def _publish(self, view: CycleView) -> None:
         for consumer in self.consumers:
@@ -226,8 +294,14 @@ class Pipeline:
 def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequence[EventConsumer], *,
            speed: float | None = None, record: str | Path | None = None,
            handler: ConfirmedConflictHandler | None = None,
-           stop: threading.Event | None = None, reopen: threading.Event | None = None) -> dict[str, Any]:
+           stop: threading.Event | None = None, reopen: threading.Event | None = None,
+           shared: str | Path | None = None) -> dict[str, Any]:
     """Replay a tlog; ``speed`` None = as fast as possible, else x``speed`` real time.
+
+    ``shared``: the shared input recorded beside the log (``X.tlog.shared.jsonl``,
+    :mod:`adapters.shared_record`) to play back, each batch before the cycle it was taken before
+    live.  With a ``record`` and shared input (played back, or drained from a consumer), the
+    record gets its sidecar too.
 
     A log whose clock starts again (the reader's ``segment`` moves on: two logs concatenated
     out of order) is replayed segment by segment, each on its own clock with a fresh core
@@ -242,14 +316,20 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
     with contextlib.ExitStack() as stack:
         reader = stack.enter_context(TlogReader(path, counters, want_ids=want))
         writer = stack.enter_context(TlogWriter(record)) if record is not None else None
+        source = stack.enter_context(SharedReader(shared, counters)) if shared is not None else None
+        sidecar = _shared_writer(stack, record, consumers, counters, playback=source is not None)
         pipe = stack.enter_context(Pipeline(config, counters, consumers, handler,
-                                            recorder=None if writer is None else writer.write))
+                                            recorder=None if writer is None else writer.write,
+                                            shared_record=None if sidecar is None else sidecar.write_batch,
+                                            shared_input=None if source is None else source.next_batch))
         for rec in reader:
             if stop is not None and stop.is_set():
                 break
             if reopen is not None and reopen.is_set():
                 reopen.clear()
                 reopen_record(writer)
+                if sidecar is not None:
+                    reopen_record(sidecar)
             seg = getattr(rec, "segment", 0)
             if seg != segment:
                 _log.info("log %s: its clock starts again at %.6f (segment %d, after %.6f): ending the segment, "
@@ -271,7 +351,17 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
                 pipe.step(now, rec)
             if writer is not None:
                 writer.tick()
+            if sidecar is not None:
+                sidecar.tick()
         return pipe.finish(clock.now_s())
+
+
+def _shared_writer(stack: contextlib.ExitStack, record: str | Path | None, consumers: Sequence[EventConsumer],
+                   counters: Counters, playback: bool = False) -> SharedWriter | None:
+    """The record's sidecar (``X.tlog.shared.jsonl``), if there is a record and shared input."""
+    if record is None or not (playback or any(callable(getattr(c, "drain", None)) for c in consumers)):
+        return None
+    return stack.enter_context(SharedWriter(sidecar_path(record), counters))
 
 
 def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers: Sequence[EventConsumer], *,
@@ -299,6 +389,7 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
     with contextlib.ExitStack() as stack:
         # The writer closes last: what the uplinks send as they hand the vehicles back is in the record.
         writer = stack.enter_context(TlogWriter(record)) if record is not None else None
+        sidecar = _shared_writer(stack, record, consumers, counters)  # the other stations' reports
         recorder = Recorder(writer, counters, max_queued=MAX_QUEUED)
         lk = config.links
         kwargs: dict[str, Any] = {"limits_for": frozenset(config.fleet.sysids), "peer_timeout_s": lk.peer_timeout_s,
@@ -322,7 +413,8 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
                          config.resolution.deadline_s, time_scale)
         # Entered after the links, so consumers stop while the links are still open.
         pipe = stack.enter_context(Pipeline(config, counters, [*consumers, *uplinks], handler,
-                                            solve_clock=time.perf_counter))
+                                            solve_clock=time.perf_counter,
+                                            shared_record=None if sidecar is None else sidecar.write_batch))
         _log.info("listening on %s", ", ".join(urls))
         while not stop.is_set():
             now = clock.now_s()
@@ -331,7 +423,11 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             if reopen is not None and reopen.is_set():
                 reopen.clear()
                 recorder.reopen()
+                if sidecar is not None:
+                    reopen_record(sidecar)
             recorder.tick()
+            if sidecar is not None:
+                sidecar.tick()
             nxt = pipe.scheduler.next_cycle_s
             wait = 0.5 if nxt is None else min(0.5, max(0.0, nxt - now))
             # The link queue only wakes the loop: the packets come from the recorder, in the record's order.
