@@ -200,6 +200,12 @@ class SharedWriter(TlogWriter):
             self._header()
         return opened
 
+    def tick(self) -> None:
+        try:
+            super().tick()
+        except (OSError, ValueError) as exc:  # a flush that fails (disk full): counted, the run goes on
+            self.counters.problem("record_write_error", f"shared input {self.path}: cannot write: {exc}")
+
     def write_batch(self, batch: SharedBatch) -> None:
         try:
             self.write_raw(batch_line(batch))

@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -356,7 +357,7 @@ def test_a_recorded_pipeline_with_shared_input_replays_to_the_same_cycles_and_ev
     strip = [e for e in live if e["event"] != "summary"]
     assert [e for e in events if e["event"] != "summary"] == strip
     assert cycles == live_cycles  # every cycle's tracks and positions, exactly
-    assert counters.total() == 0 or set(counters.as_dict()) <= {"stale_report"}
+    assert set(counters.as_dict()) <= {"stale_report"}
     # without the shared input the replay differs (the test can fail)
     events, cycles, _ = replayed(record, None)
     assert [e for e in events if e["event"] != "summary"] != strip and cycles != live_cycles
@@ -376,6 +377,36 @@ def test_the_order_among_packets_stamped_at_a_cycle_matters_and_is_kept(tmp_path
     assert cycles != live_cycles
     _, cycles, _ = replayed(record, side)
     assert cycles == live_cycles
+
+
+class RotateAt(Consumer):
+    """At its ``n``-th view, moves the record and its sidecar aside and signals a re-open (logrotate)."""
+
+    def __init__(self, n: int, record: Path, rotated: Path, reopen: threading.Event) -> None:
+        self.n, self.record, self.rotated, self.reopen = n, record, rotated, reopen
+
+    def on_cycle(self, view: CycleView) -> None:
+        self.n -= 1
+        if self.n == 0:
+            self.record.rename(self.rotated)
+            sidecar_path(self.record).rename(sidecar_path(self.rotated))
+            self.reopen.set()
+
+
+def test_a_replay_re_records_the_played_batches_and_rotates_them_with_its_record(tmp_path: Path) -> None:
+    record, _, _ = live_like(tmp_path)
+    again, rotated = tmp_path / "again.tlog", tmp_path / "again.1.tlog"
+    reopen = threading.Event()
+    counters = Counters()
+    replay(record, load_config(CONFIG), counters, [RotateAt(8, again, rotated, reopen)], record=again,
+           reopen=reopen, shared=sidecar_path(record))
+    assert not reopen.is_set() and set(counters.as_dict()) <= {"stale_report"}
+    first, second = read_batches(sidecar_path(rotated), counters), read_batches(sidecar_path(again), counters)
+    assert first and second and sidecar_path(again).read_text().startswith('{"gcs_shared": 1}\n')
+    key = [(b.cycle_s, b.packets, b.reports) for b in read_batches(sidecar_path(record), counters)]
+    assert [(b.cycle_s, b.packets, b.reports) for b in first + second] == key  # each once, at the same keys
+    assert rotated.read_bytes() + again.read_bytes() == record.read_bytes()
+    assert counters[BAD_LINE] == 0
 
 
 # -- the command line ----------------------------------------------------------------------------
@@ -539,3 +570,51 @@ def test_a_sharing_station_recorded_live_replays_to_its_live_events(tmp_path: Pa
     bare_events = alerts(events_of(bare.stdout))
     assert bare_events != live_cmp and not any("@B" in json.dumps(e) for e in bare_events)
 
+
+
+@pytest.mark.slow
+def test_a_sharing_station_rotated_on_sighup_replays_from_the_two_pieces_joined(tmp_path: Path) -> None:
+    """logrotate's way, mid-run: move the tlog and its sidecar, send HUP.  Each goes on in a new file
+    (the sidecar with its header); the two pieces of each joined replay to exactly the live events."""
+    port = simproc.free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    config = tmp_path / "A.gcs.toml"
+    config.write_text(STATION_A.format(endpoint=endpoint))
+    record, rotated = tmp_path / "A.tlog", tmp_path / "A.1.tlog"
+    side, side_rotated = sidecar_path(record), sidecar_path(rotated)
+    with simproc.router_process(port), StationB(endpoint), \
+            sim_process(scenario(tmp_path, "west", -600.0), "--tcp", "0", "--duration-s", "200") as (_, ready, _):
+        proc = subprocess.Popen([sys.executable, "-m", "adapters.cli", "run", "--json", "--config", str(config),
+                                 "--connect", f"tcp:127.0.0.1:{ready['tcp']}", "--duration-s", "16", "--record",
+                                 str(record)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        try:
+            deadline = time.monotonic() + 30
+            while not (side.exists() and len(side.read_bytes().splitlines()) >= 6):  # a few batches flushed
+                assert time.monotonic() < deadline and proc.poll() is None, "no shared input recorded"
+                time.sleep(0.1)
+            record.rename(rotated)
+            side.rename(side_rotated)
+            proc.send_signal(signal.SIGHUP)
+            out, err = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert proc.returncode == 0, err[-3000:]
+    assert err.count("re-opened") == 2, err[-3000:]  # the tlog and its sidecar
+    counters = Counters()
+    first, second = read_batches(side_rotated, counters), read_batches(side, counters)
+    assert first and second and side.read_text().startswith('{"gcs_shared": 1}\n') and counters.total() == 0
+    whole = tmp_path / "whole.tlog"
+    whole.write_bytes(rotated.read_bytes() + record.read_bytes())
+    sidecar_path(whole).write_bytes(side_rotated.read_bytes() + side.read_bytes())
+    res = gcs("replay", str(whole), "--config", str(config), "--json")
+    assert res.returncode == 0, res.stderr[-3000:]
+    live_events = alerts(events_of(out))
+    assert any(e["event"] == "conflict" and e["b"] == "sys:1@B" for e in live_events)
+    replayed_events = events_of(res.stdout)
+    assert not any(k.startswith("shared_") for k in replayed_events[-1]["counters"]), replayed_events[-1]
+    cut = next((k for k, e in enumerate(live_events) if e["event"] == "plan" and e["stop_reason"] == "deadline"),
+               len(live_events))  # a live solve cut short by its wall-clock deadline is not reproducible
+    assert cut > 0
+    assert alerts(replayed_events)[:cut] == live_events[:cut]
