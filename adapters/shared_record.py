@@ -114,6 +114,18 @@ def _decode(hint: Any, v: Any, name: str) -> Any:
     raise ValueError(f"{name!r}: no reader for {hint}")  # pragma: no cover - every Report field is covered
 
 
+_HINTS: dict[str, dict[str, Any]] = {}
+
+
+def _hints(cls: type[Any]) -> dict[str, Any]:
+    """A report class's fields and their types, in order."""
+    out = _HINTS.get(cls.__name__)
+    if out is None:
+        hints = typing.get_type_hints(cls)
+        out = _HINTS[cls.__name__] = {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+    return out
+
+
 def report_from_dict(obj: Any) -> Report:
     """The report :func:`report_to_dict` wrote; ``ValueError`` naming the problem otherwise."""
     if not isinstance(obj, dict):
@@ -122,16 +134,13 @@ def report_from_dict(obj: Any) -> Report:
     cls = _TYPES.get(name) if isinstance(name, str) else None
     if cls is None:
         raise ValueError(f"report type {str(name)[:40]!r} (one of {', '.join(_TYPES)})")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls)}
-    extra = set(obj) - fields - {"type"}
-    if extra:
-        raise ValueError(f"{name}: unknown field {sorted(extra)[0][:40]!r}")
-    kwargs = {}
-    for f in sorted(fields):
-        if f not in obj:
-            raise ValueError(f"{name}: no {f!r}")
-        kwargs[f] = _decode(hints[f], obj[f], f)
+    hints = _hints(cls)
+    if len(obj) != len(hints) + 1 or not all(f in obj for f in hints):
+        extra = sorted(set(obj) - set(hints) - {"type"})
+        if extra:
+            raise ValueError(f"{name}: unknown field {extra[0][:40]!r}")
+        raise ValueError(f"{name}: no {next(f for f in hints if f not in obj)!r}")
+    kwargs = {f: _decode(hint, obj[f], f) for f, hint in hints.items()}
     report: Report = cls(**kwargs)
     return report
 

@@ -9,6 +9,7 @@ plan through a ``gcs router`` process, then ``gcs replay`` as a process."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import json
 import logging
@@ -108,8 +109,9 @@ def test_every_report_round_trips_exactly() -> None:
         back = report_from_dict(json.loads(json.dumps(d)))
         assert back == r and type(back) is type(r)
         assert all(type(getattr(back, f)) is type(getattr(r, f)) for f in d if f != "type")  # tuple stays tuple
-        assert math.copysign(1.0, back.vel_east_mps) < 0 if isinstance(back, PositionReport) and back.vel_east_mps == 0 \
-            else True  # -0.0 keeps its sign
+    first = report_from_dict(json.loads(json.dumps(report_to_dict(reports[0]))))
+    assert isinstance(first, PositionReport) and first.vel_east_mps is not None
+    assert math.copysign(1.0, first.vel_east_mps) == -1.0  # -0.0 keeps its sign
     batch = SharedBatch(T0 + 3.0, 17, tuple(reports))
     assert parse_line(batch_line(batch)) == batch
 
@@ -156,8 +158,6 @@ def test_the_writer_flushes_within_its_interval_and_rotates_without_loss(tmp_pat
 
 
 def dataclass_replace(batch: SharedBatch, **kw: Any) -> SharedBatch:
-    import dataclasses
-
     return dataclasses.replace(batch, **kw)
 
 
