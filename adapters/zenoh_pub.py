@@ -42,8 +42,8 @@ from adapters.zenoh_session import ENCODING, SCHEMA_VERSION, ZenohError, open_se
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
 from gcs.geodesy import LocalFrame
-from gcs.model import AltitudeKind, Source
-from gcs.tracks import TrackSnapshot
+from gcs.model import Source
+from gcs.tracks import TrackInfo, TrackSnapshot
 from gcs.view import CycleView
 
 _log = logging.getLogger("gcs.zenoh")
@@ -81,12 +81,12 @@ _CHUNK = 64  # track samples formatted at a time
 class _CycleTracks:
     """One cycle's track samples, built once, off the cycle's thread, by whoever needs them first
     (the worker publishing them, or a snapshot query).  Holds only what cannot change: the view's
-    read-only snapshot arrays, the origin, and each track's (source, callsign, alt_kind)."""
+    read-only snapshot arrays, the origin, and each track's (frozen) ``TrackInfo``."""
 
     __slots__ = ("_dicts", "_lock", "_rows", "_texts", "infos", "origin", "snap", "time_s")
 
     def __init__(self, time_s: float, snap: TrackSnapshot, origin: tuple[float, float, float] | None,
-                 infos: list[tuple[Source, str | None, AltitudeKind]]) -> None:
+                 infos: list[TrackInfo]) -> None:
         self.time_s, self.snap, self.origin, self.infos = time_s, snap, origin, infos
         self._rows: list[tuple[Any, ...]] | None = None
         self._dicts: list[dict[str, Any]] | None = None
@@ -137,8 +137,8 @@ class _CycleTracks:
                    np.round(snap.alt_m, 2).tolist(), np.round(east, 2).tolist(), np.round(north, 2).tolist(),
                    np.round(v_n, 3).tolist(), np.round(v_e, 3).tolist(), np.round(snap.vs_mps, 3).tolist(),
                    np.round(snap.age_s, 3).tolist(), strict=True)
-        self._rows = [(t, tid, src.value, callsign, la, lo, alt, kind.value, e, n, vn, ve, vs, age)
-                      for tid, (src, callsign, kind), la, lo, alt, e, n, vn, ve, vs, age in cols]
+        self._rows = [(t, tid, info.source.value, info.callsign, la, lo, alt, info.alt_kind.value, e, n, vn, ve, vs, age)
+                      for tid, info, la, lo, alt, e, n, vn, ve, vs, age in cols]
         return self._rows
 
 
@@ -200,7 +200,7 @@ class ZenohPublisher(Consumer):
         self._snap: dict[str, Any] = {"schema": SCHEMA_VERSION, "station": cfg.station, "time": None,
                                       "tracks": [], "conflicts": [], "plans": [], "commanded": []}
         self.queries = 0
-        self._published_tracks: set[str] = set()  # tracks/<id> keys put and not yet deleted (on_cycle only)
+        self._track_keys: dict[str, str] = {}  # track id -> its tracks/<id> key, put and not yet deleted (on_cycle only)
         self.outages = 0  # times the client session found no router connected
         self.held_max = 0  # alerts waiting at most while no router was connected
 
@@ -231,22 +231,25 @@ class ZenohPublisher(Consumer):
             elif kind == "plan":
                 alerts.append(_Item(f"{p}/plans/{'+'.join(d['cluster'])}", text))
             elif kind == "track_lost":
-                key = f"{p}/tracks/{d['track']}"
-                if key in self._published_tracks:  # never put (a shared track, no altitude): nothing to delete
-                    self._published_tracks.discard(key)
+                key = self._track_keys.pop(d["track"], None)
+                if key is not None:  # never put (a shared track, no altitude): nothing to delete
                     lost.add(key)
                     alerts.append(_Item(key, None))
         snap = view.snapshot
-        infos = [(i.source, i.callsign, i.alt_kind) for i in map(view.tracks.__getitem__, snap.ids)]
+        infos = list(map(view.tracks.__getitem__, snap.ids))  # frozen TrackInfos: the worker reads them
         origin = None if view.origin is None else (view.origin.lat_deg, view.origin.lon_deg, view.origin.alt_m)
         job = _CycleTracks(view.time_s, snap, origin, infos)
         self._update_snapshot(view, job)
         state = []
+        keys = self._track_keys
+        shared = Source.SHARED
+        new_item = tuple.__new__
         for row, (tid, info) in enumerate(zip(snap.ids, infos, strict=True)):
-            if info[0] != Source.SHARED:  # another station's track: never published back (no echo loop)
-                key = f"{p}/tracks/{tid}"
-                self._published_tracks.add(key)
-                state.append(_Item(key, None, job, row))
+            if info.source is not shared:  # another station's track: never published back (no echo loop)
+                key = keys.get(tid)
+                if key is None:
+                    key = keys[tid] = f"{p}/tracks/{tid}"
+                state.append(new_item(_Item, (key, None, job, row)))
         now = time.monotonic()
         cycle_s = None if self._last_cycle_wall is None else now - self._last_cycle_wall
         self._last_cycle_wall = now
