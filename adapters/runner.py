@@ -128,6 +128,7 @@ class Pipeline:
         if config.resolution.command and config.resolution.enabled and config.fleet.sysids:
             planner = handler if isinstance(handler, ResolutionHandler) else ResolutionHandler(
                 config, now_s=self._solve_clock)
+            planner.use_intents(self.monitor.intents)  # the monitor's intent book, whichever handler plans
             self.loop = ClosedLoop(config, self.monitor.vehicles, planner)
             self.monitor.controller = self.loop
         self.scheduler = Scheduler(self.monitor, config.detection.cycle_s)
