@@ -431,19 +431,20 @@ def report(lat: dict[str, Any], runs: list[tuple[bool, dict[str, Any]]], args: a
              "Cycle: wall and thread CPU time of each loop step that ran a cycle (detection plus every consumer's "
              "`on_cycle`), first 5 cycles left out.", "",
              "| Zenoh | cycles | cycle p50 ms (wall) | p99 ms (wall) | mean ms (CPU) | p99 ms (CPU) "
-             "| of which the publisher's `on_cycle`, p50 ms | track samples "
+             "| of which the publisher's `on_cycle`, p50 ms | cycle minus that, p50 ms | track samples "
              "| dropped (queue) | received by the subscriber | lost | health received |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for z, r in runs:
         wall, cpu = r["wall_ms"], r["cpu_ms"]
         if z:
             rec = r["received"]
             extra = (f"{r['dropped']} | {rec['tracks']:,} | {r['samples'] - rec['tracks']:,} | {rec['health']:,}")
             own = fmt(pct(r["on_cycle_ms"], 50))
+            rest = fmt(pct([w - o for w, o in zip(wall, r["on_cycle_ms"], strict=False)], 50))
         else:
-            extra, own = "- | - | - | -", "-"
+            extra, own, rest = "- | - | - | -", "-", fmt(pct(wall, 50))
         lines.append(f"| {'with' if z else 'without'} | {len(wall) + 5} | {fmt(pct(wall, 50))} | {fmt(pct(wall, 99))} | "
-                     f"{fmt(float(np.mean(cpu)) if cpu else math.nan)} | {fmt(pct(cpu, 99))} | {own} | {r['samples']:,} | {extra} |")
+                     f"{fmt(float(np.mean(cpu)) if cpu else math.nan)} | {fmt(pct(cpu, 99))} | {own} | {rest} | {r['samples']:,} | {extra} |")
     with_z = [r for z, r in runs if z]
     without = [r for z, r in runs if not z]
     if with_z and without:
@@ -452,12 +453,15 @@ def report(lat: dict[str, Any], runs: list[tuple[bool, dict[str, Any]]], args: a
         dropped = sum(r["dropped"] for r in with_z)
         d99 = float(np.mean([pct(r["wall_ms"], 99) for r in with_z]) - np.mean([pct(r["wall_ms"], 99)
                                                                                 for r in without]))
+        rest_d = float(np.mean([pct([w - o for w, o in zip(r["wall_ms"], r["on_cycle_ms"], strict=False)], 50)
+                                for r in with_z]) - np.mean([pct(r["wall_ms"], 50) for r in without]))
         p50s = [pct(r["wall_ms"], 50) for r in without]
         noise = max(p50s) - min(p50s)
         lines += ["", f"Targets: no drops ({dropped} dropped from the queue, {lost} not received: "
                       f"{'met' if dropped == 0 and lost == 0 else 'not met'}); the cycle time unchanged within noise: "
                       f"median cycle {d:+.1f} ms and p99 {d99:+.1f} ms with Zenoh, against {noise:.1f} ms between the "
-                      f"runs without ({'met' if abs(d) <= max(noise, 0.5) else 'not met'}). On the cycle's thread "
+                      f"runs without ({'met' if abs(d) <= max(noise, 0.5) else 'not met'}); the cycle without the "
+                      f"publisher's own `on_cycle` {rest_d:+.1f} ms (the column before the samples). On the cycle's thread "
                       "the publisher reads each track's source, callsign and altitude kind from the view "
                       "(`view.tracks`, a `TrackInfo` built per track: about 2 ms of the `on_cycle` column at 1,000 "
                       "tracks) and queues a tuple per track; its worker thread builds the samples (WGS84, own-frame "
