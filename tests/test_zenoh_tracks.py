@@ -203,3 +203,52 @@ def test_live_health_reports_the_links(router: str) -> None:
     health = json.loads(coll.samples[-1][2])
     assert list(VALIDATOR.iter_errors(health)) == []
     assert health["links"][url]["url"] == url and health["links"][url]["packets_out"] >= 1
+
+
+def test_alerts_are_held_while_no_router_is_connected_and_put_once_one_is_back() -> None:
+    """The router killed: the cycles go on (on_cycle only enqueues), the publisher counts the outage,
+    takes nothing off its queues and lets the state queue drop its oldest; back on the same port,
+    every held alert is put (none failed, none left at stop)."""
+    port = simproc.free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    config: Config = dataclasses.replace(load_config("[station]\nlat_deg = 30.0\nlon_deg = 120.0\nalt_m = 10.0\n"
+                                                     "[detection]\ncycle_s = 1.0\n"),
+                                         zenoh=ZenohConfig(enabled=True, station="trk4", connect=(endpoint,),
+                                                           state_queue=5))
+    counters = Counters()
+    pub = ZenohPublisher(config.zenoh, counters)
+    router = simproc.start_router(port)
+    try:
+        with Pipeline(config, counters, [pub]) as pipe:
+            assert pub.connected.wait(15)
+            pipe.monitor.ingest(report("sys:1", T0, 30.001))
+            pipe.step(T0 + 0.5)
+            wait_for(lambda: pub.pending == 0, what="the first cycle published")
+            router.kill()
+            router.wait()
+            k = 0
+            deadline = time.monotonic() + 15
+            while pub.outages == 0:  # cycles until the worker finds no router (a put before that is lost)
+                assert time.monotonic() < deadline, "the outage was never noticed"
+                k += 1
+                pipe.monitor.ingest(report("sys:1", T0 + k, 30.001))
+                pipe.step(T0 + k + 0.5)
+                time.sleep(0.05)
+            with pub._cond:
+                before = len(pub._alerts)
+            for j in range(k + 1, k + 11):  # ten cycles, a new track in each: ten track_new events held
+                pipe.monitor.ingest(report("sys:1", T0 + j, 30.001))
+                pipe.monitor.ingest(report(f"sys:{j + 1}", T0 + j, 30.01 + j * 0.01))
+                pipe.step(T0 + j + 0.5)
+            with pub._cond:
+                held = len(pub._alerts)
+            assert held == before + 10 and counters["zenoh_no_router"] >= 1
+            assert counters["zenoh_state_dropped"] > 0  # tracks and health, drop-oldest meanwhile
+            published = pub.published
+            router = simproc.start_router(port)
+            wait_for(lambda: pub.pending == 0, 30, what="the held alerts put")
+            assert pub.published >= published + held
+    finally:
+        router.terminate()
+        router.wait(10)
+    assert counters["zenoh_publish_failed"] == 0 and counters["zenoh_unpublished"] == 0
