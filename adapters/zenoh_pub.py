@@ -31,7 +31,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -86,7 +86,7 @@ class _CycleTracks:
     __slots__ = ("_dicts", "_lock", "_rows", "_texts", "infos", "origin", "snap", "time_s")
 
     def __init__(self, time_s: float, snap: TrackSnapshot, origin: tuple[float, float, float] | None,
-                 infos: list[TrackInfo]) -> None:
+                 infos: list[TrackInfo] | None) -> None:
         self.time_s, self.snap, self.origin, self.infos = time_s, snap, origin, infos
         self._rows: list[tuple[Any, ...]] | None = None
         self._dicts: list[dict[str, Any]] | None = None
@@ -133,12 +133,18 @@ class _CycleTracks:
         lat, lon = frame.geodetic_at_altitude(east, north, snap.alt_m)
         v_n, v_e = _own_velocity(frame, lat, lon, snap.vel_mps[:, 0], snap.vel_mps[:, 1], snap.vs_mps)
         t = round(self.time_s, 3)
-        cols = zip(snap.ids, self.infos, np.round(lat, 8).tolist(), np.round(lon, 8).tolist(),
+        if self.infos is None:  # the snapshot's own frozen last reports and callsigns
+            cs = snap.callsigns
+            meta = [(r.source.value, cs.get(tid), r.alt_kind.value) for tid, r in zip(snap.ids, snap.last_reports,
+                                                                                      strict=True)]
+        else:
+            meta = [(i.source.value, i.callsign, i.alt_kind.value) for i in self.infos]
+        cols = zip(snap.ids, meta, np.round(lat, 8).tolist(), np.round(lon, 8).tolist(),
                    np.round(snap.alt_m, 2).tolist(), np.round(east, 2).tolist(), np.round(north, 2).tolist(),
                    np.round(v_n, 3).tolist(), np.round(v_e, 3).tolist(), np.round(snap.vs_mps, 3).tolist(),
                    np.round(snap.age_s, 3).tolist(), strict=True)
-        self._rows = [(t, tid, info.source.value, info.callsign, la, lo, alt, info.alt_kind.value, e, n, vn, ve, vs, age)
-                      for tid, info, la, lo, alt, e, n, vn, ve, vs, age in cols]
+        self._rows = [(t, tid, src, callsign, la, lo, alt, kind, e, n, vn, ve, vs, age)
+                      for tid, (src, callsign, kind), la, lo, alt, e, n, vn, ve, vs, age in cols]
         return self._rows
 
 
@@ -236,7 +242,12 @@ class ZenohPublisher(Consumer):
                     lost.add(key)
                     alerts.append(_Item(key, None))
         snap = view.snapshot
-        infos = list(map(view.tracks.__getitem__, snap.ids))  # frozen TrackInfos: the worker reads them
+        infos: list[TrackInfo] | None = None
+        if len(snap.last_reports) == len(snap.ids):  # a store's snapshot: its frozen reports, read by the worker
+            sources: Sequence[Source] = snap.sources
+        else:  # one built by hand: the view's (frozen) TrackInfos
+            infos = list(map(view.tracks.__getitem__, snap.ids))
+            sources = [info.source for info in infos]
         origin = None if view.origin is None else (view.origin.lat_deg, view.origin.lon_deg, view.origin.alt_m)
         job = _CycleTracks(view.time_s, snap, origin, infos)
         self._update_snapshot(view, job)
@@ -244,8 +255,8 @@ class ZenohPublisher(Consumer):
         keys = self._track_keys
         shared = Source.SHARED
         new_item = tuple.__new__
-        for row, (tid, info) in enumerate(zip(snap.ids, infos, strict=True)):
-            if info.source is not shared:  # another station's track: never published back (no echo loop)
+        for row, (tid, source) in enumerate(zip(snap.ids, sources, strict=True)):
+            if source is not shared:  # another station's track: never published back (no echo loop)
                 key = keys.get(tid)
                 if key is None:
                     key = keys[tid] = f"{p}/tracks/{tid}"

@@ -61,11 +61,13 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from functools import cached_property
 from itertools import compress
 from math import isfinite
+from operator import attrgetter
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -84,6 +86,8 @@ _MAV_AUTOPILOT_INVALID = 8  # MAV_AUTOPILOT_INVALID: a component that is not the
 HOLD_MAX_REPORTS = 256  # auto origin: reports held at most until enough agree
 MAX_TRACKS = 10_000  # tracks held at most (MAVLink systems besides); ~10x a dense real sky within 300 km
 _VEHICLE_PREFIX = "sys:"
+_SOURCE_OF = attrgetter("source")
+_NO_CALLSIGNS: Mapping[str, str] = MappingProxyType({})
 
 
 @dataclass(frozen=True)
@@ -116,6 +120,15 @@ class TrackSnapshot:
     vs_mps: FloatArray  # (N,) climb rate, up positive
     age_s: FloatArray  # (N,) time_s - report time (negative for a report stamped after time_s)
     dropped: tuple[str, ...]  # tracks dropped at this cycle for timeout (those that had an altitude)
+    # Row k's last accepted report (its source, altitude kind, ...) and the callsigns last reported,
+    # frozen with the snapshot (a store's snapshot always has them; one built by hand may not: empty).
+    last_reports: tuple[PositionReport, ...] = ()
+    callsigns: Mapping[str, str] = field(default_factory=lambda: _NO_CALLSIGNS)
+
+    @cached_property
+    def sources(self) -> tuple[Source, ...]:
+        """Row k's source (``last_reports`` must be known)."""
+        return tuple(map(_SOURCE_OF, self.last_reports))
 
     @cached_property
     def _rows(self) -> dict[str, int]:
@@ -259,6 +272,7 @@ class TrackStore:
                                                 self._ve, self._vu, self._est, self._n, self._last)
         # Rarely written, keyed by track id.
         self._callsigns: dict[str, str] = {}
+        self._callsigns_view: Mapping[str, str] | None = None  # a frozen copy for snapshots, while unchanged
         self._windows: dict[str, tuple[float, float, float]] = {}  # velocity estimation: (t, lat, lon)
         self._heartbeats: dict[str, HeartbeatReport] = {}
         self._targets: dict[str, TargetReport] = {}
@@ -324,8 +338,10 @@ class TrackStore:
         self._ve[row] = ve
         self._n[row] += 1
         self._last[row] = report
-        if report.callsign is not None:
-            self._callsigns[track_id] = report.callsign
+        cs = report.callsign
+        if cs is not None and self._callsigns.get(track_id) != cs:
+            self._callsigns[track_id] = cs
+            self._callsigns_view = None  # the next snapshot copies them
         return True
 
     # -- ingest: the slow paths -----------------------------------------------------
@@ -521,12 +537,16 @@ class TrackStore:
         columns = [t, *(np.array(c, dtype=np.float64) for c in (self._lat, self._lon, self._alt,
                                                                   self._vn, self._ve, self._vu))]
         ids: tuple[str, ...] = tuple(self._ids)
+        lasts: tuple[PositionReport, ...] = tuple(self._last)
         usable = np.isfinite(columns[3])
         if not usable.all():
             keep = np.flatnonzero(usable)
             columns = [c[keep] for c in columns]
             ids = tuple(ids[k] for k in keep)
+            lasts = tuple(lasts[k] for k in keep)
         t, lat, lon, alt, vn, ve, vu = columns
+        if self._callsigns_view is None:
+            self._callsigns_view = MappingProxyType(dict(self._callsigns))
         if self.frame is None or not ids:
             zero = np.zeros(0)
             pos_m, vel_mps, alt_m, vs_mps, age_s = _frozen(np.zeros((0, 2)), np.zeros((0, 2)), zero, zero, zero)
@@ -537,13 +557,14 @@ class TrackStore:
         pos_m, vel_mps, alt_m, vs_mps, age_s = _frozen(
             np.column_stack((east + v_east * age, north + v_north * age)),
             np.column_stack((v_east, v_north)), alt + vu * age, vu, age)
-        return TrackSnapshot(now_s, ids, pos_m, alt_m, vel_mps, vs_mps, age_s, dropped)
+        return TrackSnapshot(now_s, ids, pos_m, alt_m, vel_mps, vs_mps, age_s, dropped, lasts, self._callsigns_view)
 
     def _drop(self, alive: NDArray[np.bool_]) -> tuple[str, ...]:
         """Remove the rows not ``alive``, keeping the others' order; the ids of those that had an altitude."""
         dead = np.flatnonzero(~alive).tolist()
         dropped = tuple(self._ids[row] for row in dead if isfinite(self._alt[row]))
         self._accepted_dropped += sum(self._n[row] for row in dead)
+        self._callsigns_view = None
         for track_id in (self._ids[row] for row in dead):
             self._callsigns.pop(track_id, None)
             self._windows.pop(track_id, None)
