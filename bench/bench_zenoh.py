@@ -462,11 +462,10 @@ def report(lat: dict[str, Any], runs: list[tuple[bool, dict[str, Any]]], args: a
                       f"median cycle {d:+.1f} ms and p99 {d99:+.1f} ms with Zenoh, against {noise:.1f} ms between the "
                       f"runs without ({'met' if abs(d) <= max(noise, 0.5) else 'not met'}); the cycle without the "
                       f"publisher's own `on_cycle` {rest_d:+.1f} ms (the column before the samples). On the cycle's thread "
-                      "the publisher reads each track's source, callsign and altitude kind from the view "
-                      "(`view.tracks`, a `TrackInfo` built per track: about 2 ms of the `on_cycle` column at 1,000 "
-                      "tracks) and queues a tuple per track; its worker thread builds the samples (WGS84, own-frame "
-                      "velocity, JSON text) and puts them, sharing the interpreter and, here, the two cores with the "
-                      "router and the subscriber process (5,000 samples/s each): hence the longer tail."]
+                      "the publisher reads each track's source from the snapshot's frozen last reports and queues a "
+                      "small tuple per track (about 1 us a track); its worker thread builds the samples (WGS84, "
+                      "own-frame velocity, callsign, JSON text) and puts them, sharing the interpreter and, here, the "
+                      "two cores with the router and the subscriber process (5,000 samples/s each)."]
     return "\n".join(lines) + "\n"
 
 
