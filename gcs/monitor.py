@@ -157,7 +157,10 @@ class Monitor:
         else:  # a sector: detect among the tracks it takes, rows mapped back to the snapshot's
             rows = split.take(snap)
             sub = detect(snap.pos_m[rows], snap.vel_mps[rows], snap.alt_m[rows], snap.vs_mps[rows], self.params)
-            found = dataclasses.replace(sub, i=rows[sub.i], j=rows[sub.j])
+            i, j = rows[sub.i], rows[sub.j]
+            mine = split.reported(snap, i, j)  # only the pairs this daemon reports go on (gcs/sectors.py)
+            found = dataclasses.replace(sub, i=i[mine], j=j[mine], t_in_s=sub.t_in_s[mine], t_out_s=sub.t_out_s[mine],
+                                        t_cpa_s=sub.t_cpa_s[mine], d_cpa_m=sub.d_cpa_m[mine])
         detected: dict[PairKey, Prediction] = {}
         ids = snap.ids
         for k in range(len(found)):
@@ -167,11 +170,10 @@ class Monitor:
             key = (a, b) if a < b else (b, a)
             detected[key] = Prediction(float(found.t_in_s[k]), float(found.t_out_s[k]),
                                        float(found.t_cpa_s[k]), float(found.d_cpa_m[k]))
-        before = tuple(self.lifecycle.active) if split is not None else ()
         upd = self.lifecycle.update(now_s, detected, snap.dropped)
         active = tuple(self.lifecycle.active[k] for k in sorted(self.lifecycle.active))
-        if split is not None:  # only the conflicts this daemon reports (gcs/sectors.py)
-            upd, active = split.claim(before, upd, active)
+        if split is not None:
+            split.cleared(upd.events)
         events.extend(upd.events)
         orders: Orders | None = None
         goals_m: Mapping[str, tuple[float, float]] | None = None

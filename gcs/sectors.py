@@ -20,10 +20,12 @@ Why the union of the daemons' conflicts equals one daemon's over the whole airsp
   fastest track of the snapshot (at least ``v_mh``): for tracks no faster than
   ``v_mh`` that is R_TA of Eq. 1 plus two cycles of travel.  So when ``a`` lies in the
   sector, ``b`` is taken, and so were both one cycle earlier.
-* A daemon claims a pair that is new in its lifecycle only if ``a`` lies in its sector
-  and both tracks were taken in the previous cycle (or were not tracks yet).  Then the
-  pair really starts now: had it conflicted a cycle earlier, this daemon would have
-  detected it then.  The owner of ``a`` at the true start always passes this check, a
+* A daemon claims a pair it did not detect (among the tracks it took) in the previous
+  cycle only if ``a`` lies in its sector and both tracks were taken in the previous cycle
+  (or were not tracks yet).  Then the pair really starts now: had it conflicted a cycle
+  earlier, this daemon would have detected it then.  Only the pairs it owns or claims go
+  on to the lifecycle (the choice is numpy work on pair numbers, so the pairs of the
+  margin cost no Python objects).  The owner of ``a`` at the true start always passes this check, a
   daemon seeing a pair late never does, and sectors that tile the airspace give every
   point exactly one owner (a point on a shared edge belongs to one side: each edge's
   crossing test is computed in one canonical vertex order).
@@ -42,9 +44,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs.detection import DetectionParams
-from gcs.events import ConflictCleared, ConflictEvent
+from gcs.events import ConflictCleared
 from gcs.geodesy import FloatArray, LocalFrame
-from gcs.lifecycle import ActiveConflict, LifecycleUpdate, PairKey
+from gcs.lifecycle import PairKey
 from gcs.tracks import TrackSnapshot
 
 MARGIN_GROWTH = 1.05  # the automatic margin: 5 % more ...
@@ -116,12 +118,21 @@ class Sector:
         return np.where(self.contains(xy), 0.0, out)
 
 
+RENUMBER_SLACK = 4096  # track numbers kept beyond twice the snapshot's tracks before renumbering
+
+
+def _pair_keys(ni: NDArray[np.int64], nj: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One number per unordered pair of track numbers (each < 2**31)."""
+    return np.asarray((np.minimum(ni, nj) << 32) | np.maximum(ni, nj), dtype=np.int64)
+
+
 class SectorSplit:
     """One daemon's share of a split airspace: which tracks it takes, which conflicts it reports.
 
-    Per cycle: :meth:`take` gives the snapshot rows to detect among; after the lifecycle
-    has run on them, :meth:`claim` keeps the events, confirmations and active pairs this
-    daemon reports.  ``margin_m`` None: the automatic margin of the module docstring.
+    Per cycle: :meth:`take` gives the snapshot rows to detect among; :meth:`reported` then picks,
+    in numpy, the detected pairs this daemon reports (those it owns, and the new ones it claims),
+    so that only they become Python objects and reach the lifecycle; :meth:`cleared` forgets the
+    pairs the lifecycle cleared.  ``margin_m`` None: the automatic margin of the module docstring.
     """
 
     def __init__(self, sector: Sector, params: DetectionParams, cycle_s: float, margin_m: float | None = None) -> None:
@@ -129,11 +140,13 @@ class SectorSplit:
         self.params = params
         self.cycle_s = cycle_s
         self.margin_m = margin_m
-        self.owned: set[PairKey] = set()  # the pairs this daemon reports, until they clear
-        self._inside: set[str] = set()  # tracks in the sector this cycle
-        self._taken: set[str] = set()  # tracks taken this cycle
-        self._prev_taken: set[str] = set()
-        self._prev_ids: set[str] = set()  # every track of the previous snapshot
+        self.owned: dict[PairKey, int] = {}  # the pairs this daemon reports, until they clear -> their number
+        self._owned_keys = np.zeros(0, dtype=np.int64)  # the same, sorted
+        self._num: dict[str, int] = {}  # a number per track id ever taken (pair numbers are made of two)
+        self._prev_keys = np.zeros(0, dtype=np.int64)  # the pairs detected among the tracks taken last cycle
+        self._inside = np.zeros(0, dtype=bool)  # per snapshot row: in the sector
+        self._was_taken = np.zeros(0, dtype=bool)  # per snapshot row: taken last cycle, or no track then
+        self._taken: set[str] = set()
         self._ids: set[str] = set()
 
     def margins_m(self, snap: TrackSnapshot) -> FloatArray:
@@ -148,39 +161,73 @@ class SectorSplit:
 
     def take(self, snap: TrackSnapshot) -> NDArray[np.intp]:
         """Rows of ``snap`` to detect among (ascending): inside, within the margin, or in a reported pair."""
-        self._prev_taken, self._prev_ids = self._taken, self._ids
         ids = snap.ids
-        inside = self.sector.contains(snap.pos_m)
-        near = self.sector.distance_m(snap.pos_m) < self.margins_m(snap)
-        sticky = {t for pair in self.owned for t in pair}
-        if sticky:
+        prev_taken, prev_ids = self._taken, self._ids
+        self._was_taken = np.fromiter((t in prev_taken or t not in prev_ids for t in ids), dtype=bool, count=len(ids))
+        self._inside = self.sector.contains(snap.pos_m)
+        near = self._inside | (self.sector.distance_m(snap.pos_m) < self.margins_m(snap))
+        if self.owned:
+            sticky = {t for pair in self.owned for t in pair}
             near |= np.fromiter((t in sticky for t in ids), dtype=bool, count=len(ids))
-        rows = np.flatnonzero(inside | near)
-        self._inside = {ids[k] for k in np.flatnonzero(inside)}
+        rows = np.flatnonzero(near)
         self._taken = {ids[k] for k in rows}
         self._ids = set(ids)
         return rows
 
-    def _was_taken(self, track_id: str) -> bool:
-        return track_id in self._prev_taken or track_id not in self._prev_ids
+    def reported(self, snap: TrackSnapshot, i: NDArray[np.intp], j: NDArray[np.intp]) -> NDArray[np.bool_]:
+        """Which of the pairs detected this cycle (rows ``i``, ``j`` of ``snap``) this daemon reports.
 
-    def claim(self, before: Iterable[PairKey], update: LifecycleUpdate,
-              active: Sequence[ActiveConflict]) -> tuple[LifecycleUpdate, tuple[ActiveConflict, ...]]:
-        """This daemon's part of a lifecycle update; ``before``: the lifecycle's pairs before it."""
-        known = set(before)
-        events: list[ConflictEvent | ConflictCleared] = []
-        for ev in update.events:
-            key = (ev.a, ev.b)
-            if isinstance(ev, ConflictEvent) and key not in known and key not in self.owned:
-                known.add(key)
-                if ev.a in self._inside and self._was_taken(ev.a) and self._was_taken(ev.b):
-                    self.owned.add(key)
-            if key in self.owned:
-                events.append(ev)
-                if isinstance(ev, ConflictCleared):
-                    self.owned.discard(key)
-        confirmed = tuple(c for c in update.newly_confirmed if c.key in self.owned)
-        return LifecycleUpdate(tuple(events), confirmed), tuple(c for c in active if c.key in self.owned)
+        Those it owns, and those it claims now: not detected among its tracks last cycle, the lower
+        id ``a`` in its sector, both tracks taken last cycle (or no tracks then).
+        """
+        ids = snap.ids
+        if len(self._num) > 2 * len(ids) + RENUMBER_SLACK:
+            self._renumber(ids)
+        num = self._num
+        nums = np.fromiter((num.setdefault(t, len(num)) for t in ids), dtype=np.int64, count=len(ids))
+        ni, nj = nums[i], nums[j]
+        keys = _pair_keys(ni, nj)
+        owned = np.isin(keys, self._owned_keys)
+        seen = np.isin(keys, self._prev_keys)
+        names = np.array(ids) if ids else np.zeros(0, dtype=str)
+        lower = np.where(names[i] < names[j], i, j)  # the row of a: str order, as the pairs are keyed
+        foreign = np.fromiter(("@" in t for t in ids), dtype=bool, count=len(ids))  # never ours (gcs/monitor.py)
+        claim = (~seen & ~owned & self._inside[lower] & self._was_taken[i] & self._was_taken[j]
+                 & ~(foreign[i] & foreign[j]))
+        self._prev_keys = np.unique(keys)
+        for k in np.flatnonzero(claim).tolist():
+            a, b = ids[int(i[k])], ids[int(j[k])]
+            self.owned[(a, b) if a < b else (b, a)] = int(keys[k])
+        if claim.any():
+            self._owned_keys = np.union1d(self._owned_keys, keys[claim])
+        return np.asarray(owned | claim)
+
+    def _renumber(self, ids: Sequence[str]) -> None:
+        """Number again only the tracks still here or in an owned pair (tracks come and go for ever)."""
+        keep = set(ids) | {t for pair in self.owned for t in pair}
+        old = self._num
+        table = np.full(len(old), -1, dtype=np.int64)
+        self._num = {}
+        for t, n in old.items():
+            if t in keep:
+                table[n] = self._num[t] = len(self._num)
+
+        def remap(keys: NDArray[np.int64]) -> NDArray[np.int64]:
+            hi, lo = table[keys >> 32], table[keys & 0xFFFFFFFF]
+            ok = (hi >= 0) & (lo >= 0)
+            return np.unique(_pair_keys(hi[ok], lo[ok]))
+
+        self._prev_keys = remap(self._prev_keys)
+        self._owned_keys = remap(self._owned_keys)
+        self.owned = {pair: int(_pair_keys(np.array([self._num[pair[0]]]), np.array([self._num[pair[1]]]))[0])
+                      for pair in self.owned}
+
+    def cleared(self, events: Iterable[object]) -> None:
+        """Forget the pairs among ``events`` that were cleared (they are no longer this daemon's)."""
+        gone = [self.owned.pop((ev.a, ev.b)) for ev in events
+                if isinstance(ev, ConflictCleared) and (ev.a, ev.b) in self.owned]
+        if gone:
+            self._owned_keys = np.setdiff1d(self._owned_keys, np.array(gone, dtype=np.int64), assume_unique=True)
 
 
 __all__ = ["Sector", "SectorSplit", "sector_vertices_deg"]

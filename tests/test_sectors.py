@@ -117,21 +117,28 @@ def test_box_and_polygon_configs() -> None:
 
 
 # -- the claim rule, on two tracks ----------------------------------------------------------
-def _two_track_monitor(sector: tuple[float, ...], margin: float | None = None) -> Monitor:
+def _two_track_monitor(sector: tuple[float, ...], margin: float | None = None,
+                       timeout_s: float | None = None) -> Monitor:
     text = config_toml(sector, "x") + (f"sector_margin_m = {margin}\n" if margin is not None else "")
-    return Monitor(load_config(text), Counters())
+    sets = [] if timeout_s is None else [f"detection.track_timeout_s={timeout_s}"]
+    return Monitor(load_config(text, overrides=sets), Counters())
 
 
-def _fly(monitors: list[Monitor], seconds: int) -> list[list[dict[str, Any]]]:
+def _fly(monitors: list[Monitor], seconds: int, churn: bool = False) -> list[list[dict[str, Any]]]:
     """Two ADS-B tracks converging head-on across the east-west border at the station's latitude:
     icao:000001 (the lower id) flies north from the south, icao:000002 south from the north,
-    slightly offset in east, level.  Both cross the border during the conflict."""
+    slightly offset in east, level.  Both cross the border during the conflict.  ``churn``: also,
+    every second, a pair of new tracks in conflict near the border that report once and time out."""
     frame = LocalFrame(STATION.lat_deg, STATION.lon_deg, STATION.alt_m)
     t0 = 1_760_000_000.0
     out: list[list[dict[str, Any]]] = [[] for _ in monitors]
     for k in range(seconds):
         t = t0 + k
-        for tid, (e0, n0, vn) in {"icao:000001": (200.0, -9000.0, 40.0), "icao:000002": (0.0, 9000.0, -40.0)}.items():
+        tracks = {"icao:000001": (200.0, -9000.0, 40.0), "icao:000002": (0.0, 9000.0, -40.0)}
+        if churn:
+            tracks |= {f"icao:{0x100000 + 2 * k:06X}": (3000.0, 30.0 * (k % 7) - 100.0 - 40.0 * k, 40.0),
+                       f"icao:{0x100001 + 2 * k:06X}": (3100.0, 30.0 * (k % 7) + 100.0 - 40.0 * k, -40.0)}
+        for tid, (e0, n0, vn) in tracks.items():
             lat, lon, _ = frame.to_geodetic(np.array([e0]), np.array([n0 + vn * k]), np.array([900.0]))
             rep = PositionReport(tid, t, float(lat[0]), float(lon[0]), 900.0, vn, 0.0, 0.0, Source.ADSB)
             for m in monitors:
@@ -152,6 +159,20 @@ def test_a_conflict_across_a_border_is_reported_once_by_the_owner_of_its_lower_i
     assert n_ev == []
     split = south.split
     assert split is not None and not split.owned  # cleared, so no longer held
+
+
+def test_track_numbers_are_renumbered_as_tracks_come_and_go(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gcs.sectors
+
+    monkeypatch.setattr(gcs.sectors, "RENUMBER_SLACK", 0)
+    _, (_, se), _, (_, ne) = quadrant_sectors()
+    whole = Monitor(load_config(config_toml(), overrides=["detection.track_timeout_s=1.5"]), Counters())
+    parts = [_two_track_monitor(box, timeout_s=1.5) for box in (se, ne)]
+    single, *got = _fly([whole, *parts], 300, churn=True)
+    assert sum(e["event"] == "conflict" for e in single) > 100  # the churn's pairs conflict too
+    assert Counter(json.dumps(e) for evs in got for e in evs) == Counter(json.dumps(e) for e in single)
+    for m in parts:
+        assert m.split is not None and len(m.split._num) < 40  # renumbered: not one number per track ever seen
 
 
 def test_without_the_margin_the_split_misses_the_conflict() -> None:
