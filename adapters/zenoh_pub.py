@@ -5,6 +5,8 @@ enqueues, it never blocks the detection cycle: every event (and the conflict and
 derived from it) goes to an unbounded queue that is never dropped (its depth is counted);
 state samples (one per track per cycle, and the health sample) go to a bounded queue of
 ``[zenoh] state_queue`` samples that drops the oldest (counted as ``zenoh_state_dropped``).
+A cycle's track samples go in as one batch (constant work on the cycle's thread, whatever the
+number of tracks): the worker takes them a row at a time, names each key and formats it.
 A worker thread opens the session and publishes; while no router is reachable it retries
 (counted as ``zenoh_open_failed``), and the queues wait.  A publishing error is counted
 (``zenoh_publish_failed``), never raised into the run.
@@ -56,6 +58,23 @@ class _Item(NamedTuple):  # a tuple: one per track per cycle, made on the cycle'
     row: int = 0
 
 
+class _Batch:
+    """One cycle's track samples in the state queue: rows ``rows[pos:]`` of ``job`` still to put.
+
+    Made on the cycle's thread in O(1) per cycle (not per track); the worker takes one row at a
+    time (alerts still go first between two rows) and names its key.  ``skip`` holds the tracks
+    lost since (their key is being deleted: a sample of theirs must not put it back)."""
+
+    __slots__ = ("job", "pos", "rows", "skip")
+
+    def __init__(self, job: _CycleTracks, rows: Sequence[int]) -> None:
+        self.job, self.rows, self.pos = job, rows, 0
+        self.skip: set[str] = set()
+
+    def __len__(self) -> int:
+        return len(self.rows) - self.pos
+
+
 _frames = threading.local()  # a LocalFrame per thread and origin (a pyproj Transformer is not thread-safe)
 
 
@@ -76,6 +95,7 @@ _TRACK_FIELDS = ("time", "track", "source", "callsign", "lat_deg", "lon_deg", "a
 _TRACK_FORMAT = '{"event": "track", ' + ", ".join(f'"{f}": %s' for f in _TRACK_FIELDS) + "}"
 _q = json.encoder.encode_basestring_ascii
 _CHUNK = 64  # track samples formatted at a time
+_TRACK_DELETE = -1  # an _Item's row for the delete of a lost track's key
 
 
 class _CycleTracks:
@@ -188,7 +208,8 @@ class ZenohPublisher(Consumer):
         self.retry_s = retry_s
         self.flush_s = flush_s
         self._alerts: deque[_Item] = deque()
-        self._state: deque[_Item] = deque()
+        self._state: deque[_Item | _Batch] = deque()  # health samples and whole cycles of track samples
+        self._state_len = 0  # samples waiting in _state
         self._cond = threading.Condition()
         self._stopping = False
         self._abandon = threading.Event()
@@ -206,7 +227,8 @@ class ZenohPublisher(Consumer):
         self._snap: dict[str, Any] = {"schema": SCHEMA_VERSION, "station": cfg.station, "time": None,
                                       "tracks": [], "conflicts": [], "plans": [], "commanded": []}
         self.queries = 0
-        self._track_keys: dict[str, str] = {}  # track id -> its tracks/<id> key, put and not yet deleted (on_cycle only)
+        self._track_keys: dict[str, str] = {}  # track id -> its tracks/<id> key (the worker's)
+        self._put_keys: set[str] = set()  # keys put and not deleted since (the worker's)
         self.outages = 0  # times the client session found no router connected
         self.held_max = 0  # alerts waiting at most while no router was connected
 
@@ -214,7 +236,7 @@ class ZenohPublisher(Consumer):
     def pending(self) -> int:
         """Samples waiting in the two queues."""
         with self._cond:
-            return len(self._alerts) + len(self._state)
+            return len(self._alerts) + self._state_len
 
     def use_links(self, status: LinkStatus) -> None:
         """The links' state for the health sample from now on (``run_live`` calls it with its links)."""
@@ -236,11 +258,9 @@ class ZenohPublisher(Consumer):
                 alerts.append(_Item(f"{p}/conflicts/{d['a']}~{d['b']}", None))
             elif kind == "plan":
                 alerts.append(_Item(f"{p}/plans/{'+'.join(d['cluster'])}", text))
-            elif kind == "track_lost":
-                key = self._track_keys.pop(d["track"], None)
-                if key is not None:  # never put (a shared track, no altitude): nothing to delete
-                    lost.add(key)
-                    alerts.append(_Item(key, None))
+            elif kind == "track_lost":  # the worker deletes the key if it ever put it
+                lost.add(d["track"])
+                alerts.append(_Item(f"{p}/tracks/{d['track']}", None, row=_TRACK_DELETE))
         snap = view.snapshot
         infos: list[TrackInfo] | None = None
         if len(snap.last_reports) == len(snap.ids):  # a store's snapshot: its frozen reports, read by the worker
@@ -251,41 +271,48 @@ class ZenohPublisher(Consumer):
         origin = None if view.origin is None else (view.origin.lat_deg, view.origin.lon_deg, view.origin.alt_m)
         job = _CycleTracks(view.time_s, snap, origin, infos)
         self._update_snapshot(view, job)
-        state = []
-        keys = self._track_keys
         shared = Source.SHARED
-        new_item = tuple.__new__
-        for row, (tid, source) in enumerate(zip(snap.ids, sources, strict=True)):
-            if source is not shared:  # another station's track: never published back (no echo loop)
-                key = keys.get(tid)
-                if key is None:
-                    key = keys[tid] = f"{p}/tracks/{tid}"
-                state.append(new_item(_Item, (key, None, job, row)))
+        # another station's tracks are never published back (no echo loop)
+        rows: Sequence[int] = (range(len(sources)) if shared not in sources else
+                               [k for k, src in enumerate(sources) if src is not shared])
         now = time.monotonic()
         cycle_s = None if self._last_cycle_wall is None else now - self._last_cycle_wall
         self._last_cycle_wall = now
         health = {"event": "health", "time": round(view.time_s, 3), "cycle_s": cycle_s,
                   "tracks": len(view.snapshot.ids), "conflicts": len(view.active),
                   "counters": dict(view.counters), "links": self._link_status(), "dropped": self.dropped}
+        state: list[_Item | _Batch] = [_Batch(job, rows)] if rows else []
         state.append(_Item(f"{p}/health", _dumps(health)))
+        n_new = len(rows) + 1
         with self._cond:
             if lost:  # a sample of a lost track still waiting would put the key back after its delete
-                self._state = deque(item for item in self._state if item.key not in lost)
+                for queued in self._state:
+                    if isinstance(queued, _Batch):
+                        queued.skip |= lost
             self._alerts.extend(alerts)
             self.max_alert_depth = max(self.max_alert_depth, len(self._alerts))
             # At least this cycle's samples fit: the newest cycle is never cut short by a small state_queue.
-            room = max(self.cfg.state_queue, len(state)) - len(self._state)
-            over = len(state) - room
+            over = n_new - (max(self.cfg.state_queue, n_new) - self._state_len)
             if over > 0:
-                drop_old = min(over, len(self._state))
-                for _ in range(drop_old):
-                    self._state.popleft()
-                if over > drop_old:  # more samples this cycle than the whole queue: keep the newest
-                    state = state[over - drop_old:]
+                self._drop_oldest(over)
                 self.dropped += over
                 self.counters.count("zenoh_state_dropped", over)
             self._state.extend(state)
+            self._state_len += n_new
             self._cond.notify()
+
+    def _drop_oldest(self, n: int) -> None:
+        """Drop the ``n`` oldest waiting state samples (under the lock; they are all there)."""
+        while n > 0:
+            head = self._state[0]
+            if isinstance(head, _Batch) and len(head) > n:
+                head.pos += n
+                self._state_len -= n
+                return
+            self._state.popleft()
+            k = len(head) if isinstance(head, _Batch) else 1
+            self._state_len -= k
+            n -= k
 
     def _link_status(self) -> dict[str, Any]:
         if self._links is None:
@@ -360,9 +387,10 @@ class ZenohPublisher(Consumer):
         self._thread.join(5.0)
         self._thread = None
         with self._cond:
-            left = len(self._alerts) + len(self._state)
+            left = len(self._alerts) + self._state_len
             self._alerts.clear()
             self._state.clear()
+            self._state_len = 0
         if left:
             self.unpublished += left
             self.counters.count("zenoh_unpublished", left)
@@ -385,12 +413,32 @@ class ZenohPublisher(Consumer):
         return None
 
     def _next(self) -> _Item | None:
+        """The next sample to publish: an alert first, else the oldest state sample (one row of a
+        cycle's tracks, named by its key here), None when stopping with nothing left."""
         with self._cond:
-            while not self._alerts and not self._state:
-                if self._stopping or self._abandon.is_set():
-                    return None
-                self._cond.wait()
-            return self._alerts.popleft() if self._alerts else self._state.popleft()
+            while True:
+                while not self._alerts and not self._state:
+                    if self._stopping or self._abandon.is_set():
+                        return None
+                    self._cond.wait()
+                if self._alerts:
+                    return self._alerts.popleft()
+                head = self._state[0]
+                self._state_len -= 1
+                if not isinstance(head, _Batch):
+                    self._state.popleft()
+                    return head
+                row = head.rows[head.pos]
+                head.pos += 1
+                if not len(head):
+                    self._state.popleft()
+                tid = head.job.snap.ids[row]
+                if tid in head.skip:
+                    continue
+                key = self._track_keys.get(tid)
+                if key is None:
+                    key = self._track_keys[tid] = f"{self.prefix}/tracks/{tid}"
+                return _Item(key, None, head.job, row)
 
     def _routed(self, session: zenoh.Session) -> bool:
         """Whether a put now can reach anybody: a client session needs a router connected (a peer
@@ -444,9 +492,16 @@ class ZenohPublisher(Consumer):
                 try:
                     payload = item.payload if item.job is None else item.job.text(item.row)
                     if payload is None:
+                        if item.row == _TRACK_DELETE:  # a lost track: its key, if it was ever put
+                            self._track_keys.pop(item.key.rsplit("/", 1)[1], None)
+                            if item.key not in self._put_keys:
+                                continue
+                            self._put_keys.discard(item.key)
                         session.delete(item.key, congestion_control=block)
                     else:
                         session.put(item.key, payload, encoding=enc, congestion_control=block)
+                        if item.job is not None:
+                            self._put_keys.add(item.key)
                     self.published += 1
                 except Exception as exc:  # zenoh.ZError: counted, the run goes on
                     self.counters.problem("zenoh_publish_failed", f"Zenoh: publishing {item.key}: {exc}")

@@ -145,6 +145,10 @@ def test_shared_tracks_are_not_published_back_and_a_lost_track_is_deleted(router
             snap, _ = query_snapshot(session, "trk2")
             wait_for(lambda: any(k == "gcs/trk2/events" and '"track_lost"' in p for _, k, p, _ in coll.samples),
                      what="the track_lost event")
+            for k in range(10, 15):  # now the shared track falls silent too: lost, and its key (never put) not deleted
+                pipe.step(T0 + k + 0.5)
+            wait_for(lambda: any(k == "gcs/trk2/events" and '"sys:1@B"' in p and '"track_lost"' in p
+                                 for _, k, p, _ in coll.samples), what="the shared track's track_lost event")
             time.sleep(0.3)
     finally:
         sub.undeclare()
