@@ -462,10 +462,12 @@ def report(lat: dict[str, Any], runs: list[tuple[bool, dict[str, Any]]], args: a
                       f"median cycle {d:+.1f} ms and p99 {d99:+.1f} ms with Zenoh, against {noise:.1f} ms between the "
                       f"runs without ({'met' if abs(d) <= max(noise, 0.5) else 'not met'}); the cycle without the "
                       f"publisher's own `on_cycle` {rest_d:+.1f} ms (the column before the samples). On the cycle's thread "
-                      "the publisher reads each track's source from the snapshot's frozen last reports and queues a "
-                      "small tuple per track (about 1 us a track); its worker thread builds the samples (WGS84, "
-                      "own-frame velocity, callsign, JSON text) and puts them, sharing the interpreter and, here, the "
-                      "two cores with the router and the subscriber process (5,000 samples/s each)."]
+                      "the publisher queues the cycle's tracks as one batch (it scans the snapshot's sources for another "
+                      "station's tracks, which it never publishes); its worker thread names, builds (WGS84, own-frame "
+                      "velocity, callsign, JSON text) and puts each sample, sharing the interpreter and, here, the two "
+                      "cores with the router and the subscriber process (5,000 samples/s each). Earlier the same run "
+                      "gave the publisher's `on_cycle` 3.5 ms (a `TrackInfo` read per track, commit 9648803), then "
+                      "1.0 ms (a tuple queued per track, commit e73dd51)."]
     return "\n".join(lines) + "\n"
 
 
