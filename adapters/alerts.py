@@ -160,6 +160,11 @@ def parse_snapshot(payload: bytes, encoding: str | None = None) -> dict[str, Any
     return obj
 
 
+def _tagged(tag: str, text: str) -> str:
+    """``text`` with every line starting ``tag`` (a summary is several lines)."""
+    return "".join(tag + line for line in text.splitlines(keepends=True)) if tag else text
+
+
 class AlertPrinter:
     """Turns received payloads into output lines; counts and drops the malformed ones.
 
@@ -167,10 +172,11 @@ class AlertPrinter:
     event of that station at or before it is not printed again (counted in ``skipped``).
     """
 
-    def __init__(self, out: TextIO, as_json: bool, counters: Counters) -> None:
+    def __init__(self, out: TextIO, as_json: bool, counters: Counters, name_stations: bool = False) -> None:
         self.out = out
         self.as_json = as_json
         self.counters = counters
+        self.name_stations = name_stations  # human lines start "[station] " (following every station)
         self.snapshot_time: dict[str, float] = {}
         self.skipped = 0
 
@@ -181,7 +187,8 @@ class AlertPrinter:
             if self.as_json:
                 text = payload.decode("utf-8").strip() + "\n"
             else:
-                text = "".join(human_text(c) for c in snap["conflicts"])
+                tag = f"[{snap['station']}] " if self.name_stations else ""
+                text = "".join(_tagged(tag, human_text(c)) for c in snap["conflicts"])
         except BadPayloadError as exc:
             self.counters.problem(BAD_PAYLOAD, f"bad snapshot from Zenoh key {key}: {exc}")
             return False
@@ -200,7 +207,8 @@ class AlertPrinter:
             if before is not None and ev["time"] is not None and ev["time"] <= before:
                 self.skipped += 1  # the snapshot printed already holds it
                 return True
-            text = payload.decode("utf-8").strip() + "\n" if self.as_json else human_text(ev)
+            tag = f"[{parts[1]}] " if self.name_stations and len(parts) > 2 else ""
+            text = payload.decode("utf-8").strip() + "\n" if self.as_json else _tagged(tag, human_text(ev))
         except BadPayloadError as exc:
             self.counters.problem(BAD_PAYLOAD, f"bad payload on Zenoh key {key}: {exc}")
             return False
@@ -216,7 +224,8 @@ def add_alerts_parser(sub: Any) -> argparse.ArgumentParser:
         description="Print a station's events as they happen, from gcs/<station>/events over Zenoh.")
     p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
                    help="Zenoh endpoint of a router, e.g. tcp/HOST:7447 (repeatable)")
-    p.add_argument("--station", default=None, help="the station to follow (default: every station)")
+    p.add_argument("--station", default=None, help="the station to follow (default: every station, each human "
+                   "line starting with [station])")
     p.add_argument("--json", action="store_true", help="JSON lines, exactly the objects received")
     p.add_argument("--snapshot-timeout", type=float, default=3.0, metavar="S",
                    help="wait at most S s for the stations' snapshots at start (default 3)")
@@ -231,7 +240,7 @@ def run_alerts(args: argparse.Namespace, out: TextIO = sys.stdout, stop: threadi
     """Print events until ``stop`` is set (or Ctrl-C); 0 on a clean stop."""
     stop = stop or threading.Event()
     counters = counters if counters is not None else Counters()
-    printer = AlertPrinter(out, bool(args.json), counters)
+    printer = AlertPrinter(out, bool(args.json), counters, name_stations=args.station is None)
     cfg = ZenohConfig(enabled=True, mode="client", connect=tuple(args.connect))
     inbox: queue.Queue[tuple[str, bytes, str]] = queue.Queue()
 

@@ -140,7 +140,9 @@ def test_alerts_print_what_the_daemon_prints_and_ignore_bad_payloads(
                 pub.put(lines[0].encode(), encoding=zenoh.Encoding("application/json;gcs/2"))  # refused
                 other.put(lines[0].encode())  # another station: only the follower of every station sees it
                 pub.put(b'{"event": "end"}')  # the last payload: counted once by each follower
-                expected_human = human_out.getvalue() + human_out.getvalue().splitlines(keepends=True)[0]
+                daemon_lines = human_out.getvalue().splitlines(keepends=True)
+                # following every station, each line is named by its station
+                expected_human = "".join("[seed4] " + x for x in daemon_lines) + "[elsewhere] " + daemon_lines[0]
                 _wait_until(lambda: sum("unknown event 'end'" in r.getMessage() for r in caplog.records) >= 2
                             and len(human.out.getvalue()) >= len(expected_human), "every payload to arrive")
             finally:
@@ -151,7 +153,7 @@ def test_alerts_print_what_the_daemon_prints_and_ignore_bad_payloads(
 
     assert as_json.rc == 0 and human.rc == 0
     assert as_json.out.getvalue() == json_out.getvalue()  # the objects exactly as received, in order
-    assert human.out.getvalue() == expected_human  # HumanSink's text, plus gcs/elsewhere's event
+    assert human.out.getvalue() == expected_human  # HumanSink's text, plus gcs/elsewhere's event, named
     messages = [r.getMessage() for r in caplog.records]
     for _, problem in _MALFORMED:
         assert sum(f"bad payload on Zenoh key gcs/seed4/events: {problem}" in m for m in messages) >= 2
@@ -379,3 +381,23 @@ def test_alerts_with_no_snapshot_follow_the_live_events(router: str) -> None:
     assert out.getvalue() == "" and printer.snapshot_time == {}
     assert not printer.on_snapshot("gcs/x/snapshot", b'{"schema": 2}')
     assert counters[BAD_PAYLOAD] == 1
+
+
+def test_following_every_station_names_each_line_s_station() -> None:
+    from adapters.zenoh_session import ENCODING
+
+    ev = (b'{"event": "conflict", "time": 1700000000.0, "a": "icao:000001", "b": "sys:1", "t_in_s": 5.0, '
+          b'"t_out_s": 9.0, "t_cpa_s": 7.0, "d_cpa_m": 12.0, "confirmed": false}')
+    plain, named = io.StringIO(), io.StringIO()
+    assert AlertPrinter(plain, False, Counters()).on_payload("gcs/ne/events", ev, ENCODING)
+    printer = AlertPrinter(named, False, Counters(), name_stations=True)
+    assert printer.on_payload("gcs/ne/events", ev, ENCODING)
+    assert named.getvalue() == "[ne] " + plain.getvalue() and "icao:000001" in plain.getvalue()
+    snap = (b'{"schema": 1, "station": "sw", "time": 1700000000.0, "tracks": [], "conflicts": [' + ev + b'], '
+            b'"plans": [], "commanded": []}')
+    out = io.StringIO()
+    assert AlertPrinter(out, False, Counters(), name_stations=True).on_snapshot("gcs/sw/snapshot", snap, ENCODING)
+    assert out.getvalue().startswith("[sw] ") and out.getvalue()[5:] == plain.getvalue()
+    as_json = io.StringIO()  # JSON lines stay exactly the objects received
+    assert AlertPrinter(as_json, True, Counters(), name_stations=True).on_payload("gcs/ne/events", ev, ENCODING)
+    assert as_json.getvalue() == ev.decode() + "\n"
