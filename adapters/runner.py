@@ -62,6 +62,13 @@ class Received(Protocol):
     def packet(self) -> bytes: ...  # the raw packet, for recording
 
 
+@runtime_checkable
+class SharedSource(Protocol):
+    """A consumer that also brings reports: the other stations' tracks and plans (``share_tracks``)."""
+
+    def drain(self, now_s: float) -> Sequence[Report]: ...  # what arrived, checked against the run's clock
+
+
 @dataclass
 class RunStats:
     records: int = 0  # packets taken from the source
@@ -104,7 +111,7 @@ class Pipeline:
         # Consumers that also bring reports (the Zenoh subscriber of the other stations' tracks,
         # [zenoh] share_tracks): drained into the monitor before each cycle, on the run's clock.
         self._drains: list[Callable[[float], Sequence[Report]]] = [
-            d for c in self.consumers if callable(d := getattr(c, "drain", None))]
+            c.drain for c in self.consumers if isinstance(c, SharedSource)]
         self.recorder = recorder
         self.shared_record = shared_record
         self._shared_input = shared_input
@@ -360,7 +367,7 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
 def _shared_writer(stack: contextlib.ExitStack, record: str | Path | None, consumers: Sequence[EventConsumer],
                    counters: Counters, playback: bool = False) -> SharedWriter | None:
     """The record's sidecar (``X.tlog.shared.jsonl``), if there is a record and shared input."""
-    if record is None or not (playback or any(callable(getattr(c, "drain", None)) for c in consumers)):
+    if record is None or not (playback or any(isinstance(c, SharedSource) for c in consumers)):
         return None
     return stack.enter_context(SharedWriter(sidecar_path(record), counters))
 

@@ -51,7 +51,7 @@ from gcs.view import CycleView
 _log = logging.getLogger("gcs.zenoh")
 
 
-class _Item(NamedTuple):  # a tuple: one per track per cycle, made on the cycle's thread
+class _Item(NamedTuple):  # one sample for the worker to put (or delete)
     key: str
     payload: str | None  # None (and no job): delete the key
     job: _CycleTracks | None = None  # a track sample: row ``row`` of that cycle's tracks, serialised by the worker
@@ -95,7 +95,6 @@ _TRACK_FIELDS = ("time", "track", "source", "callsign", "lat_deg", "lon_deg", "a
 _TRACK_FORMAT = '{"event": "track", ' + ", ".join(f'"{f}": %s' for f in _TRACK_FIELDS) + "}"
 _q = json.encoder.encode_basestring_ascii
 _CHUNK = 64  # track samples formatted at a time
-_TRACK_DELETE = -1  # an _Item's row for the delete of a lost track's key
 
 
 class _CycleTracks:
@@ -227,8 +226,8 @@ class ZenohPublisher(Consumer):
         self._snap: dict[str, Any] = {"schema": SCHEMA_VERSION, "station": cfg.station, "time": None,
                                       "tracks": [], "conflicts": [], "plans": [], "commanded": []}
         self.queries = 0
-        self._track_keys: dict[str, str] = {}  # track id -> its tracks/<id> key (the worker's)
-        self._put_keys: set[str] = set()  # keys put and not deleted since (the worker's)
+        self._tracks_prefix = f"{self.prefix}/tracks/"
+        self._put_keys: set[str] = set()  # track keys put and not deleted since (the worker's)
         self.outages = 0  # times the client session found no router connected
         self.held_max = 0  # alerts waiting at most while no router was connected
 
@@ -260,7 +259,7 @@ class ZenohPublisher(Consumer):
                 alerts.append(_Item(f"{p}/plans/{'+'.join(d['cluster'])}", text))
             elif kind == "track_lost":  # the worker deletes the key if it ever put it
                 lost.add(d["track"])
-                alerts.append(_Item(f"{p}/tracks/{d['track']}", None, row=_TRACK_DELETE))
+                alerts.append(_Item(f"{p}/tracks/{d['track']}", None))
         snap = view.snapshot
         infos: list[TrackInfo] | None = None
         if len(snap.last_reports) == len(snap.ids):  # a store's snapshot: its frozen reports, read by the worker
@@ -435,10 +434,7 @@ class ZenohPublisher(Consumer):
                 tid = head.job.snap.ids[row]
                 if tid in head.skip:
                     continue
-                key = self._track_keys.get(tid)
-                if key is None:
-                    key = self._track_keys[tid] = f"{self.prefix}/tracks/{tid}"
-                return _Item(key, None, head.job, row)
+                return _Item(self._tracks_prefix + tid, None, head.job, row)
 
     def _routed(self, session: zenoh.Session) -> bool:
         """Whether a put now can reach anybody: a client session needs a router connected (a peer
@@ -492,8 +488,7 @@ class ZenohPublisher(Consumer):
                 try:
                     payload = item.payload if item.job is None else item.job.text(item.row)
                     if payload is None:
-                        if item.row == _TRACK_DELETE:  # a lost track: its key, if it was ever put
-                            self._track_keys.pop(item.key.rsplit("/", 1)[1], None)
+                        if item.key.startswith(self._tracks_prefix):  # a lost track: its key, if it was ever put
                             if item.key not in self._put_keys:
                                 continue
                             self._put_keys.discard(item.key)

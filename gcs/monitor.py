@@ -42,6 +42,12 @@ from gcs.vehicles import VehicleRegistry
 from gcs.view import CycleView, TrackInfos, empty_snapshot
 
 
+def _select(found: Conflicts, keep: np.ndarray) -> Conflicts:
+    """The pairs of ``found`` where ``keep`` (a boolean per pair) holds."""
+    return dataclasses.replace(found, i=found.i[keep], j=found.j[keep], t_in_s=found.t_in_s[keep],
+                               t_out_s=found.t_out_s[keep], t_cpa_s=found.t_cpa_s[keep], d_cpa_m=found.d_cpa_m[keep])
+
+
 class ConfirmedConflictHandler(Protocol):
     """The resolution seam: called in the cycle where conflicts become confirmed.
 
@@ -152,21 +158,22 @@ class Monitor:
                 self._known.add(tid)
                 events.append(TrackEvent("track_new", now_s, tid))
         split = self._split()
+        ids = snap.ids
         if split is None:
             found = detect(snap.pos_m, snap.vel_mps, snap.alt_m, snap.vs_mps, self.params)
         else:  # a sector: detect among the tracks it takes, rows mapped back to the snapshot's
             rows = split.take(snap)
-            sub = detect(snap.pos_m[rows], snap.vel_mps[rows], snap.alt_m[rows], snap.vs_mps[rows], self.params)
-            i, j = rows[sub.i], rows[sub.j]
-            mine = split.reported(snap, i, j)  # only the pairs this daemon reports go on (gcs/sectors.py)
-            found = dataclasses.replace(sub, i=i[mine], j=j[mine], t_in_s=sub.t_in_s[mine], t_out_s=sub.t_out_s[mine],
-                                        t_cpa_s=sub.t_cpa_s[mine], d_cpa_m=sub.d_cpa_m[mine])
+            found = detect(snap.pos_m[rows], snap.vel_mps[rows], snap.alt_m[rows], snap.vs_mps[rows], self.params)
+            found = dataclasses.replace(found, i=rows[found.i], j=rows[found.j])
+        # Two other stations' vehicles (sys:N@B): theirs to report, not ours.
+        foreign = np.fromiter(("@" in t for t in ids), dtype=bool, count=len(ids))
+        if foreign.any():
+            found = _select(found, ~(foreign[found.i] & foreign[found.j]))
+        if split is not None:  # only the pairs this daemon reports go on (gcs/sectors.py)
+            found = _select(found, split.reported(snap, found.i, found.j))
         detected: dict[PairKey, Prediction] = {}
-        ids = snap.ids
         for k in range(len(found)):
             a, b = ids[int(found.i[k])], ids[int(found.j[k])]
-            if "@" in a and "@" in b:  # two other stations' vehicles (sys:N@B): theirs to report, not ours
-                continue
             key = (a, b) if a < b else (b, a)
             detected[key] = Prediction(float(found.t_in_s[k]), float(found.t_out_s[k]),
                                        float(found.t_cpa_s[k]), float(found.d_cpa_m[k]))

@@ -191,9 +191,7 @@ class SectorSplit:
         seen = np.isin(keys, self._prev_keys)
         names = np.array(ids) if ids else np.zeros(0, dtype=str)
         lower = np.where(names[i] < names[j], i, j)  # the row of a: str order, as the pairs are keyed
-        foreign = np.fromiter(("@" in t for t in ids), dtype=bool, count=len(ids))  # never ours (gcs/monitor.py)
-        claim = (~seen & ~owned & self._inside[lower] & self._was_taken[i] & self._was_taken[j]
-                 & ~(foreign[i] & foreign[j]))
+        claim = ~seen & ~owned & self._inside[lower] & self._was_taken[i] & self._was_taken[j]
         self._prev_keys = np.unique(keys)
         for k in np.flatnonzero(claim).tolist():
             a, b = ids[int(i[k])], ids[int(j[k])]
