@@ -8,6 +8,8 @@ import time
 class WallClock:
     """UNIX time from the system clock."""
 
+    scale = 1.0  # clock seconds per wall second, as for ScaledClock
+
     def now_s(self) -> float:
         return time.time()
 

@@ -2,7 +2,9 @@
 
 :class:`ArduPilotUplink` is a :class:`gcs.orders.CommandSink`.  Like MAVSDK's offboard
 plugin it owns its timer and mode handling: ``apply`` only swaps in the core's latest
-:class:`~gcs.orders.Orders`; its own thread, at ``rate_hz``:
+:class:`~gcs.orders.Orders`; its own thread, at ``rate_hz`` and also at the moment each
+plan step's setpoint starts (on the injected clock, so a step is never a tick late: at
+``--time-scale 4`` a 4 Hz tick is a whole second of the vehicles' time):
 
 * **takes over** a vehicle ordered to COMMAND that is not yet in GUIDED:
   COMMAND_LONG MAV_CMD_DO_SET_MODE (param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
@@ -198,9 +200,23 @@ class ArduPilotUplink:
             if delay < 0:
                 next_s = time.monotonic()
                 delay = 0.0
+            change_s = self._next_change_wall_s()
+            if change_s is not None and change_s < delay:  # a plan step starts before the next tick
+                next_s, delay = time.monotonic() + change_s, change_s
             if self._wake.wait(delay):  # new orders: a takeover or a new plan goes out at once
                 self._wake.clear()
                 next_s = time.monotonic()
+
+    def _next_change_wall_s(self) -> float | None:
+        """Wall seconds until the next setpoint of a streaming vehicle starts (None if none is due)."""
+        now_s = self._clock.now_s()
+        with self._lock:
+            starts = [sp.t_start_s for v in self._vehicles.values()
+                      if not (v.released or v.releasing or v.abandoned) for sp in v.order.setpoints
+                      if sp.t_start_s > now_s]
+        if not starts:
+            return None
+        return (min(starts) - now_s) / float(getattr(self._clock, "scale", 1.0)) + 0.001
 
     def _tick(self) -> None:
         now_mono = time.monotonic()

@@ -16,8 +16,8 @@ clock, so a replay of a recorded session makes the same decisions).  It
 4. **releases** a vehicle when its plan is done (its horizon ends, or it reaches its goal),
    or earlier, when flying straight to its goal from where it is no longer comes within
    ``resolver.separation_m`` of anything within the look-ahead (checked exactly, in
-   continuous time, against the others' planned paths and the traffic's constant
-   velocity); a plan whose horizon ends while still in conflict is replanned instead;
+   continuous time, against the others' planned paths, the straight paths of those being
+   handed back, and the traffic's constant velocity); a plan whose horizon ends while still in conflict is replanned instead;
 5. hands the uplink the complete :class:`~gcs.orders.Orders` for the cycle.
 
 Non-cooperative fleet vehicles (the pilot has them, they ignore commands or refused the
@@ -194,6 +194,12 @@ def _course_deg(east: float, north: float) -> float:
     if math.hypot(east, north) < 1e-9:
         return 0.0
     return math.degrees(math.atan2(east, north)) % 360.0
+
+
+def _straight(pos_m: np.ndarray, goal: Vec2, arrive_s: float, ts: np.ndarray) -> np.ndarray:
+    """Positions at ``ts`` (s from now) flying straight from ``pos_m`` to ``goal`` in ``arrive_s``, then holding."""
+    f = np.minimum(ts / arrive_s, 1.0) if arrive_s > 0 else np.ones_like(ts)
+    return np.column_stack((pos_m[0] + (goal[0] - pos_m[0]) * f, pos_m[1] + (goal[1] - pos_m[1]) * f))
 
 
 def _min_distance(own: np.ndarray, others: np.ndarray) -> float:
@@ -493,15 +499,15 @@ class ClosedLoop:
             return False
         k = snap.index(c.track_id)
         p = snap.pos_m[k]
-        v = self.registry.get(c.track_id)
-        cap = v.limits.max_speed_mps if v is not None else None
-        speed = c.cruise_mps if c.cruise_mps >= _STILL_MPS else float(np.median(self.config.resolver.speeds_mps))
-        if cap is not None:
-            speed = min(speed, cap)
         horizon = self.config.detection.lookahead_s
-        dist = math.hypot(goal[0] - p[0], goal[1] - p[1])
-        arrive = dist / speed
-        breaks = {0.0, horizon, min(arrive, horizon)}
+        # Vehicles being handed back (this cycle or before) fly straight to their goals too: each is judged
+        # against the others' straight paths, not the plans they are leaving, so two released together
+        # cannot each count on the other to stay on its plan.
+        going = {m: o for m, o in self.commanded.items() if o.phase == Phase.RELEASING and m != c.track_id
+                 and m in snap.ids and m in goals_m}
+        arrive_s = {m: self._time_to_goal(o, snap.pos_m[snap.index(m)], goals_m[m]) for m, o in going.items()}
+        arrive = self._time_to_goal(c, p, goal)
+        breaks = {0.0, horizon, min(arrive, horizon), *(min(a, horizon) for a in arrive_s.values())}
         plans = self.active_plans()
         for pl in plans:
             for j in range(pl.steps + 1):
@@ -519,8 +525,7 @@ class ClosedLoop:
                                            (float(snap.vel_mps[i, 0]), float(snap.vel_mps[i, 1])), time_s, r, horizon)
         breaks.update(lt for x in along.values() for lt, _ in x.legs)
         ts = np.array(sorted(breaks))
-        f = np.minimum(ts / arrive, 1.0) if arrive > 0 else np.ones_like(ts)
-        own = np.column_stack((p[0] + (goal[0] - p[0]) * f, p[1] + (goal[1] - p[1]) * f))
+        own = _straight(p, goal, arrive, ts)
         planned = {m: pl for pl in plans for m in pl.members if m in self.commanded
                    and self.commanded[m].phase != Phase.RELEASING and m != c.track_id}
         d_ver = self.config.detection.vertical_separation_m
@@ -531,7 +536,9 @@ class ClosedLoop:
             if abs(float(snap.alt_m[j] - snap.alt_m[k])) - horizon * abs(float(snap.vs_mps[j] - snap.vs_mps[k])) >= d_ver:
                 continue
             other_plan = planned.get(t)
-            if other_plan is not None:
+            if t in going:
+                others.append(_straight(snap.pos_m[j], goals_m[t], arrive_s[t], ts))
+            elif other_plan is not None:
                 others.append(np.array([other_plan.expected_m(t, time_s + s) for s in ts]))
             elif t in along:
                 others.append(np.array([along[t].position_at(float(s)) for s in ts]))
@@ -541,6 +548,15 @@ class ClosedLoop:
         if not others:
             return True
         return _min_distance(own, np.asarray(others, dtype=float)) > self.config.resolver.separation_m
+
+    def _time_to_goal(self, c: _Commanded, pos_m: np.ndarray, goal: Vec2) -> float:
+        """Seconds for ``c`` to fly straight to ``goal`` at its cruise speed (capped at its limit)."""
+        v = self.registry.get(c.track_id)
+        cap = v.limits.max_speed_mps if v is not None else None
+        speed = c.cruise_mps if c.cruise_mps >= _STILL_MPS else float(np.median(self.config.resolver.speeds_mps))
+        if cap is not None:
+            speed = min(speed, cap)
+        return math.hypot(goal[0] - float(pos_m[0]), goal[1] - float(pos_m[1])) / speed
 
     # ------------------------------------------------------------------ decisions
 

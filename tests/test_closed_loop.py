@@ -192,6 +192,26 @@ def test_release_when_the_straight_line_to_the_goal_is_clear(world: tuple[Closed
     assert v is not None and not v.goal_held
 
 
+def test_two_released_together_are_each_judged_against_the_others_straight_path(
+        world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    # Hovering on their plans they are 85 m apart, and each one's straight line to its goal passes 60 m from
+    # where the other hovers; but flown together the two straight lines meet at the origin at t + 12 s.
+    loop, reg = world
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    t = T0 + 20.0
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, t, "GUIDED"))
+    snap = snapshot(t, {"sys:1": (-60.0, 0.0), "sys:2": (0.0, -60.0)}, {"sys:1": (0.0, 0.0), "sys:2": (0.0, 0.0)})
+    for plan in loop.plans.values():
+        plan.paths = {m: np.tile(snap.pos_m[snap.index(m)], (plan.steps + 1, 1)) for m in plan.members}
+    goals = {"sys:1": (60.0, 0.0), "sys:2": (0.0, 60.0)}
+    events, orders = loop.on_cycle(t, [], [], snap, goals)
+    released = [e.to_dict()["vehicle"] for e in events if e.to_dict()["event"] == "release"]
+    assert released == ["sys:1"]  # sys:2 would meet it: it stays on its plan
+    assert orders.vehicles[1].kind is OrderKind.RELEASE and orders.vehicles[2].kind is OrderKind.COMMAND
+
+
 def test_shutdown_releases_everything(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
     loop, _ = world
     c = conflict(T0)
