@@ -144,8 +144,9 @@ def make_history(n: int = 3, mode: str = "replay") -> list[dict[str, Any]]:
 
 
 def serve(pg: Any, history: list[dict[str, Any]], stream: list[dict[str, Any]] | None = None,
-          requests: list[str] | None = None) -> None:
-    """Answer the page's requests: static files, ``events`` (the ``stream`` frames), ``api/*`` (``history``)."""
+          requests: list[str] | None = None, first: int = 0) -> None:
+    """Answer the page's requests: static files, ``events`` (the ``stream`` frames), ``api/*`` (``history``,
+    its oldest frame's index ``first``, as a bounded history that has dropped older frames)."""
     stream = history if stream is None else stream
 
     def handle(route: Any) -> None:
@@ -168,10 +169,13 @@ def serve(pg: Any, history: list[dict[str, Any]], stream: list[dict[str, Any]] |
                           headers={"Cache-Control": "no-store"})
         elif path == "/api/history":
             route.fulfill(status=200, content_type="application/json",
-                          body=json.dumps({"times": [f["time"] for f in history]}))
+                          body=json.dumps({"first": first, "times": [f["time"] for f in history]}))
         elif path == "/api/frame":
-            i = int(query["i"][0]) if "i" in query else len(history) - 1
-            route.fulfill(status=200, content_type="application/json", body=json.dumps(history[i]))
+            k = int(query["i"][0]) - first if "i" in query else len(history) - 1
+            if 0 <= k < len(history):
+                route.fulfill(status=200, content_type="application/json", body=json.dumps(history[k]))
+            else:
+                route.fulfill(status=404, body="no such frame\n")
         else:
             route.fulfill(status=404, body="")
 
@@ -238,6 +242,24 @@ def test_the_alarm_banner_shows_the_recent_alarm_until_dismissed(page: Any, page
     assert page_errors == []
 
 
+def test_hover_zoom_and_fit(page: Any, page_errors: list[str]) -> None:
+    open_page(page, make_history(1))
+    box = page.locator("#plan").bounding_box()
+    xy = page.evaluate("() => window.gcsView.toScreen(250, -390)")  # sys:3
+    page.mouse.move(box["x"] + xy["x"] + 2, box["y"] + xy["y"] + 1)
+    page.wait_for_selector("#hover:not([hidden])")
+    assert "SURVEY-3" in page.inner_text("#hover") and "fleet" in page.inner_text("#hover")
+    before = page.evaluate("() => window.gcsView.toScreen(0, 0)")
+    page.mouse.wheel(0, -600)
+    page.wait_for_function("b => window.gcsView.toScreen(0, 0).x !== b.x", arg=before)
+    xy2 = page.evaluate("() => window.gcsView.toScreen(250, -390)")
+    assert abs(xy2["x"] - xy["x"]) < 6 and abs(xy2["y"] - xy["y"]) < 6  # zoomed about the cursor
+    assert len(scene(page)["tracks"]) < 4  # sys:1 and sys:2 are out of the zoomed view
+    page.click("#fit")
+    assert sorted(scene(page)["tracks"]) == ["sys:1", "sys:2", "sys:3", "sys:4"]
+    assert page_errors == []
+
+
 def test_render_hook_and_no_cluster(page: Any, page_errors: list[str]) -> None:
     open_page(page, make_history(1))
     frame = make_frame(seq=99)
@@ -254,15 +276,39 @@ def test_render_hook_and_no_cluster(page: Any, page_errors: list[str]) -> None:
     assert page_errors == []
 
 
+def test_sparse_and_odd_frames_render_without_errors(page: Any, page_errors: list[str]) -> None:
+    open_page(page, make_history(1))
+    odd = [
+        {"kind": "frame", "schema": 1, "time": T0 + 5, "seq": 1},
+        {"kind": "frame", "schema": 1, "time": T0 + 6, "seq": 2, "mode": "live", "origin": None, "view": {},
+         "sector": {"polygon_m": [[-50, -50], [50, -50], [50, 50]]}, "tracks": [
+             {"id": "sys:9", "east_m": 1.0, "north_m": 2.0, "role": "fleet", "callsign": "<b>x</b>",
+              "vel_east_mps": None, "vel_north_mps": None, "alt_m": None, "trail_m": None}],
+         "conflicts": [{"a": "sys:9", "b": "icao:ABCDEF", "confirmed": True, "t_in_s": -3.0}],
+         "plans": [{"id": "p", "uavs": [{"id": "sys:9", "path_m": []}], "current_step": None}],
+         "alarms": [{"time": T0 + 6, "vehicle": None, "reason": "infeasible", "detail": "<i>no plan</i>"}],
+         "fleet": [{"id": "sys:9"}], "distances": {"series": [], "planned": []}, "health": {}},
+    ]
+    for f in odd:
+        page.evaluate("f => window.gcsView.render(f)", f)
+        assert page.evaluate("document.body.dataset.seq") == str(f["seq"])
+    s = scene(page)
+    assert s["tracks"] == ["sys:9"] and s["highlighted"] == [] and s["alarms"] == 1
+    assert s["plans"] == [{"id": "p", "uavs": [], "current_step": None}]
+    assert page.inner_text("#conflicts tbody tr").split("\t")[2] == "INSIDE"
+    assert "<i>no plan</i>" in page.inner_text("#alarm-banner")  # text, never markup
+    assert page_errors == []
+
+
 def test_the_slider_shows_history_and_live_resumes(page: Any, page_errors: list[str]) -> None:
     history = make_history(3)
     requests: list[str] = []
     open_page(page, history, query="?token=s3cret", requests=requests)
     assert page.evaluate("window.gcsView.framesReceived") == 3
     assert page.is_visible("#slider")
-    page.wait_for_function("document.getElementById('slider').max === '2'")
+    page.wait_for_function("() => document.getElementById('slider').max === '2'")
     page.fill("#slider", "0")  # fires input
-    page.wait_for_function("document.body.dataset.seq === '42'")
+    page.wait_for_function("() => document.body.dataset.seq === '42'")
     assert page.evaluate("window.gcsView.following") is False
     assert page.is_visible("#paused")
     page.click("#live")
@@ -271,6 +317,21 @@ def test_the_slider_shows_history_and_live_resumes(page: Any, page_errors: list[
     api = [u for u in requests if "/static/" not in u and urlsplit(u).path != "/"]
     assert any("/api/frame?i=0&token=s3cret" in u for u in api), api
     assert api and all("token=s3cret" in u for u in api), api
+    assert page_errors == []
+
+
+def test_the_slider_uses_the_history_indices_of_a_bounded_history(page: Any, page_errors: list[str]) -> None:
+    history = make_history(3, mode="remote")
+    requests: list[str] = []
+    open_page(page, history, requests=requests, first=100)
+    page.wait_for_function("() => document.getElementById('slider').min === '100'")
+    assert page.eval_on_selector("#slider", "s => [s.min, s.max, s.value]") == ["100", "102", "102"]
+    page.fill("#slider", "101")
+    page.wait_for_function("() => document.body.dataset.seq === '43'")
+    assert any(u.endswith("/api/frame?i=101") for u in requests), requests
+    assert page.inner_text("#mode") == "REMOTE"
+    page.click("#live")
+    assert page.evaluate("document.body.dataset.seq") == "44"
     assert page_errors == []
 
 

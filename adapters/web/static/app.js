@@ -61,7 +61,8 @@
     framesReceived: 0,    // frames received over the event stream
     scene: { tracks: [], highlighted: [], cpa: 0, plans: [], alarms: 0 },
     latest: null,         // the newest frame received (rendered when following)
-    history: [],          // frame times of the server's history (index = i of api/frame?i=)
+    history: [],          // frame times of the server's history: history[k] is frame i = historyFirst + k
+    historyFirst: 0,      // api/history's "first": the index (api/frame?i=) of its oldest frame
     render: null,
     fit: null,
   };
@@ -353,19 +354,39 @@
     return t.role === "commanded" ? C.commanded : t.role === "fleet" ? C.fleet : C.traffic;
   }
 
-  /** A label box placed clear of the boxes already placed (four candidate corners). */
-  function placeLabel(placed, x, y, w, h) {
-    const cands = [[x + 10, y - h - 6], [x + 10, y + 6], [x - w - 10, y - h - 6], [x - w - 10, y + 6]];
-    for (const [lx, ly] of cands) {
-      let clear = true;
-      for (const b of placed) {
-        if (lx < b[0] + b[2] && lx + w > b[0] && ly < b[1] + b[3] && ly + h > b[1]) { clear = false; break; }
-      }
-      if (clear) { const b = [lx, ly, w, h]; placed.push(b); return b; }
+  const overlaps = (b, placed) => {
+    for (const q of placed) if (b[0] < q[0] + q[2] && b[0] + b[2] > q[0] && b[1] < q[1] + q[3] && b[1] + b[3] > q[1]) return true;
+    return false;
+  };
+  /** The first of the candidate boxes [x, y] (size w x h) clear of those placed (then placed), or null. */
+  function findSpot(placed, cands, w, h) {
+    for (const [x, y] of cands) {
+      const b = [x, y, w, h];
+      if (!overlaps(b, placed)) { placed.push(b); return b; }
     }
-    const b = [cands[0][0], cands[0][1], w, h];
-    placed.push(b);
-    return b;
+    return null;
+  }
+  /** A track label box beside its symbol, clear of the others if it can; null when there is no room
+   * and the track may go unlabelled (``force`` false). */
+  function placeLabel(placed, x, y, w, h, force) {
+    const cands = [];
+    for (const d of [0, 16, 34]) {
+      cands.push([x + 10 + d, y - h - 6 - d], [x + 10 + d, y + 6 + d], [x - w - 10 - d, y - h - 6 - d], [x - w - 10 - d, y + 6 + d]);
+    }
+    const b = findSpot(placed, cands, w, h);
+    if (b || !force) return b;
+    const f = [cands[0][0], cands[0][1], w, h];
+    placed.push(f);
+    return f;
+  }
+  /** A box centred on (x, y) if clear, else moved up or down (then sideways) to the nearest clear place. */
+  function placeNear(placed, x, y, w, h, step) {
+    const cands = [[x - w / 2, y - h / 2]];
+    for (let r = 1; r <= 6; r++) cands.push([x - w / 2, y - h / 2 - r * step], [x - w / 2, y - h / 2 + r * step]);
+    for (const dx of [w / 2 + 14, -w / 2 - 14]) {
+      for (let r = 0; r <= 3; r++) cands.push([x - w / 2 + dx, y - h / 2 - r * step], [x - w / 2 + dx, y - h / 2 + r * step]);
+    }
+    return findSpot(placed, cands, w, h);
   }
 
   function drawPlan() {
@@ -476,7 +497,7 @@
         if (!isNum(cs)) step = isNum(p.start) && isNum(f.time) ? `starts in ${Math.max(0, p.start - f.time).toFixed(0)} s` : "not started";
         else if (isNum(p.steps) && cs >= p.steps) step = "done";
         else step = `step ${cs + 1}/${isNum(p.steps) ? p.steps : "?"}`;
-        const text = `PLAN ${p.reason || ""} · ${step}${p.feasible === false ? " · INFEASIBLE" : ""}`;
+        const text = `PLAN${p.reason ? " " + p.reason : ""} · ${step}${p.feasible === false ? " · INFEASIBLE" : ""}`;
         planLabels.push({ x: X(anchor[0]), y: Y(anchor[1]), text, col });
       }
     }
@@ -561,7 +582,8 @@
       } else if (isPt(c.cpa_a_m) && isPt(c.cpa_b_m)) { lx = X((c.cpa_a_m[0] + c.cpa_b_m[0]) / 2); ly = Y((c.cpa_a_m[1] + c.cpa_b_m[1]) / 2); }
       if (lx !== null) {
         const entry = fmtEntry(c.t_in_s);
-        conflictLabels.push({ x: lx, y: ly, col, confirmed: !!c.confirmed, text: `${entry} · ${num(c.d_cpa_m)} m` });
+        const pair = conflicts.length > 1 ? `${c.a}–${c.b} ` : "";
+        conflictLabels.push({ x: lx, y: ly, col, confirmed: !!c.confirmed, text: `${pair}${entry} · ${num(c.d_cpa_m)} m` });
       }
     }
 
@@ -604,19 +626,18 @@
     }
     screenTracks = vis;
 
-    // labels: the conflicts' and plans' boxes first, the track labels placed clear of them
+    // labels: the conflicts' (most urgent first) and plans' boxes first, moved apart when they would
+    // overlap (a thin line then joins a label to its place); the track labels placed clear of them
     const placed = [];
     ctx.font = `700 11px ${MONO}`;
     for (const L of conflictLabels) {
       const tw = ctx.measureText(L.text).width;
-      L.box = [L.x - tw / 2 - 5, L.y - 9, tw + 10, 18];
-      placed.push(L.box);
+      L.box = placeNear(placed, L.x, L.y, tw + 10, 18, 21);
     }
     ctx.font = `600 11px ${MONO}`;
     for (const L of planLabels) {
       const tw = ctx.measureText(L.text).width;
-      L.box = [L.x - tw / 2 - 5, L.y + 14, tw + 10, 16];
-      placed.push(L.box);
+      L.box = placeNear(placed, L.x, L.y + 22, tw + 10, 16, 19);
     }
     if (view.labels) {
       ctx.font = `11px ${MONO}`;
@@ -630,7 +651,8 @@
         const sp = isNum(t.vel_east_mps) && isNum(t.vel_north_mps) ? `  ${Math.hypot(t.vel_east_mps, t.vel_north_mps).toFixed(1)} m/s` : "";
         const l2 = `${isNum(t.alt_m) ? Math.round(t.alt_m) + " m" : "— m"}${sp}`;
         const tw = Math.max(ctx.measureText(l1).width, ctx.measureText(l2).width);
-        const b = placeLabel(placed, x, y, tw + 8, 29);
+        const b = placeLabel(placed, x, y, tw + 8, 29, important(t));
+        if (!b) continue;
         ctx.fillStyle = C.halo;
         ctx.fillRect(b[0], b[1], b[2], b[3]);
         ctx.fillStyle = t.in_conflict ? C.warn : roleColour(t);
@@ -643,7 +665,17 @@
     ctx.textAlign = "left";
     ctx.font = `600 11px ${MONO}`;
     ctx.lineWidth = 1;
+    const tether = (L) => { // a label moved off its place: a thin line back to it
+      const [bx, by, bw, bh] = L.box;
+      const cx = Math.max(bx, Math.min(L.x, bx + bw)), cy = Math.max(by, Math.min(L.y, by + bh));
+      if (Math.hypot(cx - L.x, cy - L.y) < 16) return;
+      ctx.strokeStyle = L.col; ctx.lineWidth = 1; ctx.globalAlpha = 0.7;
+      ctx.beginPath(); ctx.moveTo(cx, cy); ctx.lineTo(L.x, L.y); ctx.stroke();
+      ctx.globalAlpha = 1;
+    };
     for (const L of planLabels) {
+      if (!L.box) continue;
+      tether(L);
       const [bx, by, bw, bh] = L.box;
       ctx.fillStyle = C.halo;
       ctx.fillRect(bx, by, bw, bh);
@@ -654,6 +686,8 @@
     }
     ctx.font = `700 11px ${MONO}`;
     for (const L of conflictLabels) {
+      if (!L.box) continue;
+      tether(L);
       const [bx, by, bw, bh] = L.box;
       ctx.fillStyle = L.col;
       ctx.fillRect(bx, by, bw, bh);
@@ -776,18 +810,18 @@
     // clip to the plot for the lines
     ctx.save();
     ctx.beginPath(); ctx.rect(L, T, pw, ph); ctx.clip();
-    const hline = (v, col, label, above) => {
+    const hline = (v, col, label, right) => {
       if (v === null) return;
       const y = Math.round(py(v)) + 0.5;
       ctx.strokeStyle = col; ctx.lineWidth = 1.5; ctx.setLineDash([]);
       ctx.beginPath(); ctx.moveTo(L, y); ctx.lineTo(L + pw, y); ctx.stroke();
-      ctx.fillStyle = col; ctx.textAlign = "right"; ctx.font = `10px ${MONO}`;
-      ctx.textBaseline = above ? "bottom" : "top";
-      ctx.fillText(label, L + pw - 4, above ? y - 2 : y + 2);
+      ctx.fillStyle = col; ctx.font = `10px ${MONO}`; ctx.textBaseline = "bottom";
+      ctx.textAlign = right ? "right" : "left";
+      ctx.fillText(label, right ? L + pw - 4 : L + 4, y - 2);
     };
-    const sepAbove = sep === null || alert === null || sep >= alert;
-    hline(sep, C.confirmed, `separation ${num(sep)} m`, sepAbove);
-    hline(alert, C.predicted, `alert ${num(alert)} m`, !sepAbove);
+    // the alert line under the separation one when both are equal: both labels stay readable
+    hline(alert, C.predicted, `alert ${num(alert)} m`, false);
+    hline(sep, C.confirmed, `separation ${num(sep)} m`, true);
     if (now !== null) {
       ctx.strokeStyle = "#5d6b80"; ctx.setLineDash([2, 3]); ctx.lineWidth = 1;
       ctx.beginPath(); ctx.moveTo(px(now), T); ctx.lineTo(px(now), T + ph); ctx.stroke();
@@ -806,11 +840,19 @@
       ctx.stroke();
       ctx.setLineDash([]);
     };
+    // planned points may be finer than the plan's steps: the dots mark its step boundaries only
+    const plan = (Array.isArray(f.plans) ? f.plans : []).find((p) => p.id === d.plan);
+    const off = plan && isNum(plan.start) && isNum(plan.step_s) && plan.step_s > 0 ? plan.start - d.t0 : null;
+    const boundary = (t) => off === null || Math.abs((t - off) / plan.step_s - Math.round((t - off) / plan.step_s)) < 1e-3;
     for (const s of planned) {
       line(s, [5, 4], 1.3);
       ctx.fillStyle = colours.get(pairKey(s));
       const n = Math.min(s.t_s.length, s.d_m.length);
-      for (let i = 0; i < n; i++) if (isNum(s.t_s[i]) && isNum(s.d_m[i])) { ctx.beginPath(); ctx.arc(px(s.t_s[i]), py(s.d_m[i]), 2, 0, 2 * Math.PI); ctx.fill(); }
+      if (off === null && n > 60) continue;
+      for (let i = 0; i < n; i++) {
+        if (!isNum(s.t_s[i]) || !isNum(s.d_m[i]) || !boundary(s.t_s[i])) continue;
+        ctx.beginPath(); ctx.arc(px(s.t_s[i]), py(s.d_m[i]), 2, 0, 2 * Math.PI); ctx.fill();
+      }
     }
     for (const s of series) line(s, [], 2);
     ctx.restore();
@@ -831,7 +873,7 @@
     ctx.fillStyle = C.muted; ctx.textAlign = "left"; ctx.textBaseline = "top";
     ctx.fillText("— measured  - - planned", L, T + ph + 16);
     const cl = Array.isArray(d.cluster) ? d.cluster.join(", ") : "";
-    el.distNote.textContent = `${cl}${dmin < Infinity ? ` · min ${dmin.toFixed(1)} m` : ""}`;
+    el.distNote.textContent = `${cl}${dmin < Infinity ? ` · min ${dmin.toFixed(1)} m` : ""}${d.active === false ? " · plan over" : ""}`;
   }
 
   // ---------------------------------------------------------------- header, banner, tables
@@ -866,7 +908,16 @@
     return all.filter((a) => a && (!isNum(a.time) || !isNum(f.time) || a.time > f.time - ALARM_WINDOW_S));
   }
 
-  function renderBanner(f) {
+  /** The frame whose alarms the banner shows: the newest one, even while the history is shown. */
+  function alarmSource() {
+    const f = gcsView.frame, l = gcsView.latest;
+    if (gcsView.following || !l || !f) return f || l;
+    return isNum(l.time) && isNum(f.time) && l.time < f.time ? f : l;
+  }
+
+  function renderBanner() {
+    const f = alarmSource();
+    if (!f) return;
     const recent = recentAlarms(f);
     shown = recent.filter((a) => !dismissed.has(alarmKey(a)));
     el.alarmCount.hidden = recent.length === 0;
@@ -878,7 +929,7 @@
       const li = document.createElement("li");
       const part = (cls, text) => { const s = document.createElement("span"); s.className = cls; s.textContent = text; li.appendChild(s); };
       part("a-time", utcClock(a.time));
-      part("a-vehicle", a.vehicle != null ? String(a.vehicle) : "all");
+      part("a-vehicle", a.vehicle != null ? String(a.vehicle) : "—");
       part("a-reason", a.reason != null ? String(a.reason).replace(/_/g, " ") : "alarm");
       part("a-detail", a.detail != null ? String(a.detail) : "");
       items.push(li);
@@ -940,7 +991,7 @@
     gcsView.frame = f;
     el.waiting.hidden = true;
     renderHeader(f);
-    renderBanner(f);
+    renderBanner();
     renderConflicts(f);
     renderFleet(f);
     if (view.autoFit && (!view.fitted || anyTrackOutside(f))) fitView(f);
@@ -951,6 +1002,11 @@
     document.body.dataset.seq = String(f.seq);
   }
   gcsView.render = render;
+  /** Where the plan view draws a point (CSS pixels in the canvas): for tests and tools. */
+  gcsView.toScreen = (east_m, north_m) => ({
+    x: el.plan.clientWidth / 2 + (east_m - view.cx) * view.scale,
+    y: el.plan.clientHeight / 2 - (north_m - view.cy) * view.scale,
+  });
   gcsView.fit = () => { view.autoFit = true; fitView(gcsView.frame); drawPlan(); };
 
   let rafPending = false, pendingFrame = null, planDirty = false;
@@ -980,9 +1036,9 @@
     gcsView.latest = f;
     lastFrameAt = performance.now();
     if (connState !== "open") setConn("open", "live");
-    const h = gcsView.history;
-    if (isNum(f.time) && (!h.length || f.time > h[h.length - 1])) { h.push(f.time); updateSliderRange(); }
+    growHistory(f);
     if (gcsView.following) scheduleFrame(f);
+    else refreshAlarms(); // the history is shown: the newest frame's alarms still show
   }
   let es = null;
   function connect() {
@@ -1029,9 +1085,13 @@
   }
 
   // ---------------------------------------------------------------- history and slider
+  // The slider's values are the server's history indices (api/frame?i=N): they never shift; the
+  // bounded history drops its oldest frames, api/history says the index of its first ("first").
+  const HISTORY_KEPT = 200000;
   function updateSliderRange() {
-    const n = gcsView.history.length;
-    el.slider.max = String(Math.max(0, n - 1));
+    const h = gcsView.history, first = gcsView.historyFirst;
+    el.slider.min = String(first);
+    el.slider.max = String(first + Math.max(0, h.length - 1));
     if (gcsView.following) el.slider.value = el.slider.max;
     updateSliderLabel();
   }
@@ -1044,7 +1104,16 @@
     const f = gcsView.frame;
     const newest = h.length ? h[h.length - 1] : null;
     const rel = f && isNum(f.time) && newest !== null ? ` (${(f.time - newest).toFixed(0)} s)` : "";
-    el.sliderTime.textContent = `${utcClock(f && f.time)}${rel} · ${Number(el.slider.value) + 1}/${h.length}`;
+    const pos = Number(el.slider.value) - gcsView.historyFirst + 1;
+    el.sliderTime.textContent = `${utcClock(f && f.time)}${rel} · ${pos}/${h.length}`;
+  }
+  /** A frame received while the history is shown grows the slider until the next poll. */
+  function growHistory(f) {
+    const h = gcsView.history;
+    if (!isNum(f.time) || (h.length && f.time <= h[h.length - 1])) return;
+    h.push(f.time);
+    if (h.length > HISTORY_KEPT) { const k = h.length - HISTORY_KEPT; h.splice(0, k); gcsView.historyFirst += k; }
+    updateSliderRange();
   }
   let historyBusy = false;
   async function pollHistory() {
@@ -1054,13 +1123,14 @@
     historyBusy = false;
     if (!r || !Array.isArray(r.times)) return;
     gcsView.history = r.times;
+    gcsView.historyFirst = Number.isInteger(r.first) ? r.first : 0;
     updateSliderRange();
-    if (!gcsView.following && gcsView.frame && isNum(gcsView.frame.time)) {
-      // the history is bounded: find the rendered frame's index again by its time
+    if (!gcsView.following && gcsView.frame && isNum(gcsView.frame.time) && wantIndex === null && !fetchBusy) {
+      // the rendered frame's index, found again by its time
       const t = gcsView.frame.time, h = r.times;
       let lo = 0, hi = h.length - 1;
       while (lo < hi) { const mid = (lo + hi) >> 1; if (h[mid] < t) lo = mid + 1; else hi = mid; }
-      if (!wantIndex && !fetchBusy) el.slider.value = String(lo);
+      el.slider.value = String(gcsView.historyFirst + lo);
       updateSliderLabel();
     }
   }
@@ -1101,13 +1171,19 @@
   el.live.addEventListener("click", goLive);
 
   // ---------------------------------------------------------------- interaction
+  /** The banner (and what depends on it) again, without re-rendering the frame. */
+  function refreshAlarms() {
+    renderBanner();
+    if (gcsView.frame) renderFleet(gcsView.frame);
+    gcsView.scene = { ...gcsView.scene, alarms: shown.length };
+  }
   el.dismiss.addEventListener("click", () => {
     for (const a of shown) dismissed.add(alarmKey(a));
-    if (gcsView.frame) { renderBanner(gcsView.frame); renderFleet(gcsView.frame); drawPlan(); }
+    refreshAlarms();
   });
   el.alarmCount.addEventListener("click", () => {
     dismissed.clear();
-    if (gcsView.frame) { renderBanner(gcsView.frame); renderFleet(gcsView.frame); drawPlan(); }
+    refreshAlarms();
   });
   el.fit.addEventListener("click", () => gcsView.fit());
   el.centre.addEventListener("click", () => {
@@ -1195,6 +1271,15 @@
     scheduleDraw();
   });
 
+  el.fleet.addEventListener("click", (ev) => {
+    const tr = ev.target.closest && ev.target.closest("tr");
+    const f = gcsView.frame;
+    const t = tr && f && (f.tracks || []).find((x) => x.id === tr.dataset.id);
+    if (!t || !isNum(t.east_m) || !isNum(t.north_m)) return;
+    view.cx = t.east_m; view.cy = t.north_m; view.autoFit = false;
+    scheduleDraw();
+  });
+
   document.addEventListener("keydown", (ev) => {
     if (ev.target && (ev.target.tagName === "INPUT" && ev.target.type !== "range")) return;
     if (ev.key === "f" || ev.key === "F") gcsView.fit();
@@ -1210,11 +1295,5 @@
   // ---------------------------------------------------------------- start
   drawPlan();
   drawDistances();
-  connect();
-  fetchJson("api/frame").then((f) => {
-    if (f && f.kind === "frame" && !gcsView.frame && gcsView.following) {
-      gcsView.latest = gcsView.latest || f;
-      render(f);
-    }
-  });
+  connect(); // the stream starts with the latest frame: no api/frame request (a 404 before the first frame)
 })();
