@@ -1,4 +1,4 @@
-"""The ``gcs`` command line: replay, run, demo, router, alerts (and resolve).
+"""The ``gcs`` command line: replay, run, demo, router, alerts, view (and resolve).
 
 Logs go to stderr; events go to stdout (one JSON object per line with ``--json``,
 otherwise lines and a live table for a person).  Configuration is resolved from the
@@ -14,7 +14,9 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Sequence
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,6 +55,9 @@ def _common(p: argparse.ArgumentParser, config: bool = True) -> None:
                        help="override one configuration key (repeatable); applied after file and environment")
         p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
     p.add_argument("--json", action="store_true", help="one JSON object per line on stdout")
+    p.add_argument("--http", metavar="HOST:PORT", default=None,
+                   help="serve the live view in a browser on HOST:PORT, e.g. 127.0.0.1:8080 (docs/view.md); "
+                   "a replay's view stays up after the end until Ctrl-C")
     p.add_argument("--quiet-tracks", action="store_true", help="human output: hide track appear/lose lines")
     p.add_argument("--log-level", default=os.environ.get("GCS_LOG_LEVEL", "INFO"),
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="stderr log level (default INFO)")
@@ -108,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="closed loop: give up after this much wall time (default 110)")
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
                    help="closed loop: override a key of the bundled demo configuration")
+    p.add_argument("--http-wait-s", type=float, default=30.0, metavar="S",
+                   help="closed loop with --http: wait up to S s for a browser to open the view before the "
+                   "simulator starts (default 30; 0: start at once)")
     _common(p, config=False)
 
     p = sub.add_parser("router", help="run a Zenoh router in this process (for `[zenoh]` publishing)",
@@ -122,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     from adapters.alerts import add_alerts_parser
 
     add_alerts_parser(sub)
+    _add_view_parser(sub)
 
     try:
         from adapters.resolve_cli import add_resolve_parser
@@ -130,6 +139,24 @@ def build_parser() -> argparse.ArgumentParser:
     else:
         add_resolve_parser(sub)
     return parser
+
+
+def _add_view_parser(sub: Any) -> None:
+    p = sub.add_parser("view", help="serve another station's live view in a browser, from its Zenoh feeds",
+                       description="Follow a station over Zenoh (its events, tracks and health, starting from its "
+                       "snapshot) and serve the same browser view as `gcs run --http` (docs/view.md).")
+    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                   help="Zenoh endpoint of a router, e.g. tcp/HOST:7447 (repeatable)")
+    p.add_argument("--station", default=None, help="the station to show (default: the only one answering)")
+    p.add_argument("--http", metavar="HOST:PORT", default=None,
+                   help="where to serve the view (default [view] http, else 127.0.0.1:8080)")
+    p.add_argument("--snapshot-timeout", type=float, default=3.0, metavar="S",
+                   help="wait at most S s for the station's snapshot at start (default 3)")
+    p.add_argument("--config", metavar="FILE", help="TOML configuration file ([view] and [zenoh] config_file)")
+    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help="override a configuration key (repeatable), e.g. view.token=...")
+    p.add_argument("--log-level", default=os.environ.get("GCS_LOG_LEVEL", "INFO"),
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="stderr log level (default INFO)")
 
 
 def resolve_config(args: argparse.Namespace, base_text: str | None = None) -> Config:
@@ -142,7 +169,26 @@ def resolve_config(args: argparse.Namespace, base_text: str | None = None) -> Co
             text = path.read_text()
         except OSError as exc:
             raise ConfigError("--config", f"cannot read {path}: {exc.strerror or exc}", "command line") from None
-    return load_config(text, os.environ, getattr(args, "set", []), source=source)
+    return load_config(text, os.environ, [*getattr(args, "set", []), *_http_override(args)], source=source)
+
+
+def _http_override(args: argparse.Namespace) -> list[str]:
+    http = getattr(args, "http", None)
+    return [] if http is None else [f"view.http={http}"]
+
+
+def _view(config: Config, counters: Counters, mode: str) -> tuple[Any, Any] | None:
+    """The browser view's server and the consumer that feeds it (``[view] http``), or None."""
+    if not config.view.http:
+        return None
+    from adapters.web.feed import ViewFeed
+    from adapters.web.model import ViewModel, ViewOptions
+    from adapters.web.server import ViewServer
+
+    v = config.view
+    server = ViewServer(v.http, token=v.token, tile_url=v.tile_url, history_mb=v.history_mb, counters=counters)
+    model = ViewModel(mode, config.zenoh.station, ViewOptions(v.range_rings_m, v.tile_url, v.trail_s))
+    return server, ViewFeed(model, server, config, counters, station=config.zenoh.station, block=mode == "replay")
 
 
 def _shared_input(args: argparse.Namespace) -> Path | None:
@@ -170,7 +216,7 @@ def _consumers(args: argparse.Namespace, config: Config | None = None,
     if config is not None and counters is not None and config.zenoh.enabled:
         from adapters.zenoh_pub import ZenohPublisher
 
-        out.append(ZenohPublisher(config.zenoh, counters))
+        out.append(ZenohPublisher(config.zenoh, counters, site=config))
         if config.zenoh.share_tracks and subscribe:  # the other stations' tracks and plans (drained by the pipeline)
             from adapters.zenoh_sub import ZenohSubscriber
 
@@ -211,6 +257,10 @@ def _run(args: argparse.Namespace) -> int:
         from adapters.alerts import run_alerts
 
         return run_alerts(args, stop=_stop_on_signals())
+    if args.command == "view":
+        from adapters.web.remote import run_view
+
+        return run_view(args, stop=_stop_on_signals())
     if args.command == "router":
         from adapters.router import DEFAULT_LISTEN, run_router
 
@@ -223,14 +273,26 @@ def _run(args: argparse.Namespace) -> int:
     from adapters import runner
 
     if closed_loop_demo:
-        from adapters.demo_run import run_demo
+        from adapters.demo_run import demo_config, run_demo
 
-        return run_demo(_consumers(args), Counters(), stop, time_scale=args.time_scale,
-                        plot_path=args.plot or None, timeout_s=args.timeout_s, overrides=args.set)
+        config = demo_config([*args.set, *_http_override(args)])
+        counters = Counters()
+        view = _view(config, counters, "live")
+        with ExitStack() as stack:
+            extra = []
+            if view is not None:
+                stack.enter_context(view[0])
+                extra.append(view[1])
+                _wait_for_browser(view[0], args.http_wait_s, stop)
+            code = run_demo([*_consumers(args), *extra], counters, stop, config, time_scale=args.time_scale,
+                            plot_path=args.plot or None, timeout_s=args.timeout_s)
+            if view is not None:
+                _linger(view, stop, "the demo is over")
+        return code
     if args.command == "demo":  # the replay demo
         from adapters.demo import SEED4_CONFIG, SEED4_TLOG
 
-        config = load_config(SEED4_CONFIG.read_text(), {}, [], source="bundled demo config")
+        config = load_config(SEED4_CONFIG.read_text(), {}, _http_override(args), source="bundled demo config")
         log_path: str | Path = SEED4_TLOG
     else:
         config = resolve_config(args)
@@ -242,17 +304,44 @@ def _run(args: argparse.Namespace) -> int:
     if shared is not None:
         _log.info("playing back the shared input recorded in %s (no Zenoh subscriber for shared tracks)", shared)
     consumers = _consumers(args, config, counters, subscribe=shared is None)
-    if args.command in ("replay", "demo"):
-        if args.command == "replay":
-            log_path = args.log
-        runner.replay(log_path, config, counters, consumers, speed=args.speed,
-                      record=getattr(args, "record", None), stop=stop, reopen=reopen, shared=shared)
-    else:
-        runner.run_live(args.connect, config, counters, consumers, record=args.record,
-                        duration_s=args.duration_s, stop=stop, time_scale=args.time_scale, reopen=reopen)
+    view = _view(config, counters, "replay" if args.command in ("replay", "demo") else "live")
+    with ExitStack() as stack:
+        if view is not None:
+            stack.enter_context(view[0])
+            consumers.append(view[1])
+        if args.command in ("replay", "demo"):
+            if args.command == "replay":
+                log_path = args.log
+            runner.replay(log_path, config, counters, consumers, speed=args.speed,
+                          record=getattr(args, "record", None), stop=stop, reopen=reopen, shared=shared)
+            if view is not None:
+                _linger(view, stop, "the replay is over")
+        else:
+            runner.run_live(args.connect, config, counters, consumers, record=args.record,
+                            duration_s=args.duration_s, stop=stop, time_scale=args.time_scale, reopen=reopen)
     if counters.total():
         _log.info("input counters: %s", ", ".join(f"{k}={v}" for k, v in counters.as_dict().items()))
     return 0
+
+
+def _wait_for_browser(server: Any, wait_s: float, stop: threading.Event) -> None:
+    """The closed-loop demo with a view: give a person ``wait_s`` to open the page before it starts."""
+    if wait_s <= 0:
+        return
+    _log.info("open %s : the demo starts when a browser connects (or in %g s)", server.url, wait_s)
+    deadline = time.monotonic() + wait_s
+    while server.clients == 0 and not stop.is_set() and time.monotonic() < deadline:
+        stop.wait(0.2)
+
+
+def _linger(view: tuple[Any, Any], stop: threading.Event, what: str) -> None:
+    """Keep serving the view (its last frame and the time slider) until Ctrl-C or SIGTERM."""
+    server, feed = view
+    feed.flush()
+    if stop.is_set():
+        return
+    _log.info("%s: the view stays up at %s (its history on the time slider) until Ctrl-C", what, server.url)
+    stop.wait()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

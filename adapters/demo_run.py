@@ -182,13 +182,18 @@ def plot(truth: dict[str, list[tuple[float, float, float]]], plans: list[dict[st
     return dmin
 
 
-def run_demo(consumers: Sequence[Any], counters: Counters, stop: threading.Event, *, time_scale: float = 4.0,
-             plot_path: str | None = "gcs-demo.png", timeout_s: float = 110.0,
-             overrides: Sequence[str] = ()) -> int:
+def demo_config(overrides: Sequence[str] = ()) -> Config:
+    """The bundled closed-loop demo's configuration, with ``--set`` overrides."""
+    return load_config(CONFIG.read_text(), {}, overrides, source=f"bundled demo config {CONFIG}")
+
+
+def run_demo(consumers: Sequence[Any], counters: Counters, stop: threading.Event, config: Config | None = None, *,
+             time_scale: float = 4.0, plot_path: str | None = "gcs-demo.png", timeout_s: float = 110.0) -> int:
     """The closed-loop demo (``gcs demo``); exit status 0 when all four arrived."""
     from adapters import runner
 
-    config = load_config(CONFIG.read_text(), {}, overrides, source=f"bundled demo config {CONFIG}")
+    if config is None:
+        config = demo_config()
     watch = ArrivalWatch(config, stop)
     with tempfile.TemporaryDirectory(prefix="gcs-demo-") as tmp:
         truth_path = Path(tmp) / "truth.jsonl"

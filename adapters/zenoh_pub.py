@@ -27,25 +27,21 @@ oldest: what it could not publish is counted, the cycle never waits.
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
-import numpy as np
 import zenoh
 
+from adapters.feed import CycleTracks, FeedState, LinkStatus, cycle_tracks, dumps, health_sample, station_info
 from adapters.output import Consumer
 from adapters.zenoh_session import ENCODING, SCHEMA_VERSION, ZenohError, open_session
-from gcs.config import ZenohConfig
+from gcs.config import Config, ZenohConfig
 from gcs.counters import Counters
-from gcs.geodesy import LocalFrame
 from gcs.model import Source
-from gcs.tracks import TrackInfo, TrackSnapshot
 from gcs.view import CycleView
 
 _log = logging.getLogger("gcs.zenoh")
@@ -54,7 +50,7 @@ _log = logging.getLogger("gcs.zenoh")
 class _Item(NamedTuple):  # one sample for the worker to put (or delete)
     key: str
     payload: str | None  # None (and no job): delete the key
-    job: _CycleTracks | None = None  # a track sample: row ``row`` of that cycle's tracks, serialised by the worker
+    job: CycleTracks | None = None  # a track sample: row ``row`` of that cycle's tracks, serialised by the worker
     row: int = 0
 
 
@@ -67,124 +63,12 @@ class _Batch:
 
     __slots__ = ("job", "pos", "rows", "skip")
 
-    def __init__(self, job: _CycleTracks, rows: Sequence[int]) -> None:
+    def __init__(self, job: CycleTracks, rows: Sequence[int]) -> None:
         self.job, self.rows, self.pos = job, rows, 0
         self.skip: set[str] = set()
 
     def __len__(self) -> int:
         return len(self.rows) - self.pos
-
-
-_frames = threading.local()  # a LocalFrame per thread and origin (a pyproj Transformer is not thread-safe)
-
-
-def _frame(origin: tuple[float, float, float]) -> LocalFrame:
-    frames: dict[tuple[float, float, float], LocalFrame] | None = getattr(_frames, "by_origin", None)
-    if frames is None:
-        frames = _frames.by_origin = {}
-    frame = frames.get(origin)
-    if frame is None:
-        frame = frames[origin] = LocalFrame(*origin)
-    return frame
-
-
-_TRACK_FIELDS = ("time", "track", "source", "callsign", "lat_deg", "lon_deg", "alt_m", "alt_kind", "east_m",
-                 "north_m", "vel_north_mps", "vel_east_mps", "vs_mps", "age_s")
-# The text json.dumps(d, separators=(", ", ": ")) gives for a sample with finite numbers: floats by repr,
-# strings escaped as json does (ensure_ascii), formatted in one step (a third of the time of json.dumps).
-_TRACK_FORMAT = '{"event": "track", ' + ", ".join(f'"{f}": %s' for f in _TRACK_FIELDS) + "}"
-_q = json.encoder.encode_basestring_ascii
-_CHUNK = 64  # track samples formatted at a time
-
-
-class _CycleTracks:
-    """One cycle's track samples, built once, off the cycle's thread, by whoever needs them first
-    (the worker publishing them, or a snapshot query).  Holds only what cannot change: the view's
-    read-only snapshot arrays, the origin, and each track's (frozen) ``TrackInfo``."""
-
-    __slots__ = ("_dicts", "_lock", "_rows", "_texts", "infos", "origin", "snap", "time_s")
-
-    def __init__(self, time_s: float, snap: TrackSnapshot, origin: tuple[float, float, float] | None,
-                 infos: list[TrackInfo] | None) -> None:
-        self.time_s, self.snap, self.origin, self.infos = time_s, snap, origin, infos
-        self._rows: list[tuple[Any, ...]] | None = None
-        self._dicts: list[dict[str, Any]] | None = None
-        self._texts: list[str] | None = None
-        self._lock = threading.Lock()
-
-    def dicts(self) -> list[dict[str, Any]]:
-        """The samples as objects (the snapshot's ``tracks``)."""
-        with self._lock:
-            if self._dicts is None:
-                self._dicts = [{"event": "track", **dict(zip(_TRACK_FIELDS, row, strict=True))}
-                               for row in self._values()]
-            return self._dicts
-
-    def text(self, row: int) -> str:
-        """Row ``row``'s sample as JSON text (what ``tracks/<id>`` carries), formatted a chunk of
-        rows at a time (the worker holds the interpreter briefly, the cycle's thread gets it back soon)."""
-        with self._lock:
-            values = self._values()
-            if self._texts is None:
-                self._texts = []
-            texts = self._texts
-            while len(texts) <= row:
-                texts.extend(_TRACK_FORMAT % (repr(r[0]), _q(r[1]), _q(r[2]), "null" if r[3] is None else _q(r[3]),
-                                              *map(repr, r[4:7]), _q(r[7]), *map(repr, r[8:]))
-                             if all(map(math.isfinite, (r[0], *r[4:7], *r[8:]))) else
-                             _dumps({"event": "track", **dict(zip(_TRACK_FIELDS, r, strict=True))})
-                             for r in values[len(texts):len(texts) + _CHUNK])
-            return texts[row]
-
-    def _values(self) -> list[tuple[Any, ...]]:
-        """One row per snapshot track, in ``_TRACK_FIELDS`` order: station ENU (east/north of the
-        origin), the WGS84 lat/lon of that point at ``alt_m`` (the exact inverse of the store's
-        projection), the velocity on the track's own north/east axes (true north at the track), all
-        extrapolated to the cycle.  Called under the lock."""
-        if self._rows is not None:
-            return self._rows
-        snap = self.snap
-        if not snap.ids or self.origin is None:
-            self._rows = []
-            return self._rows
-        frame = _frame(self.origin)
-        east, north = snap.pos_m[:, 0], snap.pos_m[:, 1]
-        lat, lon = frame.geodetic_at_altitude(east, north, snap.alt_m)
-        v_n, v_e = _own_velocity(frame, lat, lon, snap.vel_mps[:, 0], snap.vel_mps[:, 1], snap.vs_mps)
-        t = round(self.time_s, 3)
-        if self.infos is None:  # the snapshot's own frozen last reports and callsigns
-            cs = snap.callsigns
-            meta = [(r.source.value, cs.get(tid), r.alt_kind.value) for tid, r in zip(snap.ids, snap.last_reports,
-                                                                                      strict=True)]
-        else:
-            meta = [(i.source.value, i.callsign, i.alt_kind.value) for i in self.infos]
-        cols = zip(snap.ids, meta, np.round(lat, 8).tolist(), np.round(lon, 8).tolist(),
-                   np.round(snap.alt_m, 2).tolist(), np.round(east, 2).tolist(), np.round(north, 2).tolist(),
-                   np.round(v_n, 3).tolist(), np.round(v_e, 3).tolist(), np.round(snap.vs_mps, 3).tolist(),
-                   np.round(snap.age_s, 3).tolist(), strict=True)
-        self._rows = [(t, tid, src, callsign, la, lo, alt, kind, e, n, vn, ve, vs, age)
-                      for tid, (src, callsign, kind), la, lo, alt, e, n, vn, ve, vs, age in cols]
-        return self._rows
-
-
-def _own_velocity(frame: LocalFrame, lat: Any, lon: Any, v_east: Any, v_north: Any, vs: Any) -> tuple[Any, Any]:
-    """North/east on the track's own axes whose station-frame east/north (with the track's own
-    climb rate ``vs`` as its up, as the store rotates a report) are ``v_east``/``v_north``.
-
-    The station-frame up the store dropped is rebuilt from a first guess: one step makes the
-    error second order in the tilt between the two verticals (well under 1 mm/s at 100 km)."""
-    n0, e0, _ = frame.velocity_from_frame(lat, lon, v_east, v_north, vs)
-    _, _, up = frame.velocity_to_frame(lat, lon, n0, e0, vs)
-    n1, e1, _ = frame.velocity_from_frame(lat, lon, v_east, v_north, up)
-    return n1, e1
-
-
-LinkStatus = Callable[[], dict[str, Any]]  # the links' state for the health sample, called once a cycle
-
-
-def _dumps(d: dict[str, Any]) -> str:
-    """The same text as a ``--json`` line (``JsonLinesSink``), without the newline."""
-    return json.dumps(d, separators=(", ", ": "))
 
 
 class ZenohPublisher(Consumer):
@@ -198,8 +82,10 @@ class ZenohPublisher(Consumer):
     """
 
     def __init__(self, cfg: ZenohConfig, counters: Counters, *, retry_s: float = 1.0,
-                 flush_s: float = 3.0, links: LinkStatus | None = None, poll_s: float = 0.05) -> None:
+                 flush_s: float = 3.0, links: LinkStatus | None = None, poll_s: float = 0.05,
+                 site: Config | None = None) -> None:
         self.cfg = cfg
+        self.site = site if site is not None else Config(zenoh=cfg)  # the station's separations and fleet, for health
         self._links = links
         self.poll_s = poll_s
         self.counters = counters
@@ -219,9 +105,7 @@ class ZenohPublisher(Consumer):
         self.unpublished = 0
         self.max_alert_depth = 0
         self.connected = threading.Event()  # set once a session is open and the queryable declared
-        # The snapshot's state (on_cycle only): open conflicts by pair, latest plan by cluster.
-        self._open_conflicts: dict[tuple[str, str], dict[str, Any]] = {}
-        self._plans: dict[str, dict[str, Any]] = {}
+        self._feed = FeedState()  # the snapshot's open conflicts and active plans (on_cycle only)
         self._snap_lock = threading.Lock()
         self._snap: dict[str, Any] = {"schema": SCHEMA_VERSION, "station": cfg.station, "time": None,
                                       "tracks": [], "conflicts": [], "plans": [], "commanded": []}
@@ -246,9 +130,9 @@ class ZenohPublisher(Consumer):
         p = self.prefix
         alerts: list[_Item] = []
         lost: set[str] = set()
-        for ev in view.events:
-            d = ev.to_dict()
-            text = _dumps(d)
+        dicts = [ev.to_dict() for ev in view.events]
+        for d in dicts:
+            text = dumps(d)
             alerts.append(_Item(f"{p}/events", text))
             kind = d.get("event")
             if kind == "conflict":
@@ -260,16 +144,8 @@ class ZenohPublisher(Consumer):
             elif kind == "track_lost":  # the worker deletes the key if it ever put it
                 lost.add(d["track"])
                 alerts.append(_Item(f"{p}/tracks/{d['track']}", None))
-        snap = view.snapshot
-        infos: list[TrackInfo] | None = None
-        if len(snap.last_reports) == len(snap.ids):  # a store's snapshot: its frozen reports, read by the worker
-            sources: Sequence[Source] = snap.sources
-        else:  # one built by hand: the view's (frozen) TrackInfos
-            infos = list(map(view.tracks.__getitem__, snap.ids))
-            sources = [info.source for info in infos]
-        origin = None if view.origin is None else (view.origin.lat_deg, view.origin.lon_deg, view.origin.alt_m)
-        job = _CycleTracks(view.time_s, snap, origin, infos)
-        self._update_snapshot(view, job)
+        job, sources = cycle_tracks(view)
+        self._update_snapshot(view, job, dicts)
         shared = Source.SHARED
         # another station's tracks are never published back (no echo loop)
         rows: Sequence[int] = (range(len(sources)) if shared not in sources else
@@ -277,11 +153,11 @@ class ZenohPublisher(Consumer):
         now = time.monotonic()
         cycle_s = None if self._last_cycle_wall is None else now - self._last_cycle_wall
         self._last_cycle_wall = now
-        health = {"event": "health", "time": round(view.time_s, 3), "cycle_s": cycle_s,
-                  "tracks": len(view.snapshot.ids), "conflicts": len(view.active),
-                  "counters": dict(view.counters), "links": self._link_status(), "dropped": self.dropped}
+        health = health_sample(view, cycle_s=cycle_s, links=self._link_status(), dropped=self.dropped,
+                               station=station_info(self.site, self.cfg.station, view),
+                               fleet_sysids=self.site.fleet.sysids)
         state: list[_Item | _Batch] = [_Batch(job, rows)] if rows else []
-        state.append(_Item(f"{p}/health", _dumps(health)))
+        state.append(_Item(f"{p}/health", dumps(health)))
         n_new = len(rows) + 1
         with self._cond:
             if lost:  # a sample of a lost track still waiting would put the key back after its delete
@@ -322,34 +198,16 @@ class ZenohPublisher(Consumer):
             self.counters.problem("zenoh_links_status_failed", f"Zenoh: reading the links' state: {exc}")
             return {}
 
-    def _update_snapshot(self, view: CycleView, tracks: _CycleTracks) -> None:
-        """The snapshot as of this cycle, built in new containers and swapped in (copy-on-write).
-
-        Open conflicts: the latest ``conflict`` event of each pair not yet cleared.  Active
-        plans: the latest ``plan`` event of each cluster, dropped when a newer plan shares a
-        member with it (superseded) or when none of its members is in an open conflict or
-        under command any more (finished).
-        """
-        for ev in view.events:
-            d = ev.to_dict()
-            kind = d.get("event")
-            if kind == "conflict":
-                self._open_conflicts[(d["a"], d["b"])] = d
-            elif kind == "conflict_cleared":
-                self._open_conflicts.pop((d["a"], d["b"]), None)
-            elif kind == "plan":
-                members = set(d["cluster"])
-                for cluster in [c for c, old in self._plans.items() if members & set(old["cluster"])]:
-                    del self._plans[cluster]
-                self._plans["+".join(d["cluster"])] = d
+    def _update_snapshot(self, view: CycleView, tracks: CycleTracks, events: list[dict[str, Any]]) -> None:
+        """The snapshot as of this cycle (open conflicts and active plans as :class:`FeedState`
+        keeps them), built in new containers and swapped in (copy-on-write)."""
+        for d in events:
+            self._feed.on_event(d)
         commanded = view.commanded
-        in_conflict = {t for pair in self._open_conflicts for t in pair}
-        for cluster in [c for c, old in self._plans.items()
-                        if not set(old["cluster"]) & (in_conflict | commanded)]:
-            del self._plans[cluster]
+        self._feed.retire(commanded)
         snap = {"schema": SCHEMA_VERSION, "station": self.cfg.station, "time": round(view.time_s, 3),
-                "tracks": tracks, "conflicts": [self._open_conflicts[k] for k in sorted(self._open_conflicts)],
-                "plans": [self._plans[k] for k in sorted(self._plans)], "commanded": sorted(commanded)}
+                "tracks": tracks, "conflicts": self._feed.open_conflicts(), "plans": self._feed.active_plans(),
+                "commanded": sorted(commanded)}
         with self._snap_lock:
             self._snap = snap
 
@@ -358,11 +216,11 @@ class ZenohPublisher(Consumer):
         with self._snap_lock:
             snap = self._snap
         tracks = snap["tracks"]
-        return {**snap, "tracks": tracks.dicts()} if isinstance(tracks, _CycleTracks) else snap
+        return {**snap, "tracks": tracks.dicts()} if isinstance(tracks, CycleTracks) else snap
 
     def _on_query(self, query: zenoh.Query) -> None:  # on a Zenoh thread: quick, never the monitor
         try:
-            query.reply(f"{self.prefix}/snapshot", _dumps(self.snapshot()), encoding=zenoh.Encoding(ENCODING))
+            query.reply(f"{self.prefix}/snapshot", dumps(self.snapshot()), encoding=zenoh.Encoding(ENCODING))
             self.queries += 1
         except Exception as exc:  # zenoh.ZError: counted, never raised into Zenoh
             self.counters.problem("zenoh_publish_failed", f"Zenoh: answering {self.prefix}/snapshot: {exc}")

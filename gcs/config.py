@@ -11,6 +11,7 @@ This module is pure: the caller reads the file and hands in its text.
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -176,6 +177,63 @@ class ZenohConfig:
                                        "auto: R_TA of Eq. 1 (more for tracks faster than v_mh)")
 
 
+@dataclass(frozen=True)
+class ViewConfig:
+    """The live view in a browser (``docs/view.md``): read-only, on loopback unless a token is set."""
+
+    http: str = _f("", doc="serve the view on HOST:PORT, e.g. 127.0.0.1:8080 (what --http sets); empty: no view")
+    token: str = _f("", doc="access token (16+ characters), required on a non-loopback bind; the page URL "
+                    "carries it as ?token=")
+    tile_url: str = _f("", doc="the site's own map tile server, e.g. https://tiles.example/{z}/{x}/{y}.png; "
+                       "empty: a plain grid, and the page needs no network at all")
+    range_rings_m: tuple[float, ...] = _f((), kind="floats", lo=0.0, lo_open=True,
+                                          doc="range rings around the station; empty: five, out to the farthest track")
+    trail_s: float = _f(60.0, lo=0.0, hi=3600.0, doc="how much of each track's past its trail shows")
+    history_mb: float = _f(200.0, lo=0.0, lo_open=True, doc="frames kept for the time slider, in MB "
+                           "(the oldest are dropped)")
+
+
+def http_bind(text: str, key: str = "view.http", source: str = "config") -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) as host and port; ConfigError names what is wrong."""
+    host, sep, port = text.strip().rpartition(":")
+    if not sep or not host:
+        raise ConfigError(key, f"expected HOST:PORT such as 127.0.0.1:8080, got {text!r}", source)
+    host = host.removeprefix("[").removesuffix("]")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ConfigError(key, f"the port must be a number, got {port!r}", source) from None
+    if not 0 <= p <= 65535:
+        raise ConfigError(key, f"the port must be 0..65535, got {p}", source)
+    return host, p
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (a name or an address) is this machine's loopback."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _check_view(v: ViewConfig, source: str) -> None:
+    if v.http:
+        host, _ = http_bind(v.http, source=source)
+        if not is_loopback(host) and len(v.token) < 16:
+            raise ConfigError("view.token", f"serving the view on {v.http} (not loopback) needs a token of at least "
+                              "16 characters (e.g. GCS_VIEW_TOKEN=$(openssl rand -hex 16)); or bind 127.0.0.1",
+                              source)
+    if v.token and (len(v.token) < 16 or not all(c.isalnum() or c in "-_.~" for c in v.token)):
+        raise ConfigError("view.token", "must be at least 16 characters of letters, digits and -_.~ "
+                          "(it goes in a URL)", source)
+    if v.tile_url and (not v.tile_url.startswith(("http://", "https://"))
+                       or not all(k in v.tile_url for k in ("{z}", "{x}", "{y}"))):
+        raise ConfigError("view.tile_url", "expected an http(s) URL with {z}, {x} and {y}, e.g. "
+                          f"https://tiles.example/{{z}}/{{x}}/{{y}}.png, got {v.tile_url!r}", source)
+
+
 def _daemon_resolver() -> ResolverParams:
     return ResolverParams(step_s=6.0, separation_m=120.0)
 
@@ -189,6 +247,7 @@ class Config:
     resolution: ResolutionConfig = field(default_factory=ResolutionConfig)
     links: LinksConfig = field(default_factory=LinksConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    view: ViewConfig = field(default_factory=ViewConfig)
     resolver: ResolverParams = field(default_factory=_daemon_resolver)
 
 
@@ -296,6 +355,7 @@ def _check(cfg: Config, source: str) -> Config:
         raise ConfigError("zenoh.station", f"must be one key-expression chunk (no '/', '*', '$', '#', '?', "
                           f"'~' or spaces), got {station!r}", source)
     _check_sector(cfg.zenoh.sector_deg, source)
+    _check_view(cfg.view, source)
     reserved = sorted(set(cfg.fleet.sysids) & {245, 255})
     if reserved:
         raise ConfigError("fleet.sysids", f"system {reserved[0]} is a ground station's id (gcs is 255, its MAVSDK "

@@ -8,7 +8,8 @@ gcs was doing, not only what went wrong::
     ├── ScenarioError        a scenario / encounter file is invalid
     ├── InputError           one piece of input data is malformed (counted, skipped)
     ├── LogFileError         a log path does not exist or is not a tlog
-    └── LinkError            a MAVLink link could not be opened or written
+    ├── LinkError            a MAVLink link could not be opened or written
+    └── ViewError            the browser view could not be served (bind, port, token)
 """
 
 from __future__ import annotations
@@ -50,3 +51,7 @@ class LogFileError(GcsError):
 
 class LinkError(GcsError):
     """A MAVLink link that could not be opened, read or written."""
+
+
+class ViewError(GcsError):
+    """The browser view could not be served: a bad bind address, a port in use, no token."""

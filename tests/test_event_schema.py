@@ -108,11 +108,19 @@ def test_hand_built_events_validate(inst: Any) -> None:
 
 
 def test_health_sample_validates() -> None:
+    station = {"name": "A", "origin": {"lat_deg": 30.0, "lon_deg": 120.0, "alt_m": 10.0}, "sector_deg": [],
+               "horizontal_separation_m": 30.0, "vertical_separation_m": 20.0, "lookahead_s": 40.0,
+               "plan_separation_m": 45.0}
+    vehicle = {"id": "sys:1", "sysid": 1, "autopilot": "ardupilot", "mode": "GUIDED", "link": "tcp:127.0.0.1:5760",
+               "in_fleet": True, "commanded": True}
     health = {"event": "health", "time": T, "cycle_s": None, "tracks": 4, "conflicts": 1,
-              "counters": {"bad_crc": 1}, "links": {}, "dropped": 0}
+              "counters": {"bad_crc": 1}, "links": {}, "dropped": 0, "station": station, "vehicles": [vehicle]}
     assert errors(health) == []
     assert errors({**health, "cycle_s": 1.0}) == []
+    assert errors({**health, "station": {**station, "origin": None}, "vehicles": []}) == []
     assert errors({**health, "tracks": "4"})
+    assert errors({**health, "vehicles": [{**vehicle, "id": "icao:ABCDEF"}]})  # only MAVLink systems
+    assert errors({k: v for k, v in health.items() if k != "station"})
 
 
 @pytest.fixture(scope="module")
