@@ -16,6 +16,7 @@ A missing ``/usr/bin/chromium`` FAILS the test (CI installs it); it is never ski
 
 from __future__ import annotations
 
+import atexit
 import shutil
 import tempfile
 import weakref
@@ -65,7 +66,16 @@ def launch_chromium(playwright: Any) -> Any:
     except BaseException:
         shutil.rmtree(profile, ignore_errors=True)
         raise
-    context.on("close", lambda _ctx: shutil.rmtree(profile, ignore_errors=True))
+    close = context.close
+
+    def close_and_remove(*args: Any, **kwargs: Any) -> None:
+        try:
+            close(*args, **kwargs)
+        finally:
+            shutil.rmtree(profile, ignore_errors=True)
+
+    context.close = close_and_remove
+    atexit.register(shutil.rmtree, profile, ignore_errors=True)  # a context never closed
     return context
 
 

@@ -810,18 +810,25 @@
     // clip to the plot for the lines
     ctx.save();
     ctx.beginPath(); ctx.rect(L, T, pw, ph); ctx.clip();
-    const hline = (v, col, label, right) => {
+    const hline = (v, col) => {
       if (v === null) return;
       const y = Math.round(py(v)) + 0.5;
       ctx.strokeStyle = col; ctx.lineWidth = 1.5; ctx.setLineDash([]);
       ctx.beginPath(); ctx.moveTo(L, y); ctx.lineTo(L + pw, y); ctx.stroke();
-      ctx.fillStyle = col; ctx.font = `10px ${MONO}`; ctx.textBaseline = "bottom";
-      ctx.textAlign = right ? "right" : "left";
-      ctx.fillText(label, right ? L + pw - 4 : L + 4, y - 2);
     };
-    // the alert line under the separation one when both are equal: both labels stay readable
-    hline(alert, C.predicted, `alert ${num(alert)} m`, false);
-    hline(sep, C.confirmed, `separation ${num(sep)} m`, true);
+    const hlabel = (v, col, label, below) => { // the lower line's label under it, the upper's over it
+      if (v === null) return;
+      const y = Math.round(py(v)) + 0.5;
+      ctx.fillStyle = col; ctx.font = `10px ${MONO}`;
+      ctx.textBaseline = below ? "top" : "bottom";
+      ctx.textAlign = below ? "left" : "right";
+      ctx.fillText(label, below ? L + 4 : L + pw - 4, below ? y + 3 : y - 2);
+    };
+    hline(alert, C.predicted);
+    hline(sep, C.confirmed);
+    const alertLow = alert !== null && (sep === null || alert <= sep);
+    hlabel(alert, C.predicted, `alert ${num(alert)} m`, alertLow);
+    hlabel(sep, C.confirmed, `separation ${num(sep)} m`, !alertLow && sep !== null && alert !== null);
     if (now !== null) {
       ctx.strokeStyle = "#5d6b80"; ctx.setLineDash([2, 3]); ctx.lineWidth = 1;
       ctx.beginPath(); ctx.moveTo(px(now), T); ctx.lineTo(px(now), T + ph); ctx.stroke();
