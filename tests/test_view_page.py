@@ -239,6 +239,16 @@ def test_the_alarm_banner_shows_the_recent_alarm_until_dismissed(page: Any, page
     assert scene(page)["alarms"] == 0
     page.click("#alarm-count")  # the header's alarm count shows them again
     assert page.is_visible("#alarm-banner")
+    later = make_frame(seq=50, time_s=T0 + 120.0)  # two minutes on: the alarm seen fresh stays until dismissed
+    later["alarms"] = make_frame()["alarms"]
+    page.evaluate("f => window.gcsView.render(f)", later)
+    assert scene(page)["alarms"] == 1 and page.is_visible("#alarm-banner")
+    page.click("#alarm-dismiss")
+    assert scene(page)["alarms"] == 0 and not page.is_visible("#alarm-banner")
+    newer = dict(later, seq=51, alarms=[*later["alarms"], {"time": T0 + 119.0, "vehicle": "sys:1", "reason": "link_lost",
+                                                          "detail": "no heartbeat for 5 s"}])
+    page.evaluate("f => window.gcsView.render(f)", newer)  # a new alarm shows, the dismissed ones stay hidden
+    assert scene(page)["alarms"] == 1 and "sys:1" in page.inner_text("#alarm-banner")
     assert page_errors == []
 
 

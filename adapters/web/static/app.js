@@ -5,7 +5,7 @@
 
 (() => {
   // ---------------------------------------------------------------- constants
-  const ALARM_WINDOW_S = 60;        // an alarm older than this (frame time) is no longer shown
+  const ALARM_WINDOW_S = 60;        // an alarm first seen older than this (frame time) is not shown
   const LABEL_LIMIT = 300;          // more tracks than this in view: traffic as dots, no traffic labels
   const LEADER_S = 30;              // velocity leader: where the track will be in this many seconds
   const HISTORY_POLL_MS = 2000;
@@ -69,7 +69,8 @@
   window.gcsView = gcsView;
 
   const view = { cx: 0, cy: 0, scale: 0.8, autoFit: true, fitted: false, labels: true };
-  const dismissed = new Set();
+  const dismissed = new Set();   // alarms the operator dismissed (by alarmKey)
+  const seenFresh = new Set();   // alarms this page saw within ALARM_WINDOW_S of their time
   let shown = [];               // alarms in the banner now
   let screenTracks = [];        // [{t, x, y}] of the last plan draw, for hover
   let hoverPair = null;         // "a|b" while the pointer is over a conflict row
@@ -910,22 +911,31 @@
     document.title = `${f.station || "gcs"} · ${nc} conflict${nc === 1 ? "" : "s"} — gcs`;
   }
 
-  function recentAlarms(f) {
-    const all = Array.isArray(f.alarms) ? f.alarms : [];
-    return all.filter((a) => a && (!isNum(a.time) || !isNum(f.time) || a.time > f.time - ALARM_WINDOW_S));
+  /** The frame's alarms the banner may show: those this page saw within ALARM_WINDOW_S of their time.
+   * An alarm seen fresh stays (however old it gets) until dismissed: it never goes unseen because
+   * the operator looked away; one already old when the page first saw it (a page opened late, a
+   * replay's past) is not shown. */
+  function liveAlarms(f) {
+    const all = Array.isArray(f.alarms) ? f.alarms.filter((a) => a && typeof a === "object") : [];
+    const keys = new Set();
+    for (const a of all) {
+      const k = alarmKey(a);
+      keys.add(k);
+      if (!isNum(a.time) || !isNum(f.time) || a.time > f.time - ALARM_WINDOW_S) seenFresh.add(k);
+    }
+    for (const k of seenFresh) if (!keys.has(k)) seenFresh.delete(k); // gone from the frame's last 20
+    return all.filter((a) => seenFresh.has(alarmKey(a)));
   }
-
   /** The frame whose alarms the banner shows: the newest one, even while the history is shown. */
   function alarmSource() {
     const f = gcsView.frame, l = gcsView.latest;
     if (gcsView.following || !l || !f) return f || l;
     return isNum(l.time) && isNum(f.time) && l.time < f.time ? f : l;
   }
-
   function renderBanner() {
     const f = alarmSource();
     if (!f) return;
-    const recent = recentAlarms(f);
+    const recent = liveAlarms(f);
     shown = recent.filter((a) => !dismissed.has(alarmKey(a)));
     el.alarmCount.hidden = recent.length === 0;
     el.alarmCount.textContent = `${recent.length} alarm${recent.length === 1 ? "" : "s"}`;
