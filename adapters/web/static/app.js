@@ -817,19 +817,21 @@
       ctx.strokeStyle = col; ctx.lineWidth = 1.5; ctx.setLineDash([]);
       ctx.beginPath(); ctx.moveTo(L, y); ctx.lineTo(L + pw, y); ctx.stroke();
     };
-    const hlabel = (v, col, label, below) => { // the lower line's label under it, the upper's over it
+    const hlabel = (v, col, label, below, left) => { // the lower line's label under it (left), the upper's over it
       if (v === null) return;
       const y = Math.round(py(v)) + 0.5;
+      if (below && y + 14 > T + ph) below = false; // no room under it: over it, on the left
       ctx.fillStyle = col; ctx.font = `10px ${MONO}`;
       ctx.textBaseline = below ? "top" : "bottom";
-      ctx.textAlign = below ? "left" : "right";
-      ctx.fillText(label, below ? L + 4 : L + pw - 4, below ? y + 3 : y - 2);
+      ctx.textAlign = left ? "left" : "right";
+      ctx.fillText(label, left ? L + 4 : L + pw - 4, below ? y + 3 : y - 2);
     };
     hline(alert, C.predicted);
     hline(sep, C.confirmed);
     const alertLow = alert !== null && (sep === null || alert <= sep);
-    hlabel(alert, C.predicted, `alert ${num(alert)} m`, alertLow);
-    hlabel(sep, C.confirmed, `separation ${num(sep)} m`, !alertLow && sep !== null && alert !== null);
+    const sepLow = !alertLow && sep !== null && alert !== null;
+    hlabel(alert, C.predicted, `alert ${num(alert)} m`, alertLow, alertLow);
+    hlabel(sep, C.confirmed, `separation ${num(sep)} m`, sepLow, sepLow);
     if (now !== null) {
       ctx.strokeStyle = "#5d6b80"; ctx.setLineDash([2, 3]); ctx.lineWidth = 1;
       ctx.beginPath(); ctx.moveTo(px(now), T); ctx.lineTo(px(now), T + ph); ctx.stroke();
