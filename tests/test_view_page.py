@@ -298,15 +298,19 @@ def test_sparse_and_odd_frames_render_without_errors(page: Any, page_errors: lis
          "plans": [{"id": "p", "uavs": [{"id": "sys:9", "path_m": []}], "current_step": None}],
          "alarms": [{"time": T0 + 6, "vehicle": None, "reason": "infeasible", "detail": "<i>no plan</i>"}],
          "fleet": [{"id": "sys:9"}], "distances": {"series": [], "planned": []}, "health": {}},
+        {"kind": "frame", "schema": 1, "time": T0 + 7, "seq": 3, "tracks": [None, 3], "conflicts": [None],
+         "plans": [None, {"uavs": [None]}], "alarms": [None], "fleet": [None],
+         "distances": {"series": [None, {"t_s": [0, 1], "d_m": [None, 5]}], "planned": [None]}},
     ]
     for f in odd:
         page.evaluate("f => window.gcsView.render(f)", f)
         assert page.evaluate("document.body.dataset.seq") == str(f["seq"])
-    s = scene(page)
-    assert s["tracks"] == ["sys:9"] and s["highlighted"] == [] and s["alarms"] == 1
-    assert s["plans"] == [{"id": "p", "uavs": [], "current_step": None}]
-    assert page.inner_text("#conflicts tbody tr").split("\t")[2] == "INSIDE"
-    assert "<i>no plan</i>" in page.inner_text("#alarm-banner")  # text, never markup
+        s = scene(page)
+        if f["seq"] == 2:
+            assert s["tracks"] == ["sys:9"] and s["highlighted"] == [] and s["alarms"] == 1
+            assert s["plans"] == [{"id": "p", "uavs": [], "current_step": None}]
+            assert page.inner_text("#conflicts tbody tr").split("\t")[2] == "INSIDE"
+            assert "<i>no plan</i>" in page.inner_text("#alarm-banner")  # text, never markup
     assert page_errors == []
 
 

@@ -113,6 +113,8 @@
   const num = (v, d = 1) => (typeof v === "number" && isFinite(v) ? v.toFixed(d) : "—");
   const isNum = (v) => typeof v === "number" && isFinite(v);
   const isPt = (p) => Array.isArray(p) && p.length >= 2 && isNum(p[0]) && isNum(p[1]);
+  /** The objects of a frame's list (anything else in it ignored). */
+  const objs = (v) => (Array.isArray(v) ? v.filter((x) => x && typeof x === "object") : []);
   const alarmKey = (a) => `${a.time}|${a.vehicle}|${a.reason}|${a.detail}`;
   function niceStep(raw) {
     if (!(raw > 0)) return 1;
@@ -156,7 +158,7 @@
       if (n < n0) n0 = n; if (n > n1) n1 = n;
     };
     if (f) {
-      for (const t of f.tracks || []) if (isNum(t.east_m) && isNum(t.north_m)) grow(t.east_m, t.north_m);
+      for (const t of objs(f.tracks)) if (isNum(t.east_m) && isNum(t.north_m)) grow(t.east_m, t.north_m);
       if (f.sector && Array.isArray(f.sector.polygon_m)) for (const p of f.sector.polygon_m) if (isPt(p)) grow(p[0], p[1]);
     }
     const margin = 36;
@@ -170,7 +172,7 @@
   function anyTrackOutside(f) {
     const w = el.plan.clientWidth, h = el.plan.clientHeight;
     const he = (w / 2 - 12) / view.scale, hn = (h / 2 - 12) / view.scale;
-    for (const t of f.tracks || []) {
+    for (const t of objs(f.tracks)) {
       if (!isNum(t.east_m) || !isNum(t.north_m)) continue;
       if (Math.abs(t.east_m - view.cx) > he || Math.abs(t.north_m - view.cy) > hn) return true;
     }
@@ -411,7 +413,7 @@
     drawSector(ctx, f, X, Y);
 
     // tracks on screen, by role
-    const tracks = Array.isArray(f.tracks) ? f.tracks : [];
+    const tracks = objs(f.tracks);
     const pos = new Map();
     const vis = [];
     const M = 24;
@@ -433,7 +435,7 @@
       if (!Array.isArray(tr) || tr.length < 2) continue;
       const col = v.t.in_conflict ? C.warn : roleColour(v.t);
       if (!trailBatches.has(col)) trailBatches.set(col, []);
-      trailBatches.get(col).push(tr);
+      trailBatches.get(col).push(v);
     }
     ctx.lineWidth = 1.2;
     ctx.globalAlpha = 0.45;
@@ -441,26 +443,27 @@
     for (const [col, trs] of trailBatches) {
       ctx.strokeStyle = col;
       ctx.beginPath();
-      for (const tr of trs) {
+      for (const v of trs) {
         let first = true;
-        for (const p of tr) {
+        for (const p of v.t.trail_m) {
           if (!isPt(p)) continue;
           if (first) { ctx.moveTo(X(p[0]), Y(p[1])); first = false; } else ctx.lineTo(X(p[0]), Y(p[1]));
         }
+        if (!first) ctx.lineTo(v.x, v.y); // on to where the track is now
       }
       ctx.stroke();
     }
     ctx.globalAlpha = 1;
 
     // active plans
-    const plans = Array.isArray(f.plans) ? f.plans : [];
+    const plans = objs(f.plans);
     const planLabels = [];
     for (const p of plans) {
       const col = p.feasible === false ? C.infeasible : C.plan;
       const cs = p.current_step;
       const drawn = [];
       let anchor = null;
-      for (const u of Array.isArray(p.uavs) ? p.uavs : []) {
+      for (const u of objs(p.uavs)) {
         const path = Array.isArray(u.path_m) ? u.path_m.filter(isPt) : [];
         if (!path.length) continue;
         drawn.push(u.id);
@@ -527,7 +530,7 @@
     ctx.globalAlpha = 1;
 
     // conflicts: pair line, CPA markers, label
-    const conflicts = Array.isArray(f.conflicts) ? f.conflicts : [];
+    const conflicts = objs(f.conflicts);
     const conflictLabels = [];
     for (const c of conflicts) {
       const col = c.confirmed ? C.confirmed : C.predicted;
@@ -767,8 +770,8 @@
       ctx.fillText("no active cluster", w / 2, h / 2);
       return;
     }
-    const series = (Array.isArray(d.series) ? d.series : []).filter((s) => Array.isArray(s.t_s) && Array.isArray(s.d_m));
-    const planned = (Array.isArray(d.planned) ? d.planned : []).filter((s) => Array.isArray(s.t_s) && Array.isArray(s.d_m));
+    const series = objs(d.series).filter((s) => Array.isArray(s.t_s) && Array.isArray(s.d_m));
+    const planned = objs(d.planned).filter((s) => Array.isArray(s.t_s) && Array.isArray(s.d_m));
     const pairKey = (s) => `${s.a}|${s.b}`;
     const colours = new Map();
     for (const s of [...series, ...planned]) if (!colours.has(pairKey(s))) colours.set(pairKey(s), PALETTE[colours.size % PALETTE.length]);
@@ -851,7 +854,7 @@
       ctx.setLineDash([]);
     };
     // planned points may be finer than the plan's steps: the dots mark its step boundaries only
-    const plan = (Array.isArray(f.plans) ? f.plans : []).find((p) => p.id === d.plan);
+    const plan = objs(f.plans).find((p) => p.id === d.plan);
     const off = plan && isNum(plan.start) && isNum(plan.step_s) && plan.step_s > 0 ? plan.start - d.t0 : null;
     const boundary = (t) => off === null || Math.abs((t - off) / plan.step_s - Math.round((t - off) / plan.step_s)) < 1e-3;
     for (const s of planned) {
@@ -918,7 +921,7 @@
    * the operator looked away; one already old when the page first saw it (a page opened late, a
    * replay's past) is not shown. */
   function liveAlarms(f) {
-    const all = Array.isArray(f.alarms) ? f.alarms.filter((a) => a && typeof a === "object") : [];
+    const all = objs(f.alarms);
     const keys = new Set();
     for (const a of all) {
       const k = alarmKey(a);
@@ -958,7 +961,7 @@
   }
 
   function renderConflicts(f) {
-    const cs = Array.isArray(f.conflicts) ? f.conflicts : [];
+    const cs = objs(f.conflicts);
     const rows = [];
     for (const c of cs.slice(0, MAX_CONFLICT_ROWS)) {
       const tr = document.createElement("tr");
@@ -986,7 +989,7 @@
   }
 
   function renderFleet(f) {
-    const fl = Array.isArray(f.fleet) ? f.fleet : [];
+    const fl = objs(f.fleet);
     const alarmed = new Set(shown.map((a) => a.vehicle));
     const rows = fl.map((v) => {
       const tr = document.createElement("tr");
@@ -1282,7 +1285,7 @@
     const tr = conflictRow(ev);
     const f = gcsView.frame;
     if (!tr || !f) return;
-    const pts = (f.tracks || []).filter((t) => t.id === tr.dataset.a || t.id === tr.dataset.b);
+    const pts = objs(f.tracks).filter((t) => t.id === tr.dataset.a || t.id === tr.dataset.b);
     if (!pts.length) return;
     view.cx = pts.reduce((s, t) => s + t.east_m, 0) / pts.length;
     view.cy = pts.reduce((s, t) => s + t.north_m, 0) / pts.length;
@@ -1293,7 +1296,7 @@
   el.fleet.addEventListener("click", (ev) => {
     const tr = ev.target.closest && ev.target.closest("tr");
     const f = gcsView.frame;
-    const t = tr && f && (f.tracks || []).find((x) => x.id === tr.dataset.id);
+    const t = tr && f && objs(f.tracks).find((x) => x.id === tr.dataset.id);
     if (!t || !isNum(t.east_m) || !isNum(t.north_m)) return;
     view.cx = t.east_m; view.cy = t.north_m; view.autoFit = false;
     scheduleDraw();
