@@ -1315,6 +1315,7 @@
   }).observe(el.planWrap);
 
   // ---------------------------------------------------------------- start
+  el.waiting.textContent = "waiting for the first frame…";
   drawPlan();
   drawDistances();
   connect(); // the stream starts with the latest frame: no api/frame request (a 404 before the first frame)
