@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-s", type=float, default=110.0,
                    help="closed loop: give up after this much wall time (default 110)")
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
-                   help="closed loop: override a key of the bundled demo configuration")
+                   help="override a key of the bundled demo configuration (closed loop, or --replay)")
     p.add_argument("--http-wait-s", type=float, default=30.0, metavar="S",
                    help="closed loop with --http: wait up to S s for a browser to open the view before the "
                    "simulator starts (default 30; 0: start at once)")
@@ -292,7 +292,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "demo":  # the replay demo
         from adapters.demo import SEED4_CONFIG, SEED4_TLOG
 
-        config = load_config(SEED4_CONFIG.read_text(), {}, _http_override(args), source="bundled demo config")
+        config = load_config(SEED4_CONFIG.read_text(), {}, [*args.set, *_http_override(args)],
+                             source="bundled demo config")
         log_path: str | Path = SEED4_TLOG
     else:
         config = resolve_config(args)

@@ -192,6 +192,12 @@ def test_page_assets_and_read_only(server: ViewServer) -> None:
     assert err.value.code == 405
 
 
+def test_csp_allows_a_subdomain_placeholder_as_a_wildcard() -> None:
+    with ViewServer("127.0.0.1:0", tile_url="https://{s}.tiles.example.org/{z}/{x}/{y}.png") as s, \
+            urllib.request.urlopen(f"http://127.0.0.1:{s.port}/", timeout=10) as r:
+        assert "img-src 'self' data: https://*.tiles.example.org" in r.headers["Content-Security-Policy"]
+
+
 def test_csp_allows_only_the_page_itself_and_the_sites_tiles() -> None:
     with ViewServer("127.0.0.1:0", tile_url="https://tiles.example.org/{z}/{x}/{y}.png") as s, \
             urllib.request.urlopen(f"http://127.0.0.1:{s.port}/", timeout=10) as r:
@@ -213,11 +219,13 @@ def test_a_non_loopback_bind_needs_a_token() -> None:
         ViewServer("0.0.0.0:0")
     with ViewServer("0.0.0.0:0", token="0123456789abcdef", counters=Counters()) as s:
         base = f"http://127.0.0.1:{s.port}"
-        assert get(base + "/")[0] == 401
-        assert get(base + "/?token=wrong-token-wrong-token")[0] == 401
-        assert get(base + "/?token=0123456789abcdef")[0] == 200
+        assert get(base + "/")[0] == 200 and get(base + "/static/app.js")[0] == 200  # no data: the page loads
+        assert get(base + "/api/history")[0] == 401
+        assert get(base + "/events")[0] == 401
+        assert get(base + "/api/frame?token=wrong-token-wrong-token")[0] == 401
+        assert get(base + "/api/history?token=0123456789abcdef")[0] == 200
         assert get(base + "/api/history", {"Authorization": "Bearer 0123456789abcdef"})[0] == 200
-        assert s.counters["view_refused"] == 2
+        assert s.counters["view_refused"] == 3
         assert s.url.endswith("/?token=0123456789abcdef")
 
 

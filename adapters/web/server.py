@@ -11,7 +11,8 @@ bounded in bytes and drops its oldest frames.
 Read-only by construction: the only routes are GETs of the page, the frames and the history.
 On a loopback bind (the default) it answers only requests whose ``Host`` is a loopback name
 (a page elsewhere cannot reach it by DNS rebinding); a non-loopback bind needs ``[view]
-token``, and then every request must carry it (``?token=`` or ``Authorization: Bearer``).
+token``, and then every request for data (``/events``, ``/api/*``) must carry it (``?token=``
+or ``Authorization: Bearer``); the page and its assets, the same for everyone, need none.
 """
 
 from __future__ import annotations
@@ -65,7 +66,9 @@ class ViewServer:
         self.counters = counters if counters is not None else Counters()
         self.static_dir = static_dir
         self.history_bytes_max = int(history_mb * 1e6)
-        self._tile_origin = "" if not tile_url else "{0.scheme}://{0.netloc}".format(urlsplit(tile_url))
+        # a {s} subdomain placeholder (a, b, c) becomes the CSP's wildcard subdomain
+        self._tile_origin = "" if not tile_url else "{0.scheme}://{0.netloc}".format(urlsplit(tile_url)).replace(
+            "{s}", "*")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._runner: web.AppRunner | None = None
@@ -202,7 +205,9 @@ class ViewServer:
                 self.counters.problem("view_refused", f"view: refused a request for Host {request.host!r} "
                                       "(a loopback view answers loopback names only)")
                 raise web.HTTPForbidden(text="this view answers loopback names only\n")
-        if self.token:
+        if self.token and (request.path == "/events" or request.path.startswith("/api/")):
+            # The page and its assets are the same for everyone and carry no data (and the page must
+            # load to pass its own ?token= on); the frames need the token.
             given = request.query.get("token", "")
             auth = request.headers.get("Authorization", "")
             if auth.startswith("Bearer "):
