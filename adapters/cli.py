@@ -284,7 +284,15 @@ def _run(args: argparse.Namespace) -> int:
                 stack.enter_context(view[0])
                 extra.append(view[1])
                 _wait_for_browser(view[0], args.http_wait_s, stop)
-            code = run_demo([*_consumers(args), *extra], counters, stop, config, time_scale=args.time_scale,
+            # The demo ends itself (all handed back) by setting its own stop; a signal ends it and the view.
+            run_stop = threading.Event()
+
+            def relay() -> None:
+                stop.wait()
+                run_stop.set()
+
+            threading.Thread(target=relay, name="demo-stop", daemon=True).start()
+            code = run_demo([*_consumers(args), *extra], counters, run_stop, config, time_scale=args.time_scale,
                             plot_path=args.plot or None, timeout_s=args.timeout_s)
             if view is not None:
                 _linger(view, stop, "the demo is over")

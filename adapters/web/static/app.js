@@ -907,7 +907,8 @@
     el.cycle.textContent = isNum(cy) ? (cy < 1 ? `${(cy * 1000).toFixed(0)} ms` : `${cy.toFixed(1)} s`) : "—";
     el.paused.hidden = gcsView.following;
     el.planWrap.classList.toggle("history", !gcsView.following);
-    const showBar = mode === "replay" || mode === "remote";
+    // Every mode keeps its history on the server: a live operator can look back too.
+    const showBar = mode === "replay" || mode === "remote" || mode === "live";
     if (el.timebar.hidden === showBar) {
       el.timebar.hidden = !showBar;
       if (showBar) pollHistory();
