@@ -302,3 +302,39 @@ def test_a_view_on_another_address_works_only_with_its_token(page: Any, page_err
     finally:
         assert d.stop() == 0, "".join(d.err[-20:])
     assert not page_errors, page_errors
+
+
+def test_a_newcomer_watches_the_closed_loop_demo(page: Any, page_errors: list[str]) -> None:
+    """``gcs demo --http``: it waits for the page, then the page shows the copters converging, the plan
+    drawn and flown by vehicles under command, and all four handed back to their missions."""
+    port = free_port()
+    d = Daemon("demo", "--json", "--http", f"127.0.0.1:{port}", "--plot", "")
+    seen: dict[str, set[Any]] = {"roles": set(), "plans": set(), "highlighted": set(), "modes": set()}
+    try:
+        d.wait_log("the demo starts when a browser connects", 60)
+        assert not any(e["event"] == "track_new" for e in d.events)  # nothing runs before the page is open
+        page.goto(f"http://127.0.0.1:{port}/")
+        while not any("the view stays up" in line for line in d.err):
+            assert d.proc.poll() is None, "".join(d.err[-20:])
+            if page.evaluate("() => window.gcsView.frame !== null && window.gcsView.following"):
+                f = page.evaluate("() => window.gcsView.frame")
+                s = scene(page)
+                seen["roles"] |= {t["role"] for t in f["tracks"]}
+                seen["plans"] |= {tuple(sorted(p["uavs"])) for p in s["plans"]}
+                seen["highlighted"] |= {tuple(h) for h in s["highlighted"]}
+                seen["modes"] |= {(v["id"], v["mode"]) for v in f["fleet"]}
+            time.sleep(0.25)
+        page.wait_for_function("() => window.gcsView.following && window.gcsView.frame.fleet.length === 4")
+        final = page.evaluate("() => window.gcsView.frame")
+    finally:
+        assert d.stop() == 0, "".join(d.err[-20:])
+    plans = {tuple(sorted(e["cluster"])) for e in d.events if e["event"] == "plan"}
+    assert plans and seen["plans"] <= plans and seen["plans"], (seen["plans"], plans)  # the plans, as drawn live
+    assert {"fleet", "commanded"} <= seen["roles"]  # under command, then not
+    assert {("sys:1", "GUIDED"), ("sys:1", "AUTO")} <= seen["modes"]
+    assert seen["highlighted"]
+    released = {e["vehicle"] for e in d.events if e["event"] == "release"}
+    assert released == {"sys:1", "sys:2", "sys:3", "sys:4"}
+    assert all(v["mode"] == "AUTO" and not v["commanded"] for v in final["fleet"])  # all handed back
+    assert all(t["role"] == "fleet" for t in final["tracks"])
+    assert not page_errors, page_errors
