@@ -154,3 +154,11 @@ def test_bad_payloads_are_counted_never_a_crash_or_a_phantom_track(tmp_path: Pat
     for problem in ("not JSON", "'east_m'", "does not match the key", "'vel_east_mps' = 1e+09 out of range",
                     "without 'b'"):  # the counter logs the first five of a kind
         assert problem in err, (problem, err.splitlines())
+
+
+def test_gcs_view_without_a_station_names_the_problem(router: str) -> None:
+    run = subprocess.run([sys.executable, "-m", "adapters.cli", "view", "--connect", router, "--http",
+                          f"127.0.0.1:{free_port()}", "--snapshot-timeout", "1"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 1
+    assert "no station answered gcs/*/snapshot: name one with --station" in run.stderr
