@@ -25,6 +25,7 @@ import pytest
 from adapters.demo import SEED4_CONFIG, SEED4_TLOG
 from tests import browser
 from tests.simproc import free_port, router_process
+from tests.test_view import open_at as open_conflicts
 
 pytestmark = pytest.mark.slow
 
@@ -82,16 +83,8 @@ class Daemon:
 
 
 def open_at(events: list[dict[str, Any]], t: float) -> set[tuple[str, str, str]]:
-    """The open conflicts after every event up to ``t``: (a, b, "true"/"false" confirmed)."""
-    state: dict[tuple[str, str], bool] = {}
-    for e in events:
-        if e["time"] > t:
-            break
-        if e["event"] == "conflict":
-            state[(e["a"], e["b"])] = e["confirmed"]
-        elif e["event"] == "conflict_cleared":
-            state.pop((e["a"], e["b"]), None)
-    return {(a, b, "true" if c else "false") for (a, b), c in state.items()}
+    """The open conflicts after every event up to ``t``, as the table's rows: (a, b, "true"/"false")."""
+    return {(a, b, "true" if c else "false") for a, b, c in open_conflicts(events, t)}
 
 
 def get_json(url: str) -> Any:
