@@ -53,6 +53,7 @@ class ViewFeed(Consumer):
         self._thread: threading.Thread | None = None
         self._last_wall: float | None = None
         self._links: LinkStatus | None = None
+        self._busy = False  # the view's thread is making a frame
         self.cycles_dropped = 0
         self.frames = 0
 
@@ -98,8 +99,6 @@ class ViewFeed(Consumer):
                     return False
                 self._cond.wait(left)
         return True
-
-    _busy = False
 
     def _work(self) -> None:
         while True:
