@@ -37,6 +37,8 @@ the budget ``deadline_s`` (wall time) or ``work_evals`` (separation evaluations,
 :mod:`gcs.resolver.work`) is spent, when a conflict-free plan has zero delay (it cannot
 be beaten), after ``patience`` iterations without improvement of a conflict-free plan,
 or, in conflict, after ``patience`` iterations without the shortfall falling by 1 %.
+``improved+`` is punctual (:mod:`gcs.resolver.deadline`): its long phases check the deadline
+between bounded pieces of work, and a deadline that does not bind changes nothing.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from gcs.resolver.deadline import Deadline, DeadlinePassedError
 from gcs.resolver.kinematics import Geometry, Move, State, advance, candidate_positions, delays, to_xy
 from gcs.resolver.model import (
     BoolArray,
@@ -72,6 +75,7 @@ from gcs.resolver.work import WorkMeter
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
 _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
 _STALL_GAIN = 0.99  # in conflict, the shortfall must fall by 1 % to count as progress (stop when stalled)
+_SCORE_ROWS = 64  # with a deadline, rows are scored this many at a time, the deadline checked in between
 
 
 @dataclass(frozen=True)
@@ -112,10 +116,27 @@ class _Rollout:
     def state(self, row: int, t: int) -> State:
         return State(self.pos_m[row:row + 1, t], self.heading_rad[row:row + 1, t], self.active[row:row + 1, t])
 
-    def scores(self, geom: Geometry, params: ResolverParams) -> tuple[BoolArray, FloatArray, FloatArray, FloatArray]:
-        """(conflict, objective, separation shortfall, best-effort score) per row."""
-        shortfall = np.maximum(geom.separation_m - self.step_min_m, 0.0).sum(axis=(1, 2))
-        conflict = np.asarray((self.step_min_m <= geom.separation_m).any(axis=(1, 2)), dtype=bool)
+    def scores(self, geom: Geometry, params: ResolverParams,
+               check: Callable[[], None] | None = None) -> tuple[BoolArray, FloatArray, FloatArray, FloatArray]:
+        """(conflict, objective, separation shortfall, best-effort score) per row.
+
+        With ``check`` (a deadline), the rows are scored :data:`_SCORE_ROWS` at a time with a
+        check in between; a row's sum does not depend on the rows beside it, so the figures are
+        the same bits.
+        """
+        sep = geom.separation_m
+        if check is None:
+            shortfall = np.maximum(sep - self.step_min_m, 0.0).sum(axis=(1, 2))
+            conflict = np.asarray((self.step_min_m <= sep).any(axis=(1, 2)), dtype=bool)
+        else:
+            parts_s, parts_c = [], []
+            for i in range(0, self.step_min_m.shape[0], _SCORE_ROWS):
+                check()
+                block = self.step_min_m[i:i + _SCORE_ROWS]
+                parts_s.append(np.maximum(sep - block, 0.0).sum(axis=(1, 2)))
+                parts_c.append((block <= sep).any(axis=(1, 2)))
+            shortfall = np.concatenate(parts_s)
+            conflict = np.asarray(np.concatenate(parts_c), dtype=bool)
         objective = delays(geom, self.final) @ geom.weight
         return conflict, objective, shortfall, objective + params.violation_weight * shortfall
 
@@ -185,11 +206,21 @@ def _redraw(geom: Geometry, params: ResolverParams, state: State, weights: Float
 
 
 def _construct(geom: Geometry, params: ResolverParams, variant: Variant, tau: FloatArray, batches: int,
-               rng: np.random.Generator) -> _Rollout:
-    """One iteration's colony: ``batches`` joint plans built step by step (Steps 2-3)."""
+               rng: np.random.Generator, late: Callable[[], bool] | None = None, abandon: bool = False) -> _Rollout:
+    """One iteration's colony: ``batches`` joint plans built step by step (Steps 2-3).
+
+    ``late`` (improved+'s deadline) is asked before each step.  Once it says yes, the iteration
+    is abandoned (``DeadlinePassedError``) with ``abandon``, else finished without redraws (cheap: the
+    solve's only plan may be this one).
+    """
     state = State.initial(geom, batches)
     choices, moves, minima = [], [], []
+    redraws = params.redraws
     for k in range(geom.steps):
+        if late is not None and late():
+            if abandon:
+                raise DeadlinePassedError
+            redraws = 0
         weights = np.broadcast_to(tau[:, k, :], (batches, geom.n, geom.k))
         eta = _heuristic(geom, params, state, variant)
         if eta is not None:
@@ -198,7 +229,7 @@ def _construct(geom: Geometry, params: ResolverParams, variant: Variant, tau: Fl
         move = advance(geom, state, choice)
         d = move_min_distances(geom, move, k)
         bad = np.flatnonzero((d <= geom.separation_m).any(axis=1))
-        if bad.size and params.redraws:
+        if bad.size and redraws:
             choice[bad] = _redraw(geom, params, state, weights, choice, bad, k, rng)
             move = advance(geom, state, choice)
             d = move_min_distances(geom, move, k)
@@ -245,18 +276,18 @@ def _close(a: float, b: float) -> bool:
     return abs(a - b) <= _IMPROVEMENT * max(1.0, abs(b))
 
 
-def _best_of(geom: Geometry, params: ResolverParams, rollout: _Rollout,
-             repair: bool = False) -> tuple[_Best, IntArray, FloatArray]:
+def _best_of(geom: Geometry, params: ResolverParams, rollout: _Rollout, repair: bool = False,
+             check: Callable[[], None] | None = None) -> tuple[_Best, IntArray, FloatArray]:
     """The best row, the ranking of all rows (as :meth:`_Best.beats`) and their best-effort scores."""
-    conflict, objective, shortfall, score = rollout.scores(geom, params)
+    conflict, objective, shortfall, score = rollout.scores(geom, params, check)
     order = np.lexsort((objective, shortfall, conflict)) if repair else np.lexsort((score, conflict))
     i = int(order[0])
     return _Best(rollout.choice[i], bool(conflict[i]), float(objective[i]), float(shortfall[i]),
                  float(score[i])), order, score
 
 
-def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray,
-                window: int) -> tuple[IntArray, IntArray, IntArray]:
+def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray, window: int,
+                check: Callable[[], None] | None = None) -> tuple[IntArray, IntArray, IntArray]:
     """Joint plans one local move away from ``choice`` (steps, n): (N, steps, n), each one's first changed
     step, and the UAVs it changes (N, 2) (the same one twice here).
 
@@ -274,6 +305,8 @@ def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray,
     near = k2 - k1 <= window
     k1, k2 = k1[near], k2[near]
     for uav in range(geom.n):
+        if check is not None:
+            check()
         both = movable[k1, uav] & movable[k2, uav]
         a, b = k1[both], k2[both]
         for delta in (-1, 1):
@@ -295,7 +328,8 @@ def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray,
     return neigh, np.minimum(ka, kb), np.stack([uav_i, uav_i], axis=1)
 
 
-def _pair_moves(geom: Geometry, choice: IntArray, run: _Rollout) -> tuple[IntArray, IntArray, IntArray]:
+def _pair_moves(geom: Geometry, choice: IntArray, run: _Rollout,
+                check: Callable[[], None] | None = None) -> tuple[IntArray, IntArray, IntArray]:
     """Joint plans where both UAVs of a pair in conflict change manoeuvre at one step (any of K x K).
 
     For every UAV-UAV pair of row 0 of ``run`` that loses separation, at every step up to its
@@ -307,6 +341,8 @@ def _pair_moves(geom: Geometry, choice: IntArray, run: _Rollout) -> tuple[IntArr
     plans, steps = [np.empty((0, *choice.shape), dtype=choice.dtype)], [np.empty(0, dtype=np.int64)]
     who = [np.empty((0, 2), dtype=np.int64)]
     for pair in np.flatnonzero(hit.any(axis=0)):
+        if check is not None:
+            check()
         a, b = ia[pair], ib[pair]
         for k in range(int(np.flatnonzero(hit[:, pair]).max()) + 1):
             if run.active[0, k, a] and run.active[0, k, b]:
@@ -319,7 +355,7 @@ def _pair_moves(geom: Geometry, choice: IntArray, run: _Rollout) -> tuple[IntArr
 
 
 def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Callable[[], bool],
-            repair: bool, rng: np.random.Generator | None) -> _Best:
+            repair: bool, rng: np.random.Generator | None, check: Callable[[], None] | None = None) -> _Best:
     """Local search: move to the best of :func:`_neighbours` while that improves.
 
     While the plan is not conflict-free only the UAVs of its conflicting pairs move (with
@@ -328,54 +364,59 @@ def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Ca
     conflict are ranked by shortfall first, and also get :func:`_pair_moves` and, when
     nothing else improves, :func:`_clear_first_conflict`.  With ``rng`` (improved+'s beam
     search), a plan that no neighbour improves gets its UAVs re-planned one at a time
-    (:func:`_replan_one`).
+    (:func:`_replan_one`).  ``check`` (improved+'s deadline) is called between bounded pieces
+    of the work; when it raises ``DeadlinePassedError``, the best plan found so far is returned.
     """
-    for _ in range(params.local_search_rounds):
-        if (not best.conflict and best.objective <= 0.0) or out_of_time():
-            break
-        base = simulate(geom, best.choice[None])
-        movable = base.active[0, :-1].copy()  # (a move changes one UAV's delay only: a UAV on time stays put)
-        movable &= (_in_conflict(geom, base) if best.conflict else delays(geom, base.final)[0] > 0)[None, :]
-        window = geom.steps if best.conflict else params.local_search_window
-        neigh, first, who = _neighbours(geom, best.choice, movable, window)
-        if best.conflict and repair:
-            extra = _pair_moves(geom, best.choice, base)
-            neigh, first, who = (np.concatenate([a, b]) for a, b in zip((neigh, first, who), extra, strict=True))
-        cand = best
-        groups, group = np.unique(who, axis=0, return_inverse=True)
-        for g, uavs in enumerate(groups):
-            if out_of_time():
+    cand = best
+    try:
+        for _ in range(params.local_search_rounds):
+            if (not best.conflict and best.objective <= 0.0) or out_of_time():
                 break
-            mine = group.ravel() == g
-            # a conflict-free plan improves only by a delay: moves that shorten none are not even checked
-            below = None if cand.conflict else cand.objective - _IMPROVEMENT * max(1.0, cand.objective)
-            run = _rollout_from(geom, base, neigh[mine], first[mine], np.unique(uavs), below)
-            if run is not None:
-                group_best, _, _ = _best_of(geom, params, run, repair)
-                if group_best.beats(cand, repair):
-                    cand = group_best
-        if cand is best and rng is not None:
-            cand = _replan_one(geom, params, best, base, repair, rng, out_of_time)
-        if cand is best and repair and best.conflict:
-            cleared = _clear_first_conflict(geom, best.choice, base)
-            run = None if cleared is None else _rollout_from(geom, base, *cleared)
-            if run is not None:
-                group_best, _, _ = _best_of(geom, params, run, repair)
-                cand = group_best if group_best.beats(best, repair) else best
-        if cand is best:
-            break
-        best = cand
+            base = simulate(geom, best.choice[None])
+            movable = base.active[0, :-1].copy()  # (a move changes one UAV's delay only: a UAV on time stays put)
+            movable &= (_in_conflict(geom, base) if best.conflict else delays(geom, base.final)[0] > 0)[None, :]
+            window = geom.steps if best.conflict else params.local_search_window
+            neigh, first, who = _neighbours(geom, best.choice, movable, window, check)
+            if best.conflict and repair:
+                extra = _pair_moves(geom, best.choice, base, check)
+                neigh, first, who = (np.concatenate([a, b]) for a, b in zip((neigh, first, who), extra, strict=True))
+            cand = best
+            groups, group = np.unique(who, axis=0, return_inverse=True)
+            for g, uavs in enumerate(groups):
+                if out_of_time():
+                    break
+                mine = group.ravel() == g
+                # a conflict-free plan improves only by a delay: moves that shorten none are not even checked
+                below = None if cand.conflict else cand.objective - _IMPROVEMENT * max(1.0, cand.objective)
+                run = _rollout_from(geom, base, neigh[mine], first[mine], np.unique(uavs), below, check)
+                if run is not None:
+                    group_best, _, _ = _best_of(geom, params, run, repair, check)
+                    if group_best.beats(cand, repair):
+                        cand = group_best
+            if cand is best and rng is not None:
+                cand = _replan_one(geom, params, best, base, repair, rng, out_of_time, check)
+            if cand is best and repair and best.conflict:
+                cleared = _clear_first_conflict(geom, best.choice, base, check=check)
+                run = None if cleared is None else _rollout_from(geom, base, *cleared, check=check)
+                if run is not None:
+                    group_best, _, _ = _best_of(geom, params, run, repair, check)
+                    cand = group_best if group_best.beats(best, repair) else best
+            if cand is best:
+                break
+            best = cand
+    except DeadlinePassedError:
+        return cand  # the best so far: ``best``, or a neighbour already found to beat it
     return best
 
 
 def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArray, uavs: IntArray,
-                  objective_below: float | None = None) -> _Rollout | None:
+                  objective_below: float | None = None, check: Callable[[], None] | None = None) -> _Rollout | None:
     """Joint plans ``rows`` that differ from ``base`` (one row) only for ``uavs``, each from its step ``first``.
 
     Only ``uavs`` are flown, each row from its own first changed step, and only the pairs
     involving them are re-measured: everything else is the base's.  With ``objective_below``
     the rows whose objective is not below it are dropped before any separation is measured
-    (None when none is left).
+    (None when none is left).  ``check`` (a deadline) is called before each step's work.
     """
     order = np.argsort(first, kind="stable")
     rows, first = rows[order], first[order]
@@ -384,6 +425,8 @@ def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArra
         name: np.repeat(getattr(base, name), rows.shape[0], axis=0)
         for name in ("pos_m", "heading_rad", "active", "step_min_m", "vel_mps", "t_end_s")}
     for j in range(int(first[0]), geom.steps):
+        if check is not None:
+            check()
         m = int(np.searchsorted(first, j, side="right"))  # rows [0, m) have changed by step j
         state = State(out["pos_m"][:m, j][:, uavs], out["heading_rad"][:m, j][:, uavs], out["active"][:m, j][:, uavs])
         move = advance(sub, state, rows[:m, j][:, uavs])
@@ -401,6 +444,8 @@ def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArra
         out = {name: value[keep] for name, value in out.items()}
     cols = pair_columns(geom, uavs)
     for j in range(int(first[0]), geom.steps):
+        if check is not None:
+            check()
         m = int(np.searchsorted(first, j, side="right"))
         out["step_min_m"][:m, j, cols] = pair_min_distances(geom, out["pos_m"][:m, j], out["vel_mps"][:m, j],
                                                             out["t_end_s"][:m, j], out["active"][:m, j], j, cols)
@@ -408,7 +453,8 @@ def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArra
 
 
 def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solutions: int = 64,
-                          nodes: int = 20_000) -> tuple[IntArray, IntArray, IntArray] | None:
+                          nodes: int = 20_000,
+                          check: Callable[[], None] | None = None) -> tuple[IntArray, IntArray, IntArray] | None:
     """Joint plans that clear the first step in conflict, found exactly, as a constraint problem.
 
     At the first step ``k`` that loses separation, the UAVs near the conflict (within the
@@ -417,7 +463,8 @@ def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solu
     not near and of the intruders.  A backtracking search (fewest options first, the current
     manoeuvre first) collects up to ``solutions`` assignments within ``nodes`` expansions.
     Returns the joint plans, their first changed step and the UAVs they change, for
-    :func:`_rollout_from`, or None.
+    :func:`_rollout_from`, or None.  ``check`` (a deadline) is called at each round of arc
+    consistency and each node of the search.
     """
     sep, kk = geom.separation_m, geom.k
     ia, ib = geom.pair_a, geom.pair_b
@@ -459,6 +506,8 @@ def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solu
         p0[:, None, :, None] - p0[None, :, None, :], v[:, None, :, None] - v[None, :, None, :],
         np.minimum(t[:, None, :, None], t[None, :, None, :])) > sep, dtype=bool)  # (s, s, K, K)
     for _ in range(group.size * kk):  # arc consistency: drop manoeuvres that another UAV cannot live with
+        if check is not None:
+            check()
         supported: BoolArray = np.asarray((compat & unary[None, :, None, :]).any(axis=-1), dtype=bool)  # (s, s, K)
         supported[np.arange(group.size), np.arange(group.size)] = True  # u's c has a partner among w's
         kept = unary & supported.all(axis=1)
@@ -479,6 +528,8 @@ def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solu
         u = min(options, key=lambda w: int(options[w].sum()))
         current = int(choice[k, group[u]])
         for c in sorted(np.flatnonzero(options[u]), key=lambda c: c != current):
+            if check is not None:
+                check()
             budget[0] -= 1
             rest = {w: o & compat[u, w, c] for w, o in options.items() if w != u}
             if all(o.any() for o in rest.values()):
@@ -503,7 +554,8 @@ def _in_conflict(geom: Geometry, run: _Rollout) -> BoolArray:
 
 
 def _replan_one(geom: Geometry, params: ResolverParams, best: _Best, base: _Rollout, repair: bool,
-                rng: np.random.Generator, out_of_time: Callable[[], bool]) -> _Best:
+                rng: np.random.Generator, out_of_time: Callable[[], bool],
+                check: Callable[[], None] | None = None) -> _Best:
     """The first improvement from re-planning one UAV by beam search against the others as they are.
 
     Candidates: the UAVs in conflict (while there is one), else those with a delay, largest
@@ -514,7 +566,7 @@ def _replan_one(geom: Geometry, params: ResolverParams, best: _Best, base: _Roll
     for uav in np.flatnonzero(candidates)[np.argsort(-d[candidates], kind="stable")]:
         if out_of_time():
             break
-        choice = replan(geom, best.choice, int(uav), params.beam_width, rng)
+        choice = replan(geom, best.choice, int(uav), params.beam_width, rng, check)
         if choice is not None:
             cand, _, _ = _best_of(geom, params, simulate(geom, choice[None]), repair)
             if cand.beats(best, repair):
@@ -554,9 +606,17 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
 
     cut = [False]  # whether the deadline ran out anywhere (warm start, polish, iterations): not reproducible
     cut_work = [False]  # whether the work budget ran out anywhere (reproducible: it counts, it does not time)
+    # improved+ is punctual: its long phases check the deadline (less a reserve for the plan) between bounded
+    # pieces of work (gcs.resolver.deadline); basic and improved check it as the seed's colony does
+    timer = (Deadline(now_s, t_start, deadline_s) if variant.local_search and deadline_s is not None
+             and now_s is not None else None)
+    check = None if timer is None else timer.check
+    late = None if timer is None else timer.due
 
     def out_of_time() -> bool:
-        if deadline_s is not None and now_s is not None and now_s() - t_start >= deadline_s:
+        if timer is not None:
+            cut[0] = timer.due()
+        elif deadline_s is not None and now_s is not None and now_s() - t_start >= deadline_s:
             cut[0] = True
         if meter.spent():
             cut_work[0] = True
@@ -566,14 +626,20 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
     repair = variant.repair_first
     beam_rng = np.random.default_rng([seed, 1]) if variant.beam_search and params.beam_width else None
     if beam_rng is not None:
-        warm = sequential_plans(geom, params.beam_width, beam_rng, out_of_time, params.warm_starts)
+        warm = sequential_plans(geom, params.beam_width, beam_rng, out_of_time, params.warm_starts, check)
         if warm:
             best, _, _ = _best_of(geom, params, simulate(geom, np.stack(warm)), repair)
     history: list[float] = []
     stale, polished, reason = 0, False, "iterations"
     stalled, mark = 0, np.inf  # iterations in conflict since the shortfall last fell by 1 %, and its value then
     for iteration in range(params.iterations):
-        rollout = _construct(geom, params, variant, tau, batches, rng)
+        # with a plan in hand, a late iteration is abandoned; without one, it is finished cheaply (no redraws),
+        # and when it is late from the start, it is a single joint plan: the best effort that time allows
+        rows = 1 if best is None and late is not None and late() else batches
+        try:
+            rollout = _construct(geom, params, variant, tau, rows, rng, late, abandon=best is not None)
+        except DeadlinePassedError:
+            break
         cand, order, score = _best_of(geom, params, rollout, repair)
         if cand.beats(best, repair):
             best, stale, polished = cand, 0, False
@@ -583,14 +649,14 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
         last = iteration == params.iterations - 1
         idle = stalled if best.conflict else stale  # in conflict, only a 1 % smaller shortfall is progress
         if variant.local_search and not polished and (idle >= params.polish_after or last):
-            better = _polish(geom, params, best, out_of_time, repair, beam_rng)
+            better = _polish(geom, params, best, out_of_time, repair, beam_rng, check)
             polished = better is best  # a plan that improved may improve again once it stands
             if not polished:
                 best, stale = better, 0
         elif variant.local_search and best.conflict and idle and (idle % params.polish_after == 0 or last):
             # stuck in conflict: polish this iteration's best instead (the colony explores elsewhere),
             # and restart the colony when it has stood still for long
-            better = _polish(geom, params, cand, out_of_time, repair, beam_rng)
+            better = _polish(geom, params, cand, out_of_time, repair, beam_rng, check)
             if better.beats(best, repair):
                 best, stale, polished = better, 0, False
             elif idle % (3 * params.polish_after) == 0:
@@ -611,7 +677,7 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
             continue
         break
     assert best is not None
-    if cut[0]:
+    if cut[0] or (timer is not None and timer.passed):
         reason = "deadline"  # even if it then stopped for another reason: a part of the search was cut short
     elif cut_work[0]:
         reason = "budget"  # likewise, by the work budget

@@ -272,7 +272,8 @@ class Resolver(Protocol):
     (monotonic seconds; the caller injects e.g. ``time.perf_counter``); ``work_evals`` a
     budget of separation evaluations (:mod:`gcs.resolver.work`: counted, so reproducible).
     With a budget the resolver returns the best plan found when it runs out (at least one
-    iteration runs), with ``stop_reason`` "deadline" or "budget".
+    iteration runs, except in ``improved+`` once its deadline has passed with a plan in hand), with
+    ``stop_reason`` "deadline" or "budget".
     """
 
     def solve(self, problem: Problem, *, seed: int, deadline_s: float | None = None,

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gcs.resolver.deadline import DeadlinePassedError
 from gcs.resolver.kinematics import Geometry, State, advance
 from gcs.resolver.model import ComplexArray, FloatArray, IntArray
 from gcs.resolver.separation import piece_min_distances, segment_min_distance
@@ -84,10 +85,12 @@ def _obstacles(geom: Geometry,
             None if t_from is None else np.concatenate(t_from, axis=1))
 
 
-def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.random.Generator) -> _Route | None:
+def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.random.Generator,
+             check: Callable[[], None] | None = None) -> _Route | None:
     """A conflict-free route for UAV ``uav`` among the intruders and ``routes``, or None.
 
-    After an arrival its segments have ``t_end`` 0 (gone from the airspace).
+    After an arrival its segments have ``t_end`` 0 (gone from the airspace).  ``check`` (improved+'s
+    deadline, :mod:`gcs.resolver.deadline`) is called before each step: it may raise ``DeadlinePassedError``.
     """
     obs_pos, obs_vel, obs_t, obs_from = _obstacles(geom, routes)
     goal, k_count = geom.goal_m[uav], geom.k
@@ -100,6 +103,8 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
     history: list[_Layer] = []
     arrived = False
     for k in range(geom.steps):
+        if check is not None:
+            check()
         to_goal = goal - pos[:, None]  # (B, 1)
         dist = np.abs(to_goal)
         capture = dist <= reach  # (B, K)
@@ -157,14 +162,14 @@ def _backtrack(geom: Geometry, history: list[_Layer], end: int, delay: float) ->
 
 
 def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Generator,
-                 out_of_time: Callable[[], bool]) -> IntArray | None:
+                 out_of_time: Callable[[], bool], check: Callable[[], None] | None) -> IntArray | None:
     """Plan the UAVs in ``order``; a UAV that finds no route moves to the front (at most ``n + 2`` orders)."""
     for _ in range(geom.n + 2):
         routes: list[_Route] = []
         for i in order:
             if out_of_time():
                 return None
-            route = plan_one(geom, i, routes, beam, rng)
+            route = plan_one(geom, i, routes, beam, rng, check)
             if route is None:
                 order = [i] + [j for j in order if j != i]
                 break
@@ -178,18 +183,22 @@ def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Gen
 
 
 def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of_time: Callable[[], bool],
-                     starts: int = 1) -> list[IntArray]:
+                     starts: int = 1, check: Callable[[], None] | None = None) -> list[IntArray]:
     """Joint choices (steps, n) by prioritised planning from up to ``starts`` first orders (see the module).
 
     The orders are: highest priority first, and among equal priorities the given order,
-    then the shortest trip first, then the longest first.
+    then the shortest trip first, then the longest first.  When ``check`` raises
+    ``DeadlinePassedError`` (checked at every step of every beam search), the plans found so far.
     """
     trip = np.abs(geom.goal_m - geom.start_m)
     keys = [np.arange(geom.n), trip, -trip]
     found: list[IntArray] = []
     for key in keys[:starts]:
         order = [int(i) for i in np.lexsort((np.arange(geom.n), key, -geom.weight))]
-        choice = _prioritised(geom, order, beam, rng, out_of_time)
+        try:
+            choice = _prioritised(geom, order, beam, rng, out_of_time, check)
+        except DeadlinePassedError:
+            break
         if choice is not None:
             found.append(choice)
     return found
@@ -209,10 +218,14 @@ def routes_of(geom: Geometry, choice: IntArray) -> list[_Route]:
     return [_Route(choice[:, i], p[:, i], v[:, i], t[:, i], 0.0) for i in range(geom.n)]
 
 
-def replan(geom: Geometry, choice: IntArray, uav: int, beam: int, rng: np.random.Generator) -> IntArray | None:
-    """The joint choice with UAV ``uav`` re-planned by beam search against all the others as they are, or None."""
+def replan(geom: Geometry, choice: IntArray, uav: int, beam: int, rng: np.random.Generator,
+           check: Callable[[], None] | None = None) -> IntArray | None:
+    """The joint choice with UAV ``uav`` re-planned by beam search against all the others as they are, or None.
+
+    ``check`` as for :func:`plan_one` (``DeadlinePassedError`` propagates).
+    """
     routes = routes_of(geom, choice)
-    route = plan_one(geom, uav, routes[:uav] + routes[uav + 1:], beam, rng)
+    route = plan_one(geom, uav, routes[:uav] + routes[uav + 1:], beam, rng, check)
     if route is None:
         return None
     out = choice.copy()

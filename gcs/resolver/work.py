@@ -49,3 +49,9 @@ def charge(evals: int) -> None:
     meter = _ACTIVE.get()
     if meter is not None:
         meter.evals += evals
+
+
+def counted() -> int:
+    """The separation evaluations counted so far by the meter counting now (0 without one)."""
+    meter = _ACTIVE.get()
+    return 0 if meter is None else meter.evals
