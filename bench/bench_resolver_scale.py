@@ -15,6 +15,11 @@ The benchmark runs ``basic``, ``improved`` and ``improved+`` with ``deadline_s =
 (``time.perf_counter``) at seeds 0..N-1, re-checks every plan with the referee, and reports per
 case: conflict-free runs, total delay against the reference's, wall-clock runtime (median, max).
 ``--write`` replaces the ``## Resolver at scale`` section of ``docs/benchmarks.md``.
+
+To measure another commit's resolver from this tree (the baseline of 2026-12-21 was taken so)::
+
+    git archive <commit> gcs | tar -x -C /tmp/gcs_at && PYTHONPATH=/tmp/gcs_at python bench/bench_resolver_scale.py \
+        --resolver-note "gcs/resolver of <commit>"
 """
 
 from __future__ import annotations
