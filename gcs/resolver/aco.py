@@ -329,29 +329,37 @@ def _neighbours(geom: Geometry, choice: IntArray, movable: BoolArray, window: in
 
 
 def _pair_moves(geom: Geometry, choice: IntArray, run: _Rollout,
-                check: Callable[[], None] | None = None) -> tuple[IntArray, IntArray, IntArray]:
-    """Joint plans where both UAVs of a pair in conflict change manoeuvre at one step (any of K x K).
+                check: Callable[[], None] | None = None) -> list[tuple[int, int, list[int]]]:
+    """Where both UAVs of a pair in conflict change manoeuvre at one step (any of K x K): which pairs, which steps.
 
     For every UAV-UAV pair of row 0 of ``run`` that loses separation, at every step up to its
-    last conflicting one where both still fly.  Returns (N, steps, n), each one's step and its two UAVs.
+    last conflicting one where both still fly.  Returns (a, b, steps) per pair (a < b, in order);
+    :func:`_pair_rows` builds a pair's joint plans when the local search comes to it (built all
+    at once, they would be pairs x steps x K^2 copies of the plan).
     """
-    ia, ib, kk = geom.pair_a, geom.pair_b, geom.k
+    ia, ib = geom.pair_a, geom.pair_b
     hit = run.step_min_m[0, :, :ia.size] <= geom.separation_m  # (steps, UAV pairs)
-    a_new, b_new = (g.ravel() for g in np.meshgrid(np.arange(kk), np.arange(kk), indexing="ij"))
-    plans, steps = [np.empty((0, *choice.shape), dtype=choice.dtype)], [np.empty(0, dtype=np.int64)]
-    who = [np.empty((0, 2), dtype=np.int64)]
+    out = []
     for pair in np.flatnonzero(hit.any(axis=0)):
         if check is not None:
             check()
-        a, b = ia[pair], ib[pair]
-        for k in range(int(np.flatnonzero(hit[:, pair]).max()) + 1):
-            if run.active[0, k, a] and run.active[0, k, b]:
-                neigh = np.repeat(choice[None], kk * kk, axis=0)
-                neigh[:, k, a], neigh[:, k, b] = a_new, b_new
-                plans.append(neigh)
-                steps.append(np.full(kk * kk, k))
-                who.append(np.tile([a, b], (kk * kk, 1)))
-    return np.concatenate(plans), np.concatenate(steps), np.concatenate(who)
+        a, b = int(ia[pair]), int(ib[pair])
+        ks = [k for k in range(int(np.flatnonzero(hit[:, pair]).max()) + 1)
+              if run.active[0, k, a] and run.active[0, k, b]]
+        if ks:
+            out.append((a, b, ks))
+    return out
+
+
+def _pair_rows(geom: Geometry, choice: IntArray, a: int, b: int, ks: list[int]) -> tuple[IntArray, IntArray]:
+    """The joint plans of :func:`_pair_moves` for pair (a, b) at steps ``ks``: (N, steps, n) and each one's step."""
+    kk = geom.k
+    a_new, b_new = (g.ravel() for g in np.meshgrid(np.arange(kk), np.arange(kk), indexing="ij"))
+    neigh = np.repeat(choice[None], kk * kk * len(ks), axis=0)
+    for j, k in enumerate(ks):
+        block = slice(j * kk * kk, (j + 1) * kk * kk)
+        neigh[block, k, a], neigh[block, k, b] = a_new, b_new
+    return neigh, np.repeat(np.array(ks, dtype=np.int64), kk * kk)
 
 
 def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Callable[[], bool],
@@ -377,18 +385,24 @@ def _polish(geom: Geometry, params: ResolverParams, best: _Best, out_of_time: Ca
             movable &= (_in_conflict(geom, base) if best.conflict else delays(geom, base.final)[0] > 0)[None, :]
             window = geom.steps if best.conflict else params.local_search_window
             neigh, first, who = _neighbours(geom, best.choice, movable, window, check)
-            if best.conflict and repair:
-                extra = _pair_moves(geom, best.choice, base, check)
-                neigh, first, who = (np.concatenate([a, b]) for a, b in zip((neigh, first, who), extra, strict=True))
+            pairs = _pair_moves(geom, best.choice, base, check) if best.conflict and repair else []
             cand = best
             groups, group = np.unique(who, axis=0, return_inverse=True)
-            for g, uavs in enumerate(groups):
+            # the move groups in order of their UAVs: one UAV's moves (i, i), a pair's (a, b) built when reached
+            keys = sorted([(int(u[0]), int(u[1]), g) for g, u in enumerate(groups)]
+                          + [(a, b, -1 - j) for j, (a, b, _) in enumerate(pairs)])
+            for a, b, g in keys:
                 if out_of_time():
                     break
-                mine = group.ravel() == g
+                if g >= 0:
+                    mine = group.ravel() == g
+                    rows, firsts, uavs = neigh[mine], first[mine], groups[g]
+                else:
+                    rows, firsts = _pair_rows(geom, best.choice, a, b, pairs[-1 - g][2])
+                    uavs = np.array([a, b], dtype=np.int64)
                 # a conflict-free plan improves only by a delay: moves that shorten none are not even checked
                 below = None if cand.conflict else cand.objective - _IMPROVEMENT * max(1.0, cand.objective)
-                run = _rollout_from(geom, base, neigh[mine], first[mine], np.unique(uavs), below, check)
+                run = _rollout_from(geom, base, rows, firsts, np.unique(uavs), below, check)
                 if run is not None:
                     group_best, _, _ = _best_of(geom, params, run, repair, check)
                     if group_best.beats(cand, repair):
@@ -423,7 +437,7 @@ def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArra
     sub = geom.subset(uavs)
     out: dict[str, npt.NDArray[Any]] = {
         name: np.repeat(getattr(base, name), rows.shape[0], axis=0)
-        for name in ("pos_m", "heading_rad", "active", "step_min_m", "vel_mps", "t_end_s")}
+        for name in ("pos_m", "heading_rad", "active", "vel_mps", "t_end_s")}
     for j in range(int(first[0]), geom.steps):
         if check is not None:
             check()
@@ -442,6 +456,7 @@ def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArra
             return None
         rows, first = rows[keep], first[keep]
         out = {name: value[keep] for name, value in out.items()}
+    out["step_min_m"] = _repeat_rows(base.step_min_m, rows.shape[0], check)  # the big one: (R, steps, pairs)
     cols = pair_columns(geom, uavs)
     for j in range(int(first[0]), geom.steps):
         if check is not None:
@@ -450,6 +465,18 @@ def _rollout_from(geom: Geometry, base: _Rollout, rows: IntArray, first: IntArra
         out["step_min_m"][:m, j, cols] = pair_min_distances(geom, out["pos_m"][:m, j], out["vel_mps"][:m, j],
                                                             out["t_end_s"][:m, j], out["active"][:m, j], j, cols)
     return _Rollout(rows, **out)
+
+
+def _repeat_rows(one: npt.NDArray[Any], count: int, check: Callable[[], None] | None) -> npt.NDArray[Any]:
+    """``one`` (1, ...) repeated ``count`` times on axis 0; with ``check``, copied :data:`_SCORE_ROWS` rows at a
+    time with a check in between (the same array)."""
+    if check is None:
+        return np.repeat(one, count, axis=0)
+    out = np.empty((count, *one.shape[1:]), dtype=one.dtype)
+    for i in range(0, count, _SCORE_ROWS):
+        check()
+        out[i:i + _SCORE_ROWS] = one
+    return out
 
 
 def _clear_first_conflict(geom: Geometry, choice: IntArray, base: _Rollout, solutions: int = 64,
