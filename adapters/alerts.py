@@ -82,7 +82,11 @@ def parse_event(payload: bytes, encoding: str | None = None) -> dict[str, Any]:
     ``encoding`` is the sample's Zenoh encoding: one naming a gcs schema (``;gcs/N``) other
     than ours is refused; one naming none (plain JSON, bytes) is read as schema 1.
     """
-    obj = _json_object(payload, encoding, "")
+    return check_event(_json_object(payload, encoding, ""))
+
+
+def check_event(obj: dict[str, Any]) -> dict[str, Any]:
+    """``obj`` if it is a gcs event object (its kind's fields, with their types); :class:`BadPayloadError` otherwise."""
     kind = obj.get("event")
     if not isinstance(kind, str) or kind not in _FIELDS:
         raise BadPayloadError(f"unknown event {kind!r}")

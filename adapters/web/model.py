@@ -61,6 +61,7 @@ class ViewModel:
         self._cluster: tuple[str, ...] = ()
         self._cluster_plan: dict[str, Any] | None = None
         self._series: dict[tuple[str, str], tuple[list[float], list[float]]] = {}
+        self._planned: list[dict[str, Any]] = []  # the cluster plan's pairwise distances (made once per plan)
 
     # -- input ------------------------------------------------------------------------------
     def on_event(self, d: Mapping[str, Any]) -> None:
@@ -80,6 +81,7 @@ class ViewModel:
             if cluster != self._cluster:
                 self._cluster, self._series = cluster, {}
             self._cluster_plan = dict(d)
+            self._planned = _planned_distances(d)
 
     def on_track(self, d: Mapping[str, Any]) -> None:
         tid = d["track"]
@@ -167,7 +169,7 @@ class ViewModel:
             start = float(p.get("start") or p["time"])
             step_s = float(p["step_s"])
             current = None if t < start else min(steps, int((t - start) // step_s))
-            out.append({"id": p.get("plan_id") or "+".join(p["cluster"]), "cluster": list(p["cluster"]),
+            out.append({"id": _plan_id(p), "cluster": list(p["cluster"]),
                         "reason": p.get("reason"), "feasible": p.get("feasible"), "start": start,
                         "step_s": step_s, "steps": steps, "current_step": current,
                         "uavs": [{"id": u["id"], "path_m": u["path_m"]} for u in p.get("uavs", ())]})
@@ -191,7 +193,7 @@ class ViewModel:
         plan = self._cluster_plan
         if plan is None:
             return None
-        members = [m for m in self._cluster]
+        members = list(self._cluster)
         t0 = float(plan["time"])
         for i, a in enumerate(members):
             for b in members[i + 1:]:
@@ -202,28 +204,11 @@ class ViewModel:
                 if not ts or t - t0 > ts[-1]:
                     ts.append(_r(t - t0, 2))
                     ds.append(_r(math.hypot(sa["east_m"] - sb["east_m"], sa["north_m"] - sb["north_m"])))
-        paths = {u["id"]: u["path_m"] for u in plan.get("uavs", ())}
-        start, step_s = float(plan.get("start") or t0), float(plan["step_s"])
-        planned = []
-        for i, a in enumerate(members):
-            for b in members[i + 1:]:
-                if a not in paths or b not in paths:
-                    continue
-                pts_t, pts_d = [], []
-                pa, pb = paths[a], paths[b]
-                for j in range(min(len(pa), len(pb)) - 1):
-                    for k in range(PLANNED_SUBSTEPS + (j == min(len(pa), len(pb)) - 2)):
-                        f = k / PLANNED_SUBSTEPS
-                        dx = (pa[j][0] + (pa[j + 1][0] - pa[j][0]) * f) - (pb[j][0] + (pb[j + 1][0] - pb[j][0]) * f)
-                        dy = (pa[j][1] + (pa[j + 1][1] - pa[j][1]) * f) - (pb[j][1] + (pb[j + 1][1] - pb[j][1]) * f)
-                        pts_t.append(_r(start - t0 + (j + f) * step_s, 2))
-                        pts_d.append(_r(math.hypot(dx, dy)))
-                planned.append({"a": a, "b": b, "t_s": pts_t, "d_m": pts_d})
-        active = any(p["id"] == (plan.get("plan_id") or "+".join(plan["cluster"])) for p in plans)
+        active = any(p["id"] == _plan_id(plan) for p in plans)
         return {"cluster": members, "plan": plan.get("plan_id"), "active": active, "t0": t0,
                 "separation_m": self.info.get("plan_separation_m"), "alert_m": self.info.get("horizontal_separation_m"),
                 "series": [{"a": a, "b": b, "t_s": ts, "d_m": ds} for (a, b), (ts, ds) in sorted(self._series.items())],
-                "planned": planned}
+                "planned": self._planned}
 
 
 def _at(s: Mapping[str, Any] | None, t: float) -> list[float] | None:
@@ -232,3 +217,33 @@ def _at(s: Mapping[str, Any] | None, t: float) -> list[float] | None:
         return None
     dt = t - float(s["time"])
     return [_r(s["east_m"] + s["vel_east_mps"] * dt), _r(s["north_m"] + s["vel_north_mps"] * dt)]
+
+
+def _plan_id(p: Mapping[str, Any]) -> str:
+    return str(p.get("plan_id") or "+".join(p["cluster"]))
+
+
+def _planned_distances(plan: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Each pair's planned distance, :data:`PLANNED_SUBSTEPS` points a step (the plan's motion is linear
+    within a step), times in seconds from the plan's ``time``."""
+    members = list(plan["cluster"])
+    paths = {u["id"]: u["path_m"] for u in plan.get("uavs", ())}
+    t0 = float(plan["time"])
+    start, step_s = float(plan.get("start") or t0), float(plan["step_s"])
+    planned = []
+    for i, a in enumerate(members):
+        for b in members[i + 1:]:
+            if a not in paths or b not in paths:
+                continue
+            pts_t, pts_d = [], []
+            pa, pb = paths[a], paths[b]
+            n = min(len(pa), len(pb))
+            for j in range(n - 1):
+                for k in range(PLANNED_SUBSTEPS + (j == n - 2)):
+                    f = k / PLANNED_SUBSTEPS
+                    dx = (pa[j][0] + (pa[j + 1][0] - pa[j][0]) * f) - (pb[j][0] + (pb[j + 1][0] - pb[j][0]) * f)
+                    dy = (pa[j][1] + (pa[j + 1][1] - pa[j][1]) * f) - (pb[j][1] + (pb[j + 1][1] - pb[j][1]) * f)
+                    pts_t.append(_r(start - t0 + (j + f) * step_s, 2))
+                    pts_d.append(_r(math.hypot(dx, dy)))
+            planned.append({"a": a, "b": b, "t_s": pts_t, "d_m": pts_d})
+    return planned

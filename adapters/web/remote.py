@@ -13,7 +13,6 @@ reconnects by itself across router restarts, and is closed in ``finally``.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
@@ -23,10 +22,10 @@ from typing import Any
 
 import zenoh
 
-from adapters.alerts import BAD_PAYLOAD, BadPayloadError, parse_event
+from adapters.alerts import BAD_PAYLOAD, BadPayloadError, check_event, parse_event
 from adapters.web.model import ViewModel
 from adapters.web.server import ViewServer
-from adapters.zenoh_session import ENCODING, open_session
+from adapters.zenoh_session import open_session
 from adapters.zenoh_sub import BadSampleError, parse_payload, parse_track
 from gcs.config import ZenohConfig
 from gcs.counters import Counters
@@ -179,10 +178,10 @@ class ZenohViewFeed:
         if t is None:
             return  # the station has not run a cycle yet
         m = self.model
-        for d in snap.get("conflicts", []):
-            m.on_event(parse_event(_json_bytes(d), ENCODING))
-        for d in snap.get("plans", []):
-            m.on_event(parse_event(_json_bytes(d), ENCODING))
+        for d in [*snap.get("conflicts", []), *snap.get("plans", [])]:
+            if not isinstance(d, dict):
+                raise BadPayloadError(f"a {type(d).__name__} among the snapshot's conflicts or plans")
+            m.on_event(check_event(d))
         for d in snap.get("tracks", []):
             tid = d.get("track") if isinstance(d, dict) else None
             if isinstance(tid, str) and parse_track(self.station, f"{self.prefix}/tracks/{tid}", tid, d,
@@ -259,10 +258,6 @@ class ZenohViewFeed:
             self._bad(key, str(exc))
         except (KeyError, TypeError, ValueError) as exc:
             self._bad(key, f"not a gcs object: {exc}")
-
-
-def _json_bytes(d: Any) -> bytes:
-    return json.dumps(d).encode()
 
 
 def discover_station(cfg: ZenohConfig, timeout_s: float = 3.0) -> list[str]:

@@ -199,8 +199,7 @@ class ViewServer:
         if request.method not in ("GET", "HEAD"):
             raise web.HTTPMethodNotAllowed(request.method, ["GET", "HEAD"], text="the view is read-only\n")
         if self.loopback:
-            host = (request.host or "").rsplit(":", 1)[0] if not (request.host or "").startswith("[") else \
-                (request.host or "")[1:].split("]", 1)[0]
+            host = (request.url.host or "").strip("[]")  # from the Host header, without its port
             if host not in _LOOPBACK_NAMES and host != self.host:
                 self.counters.problem("view_refused", f"view: refused a request for Host {request.host!r} "
                                       "(a loopback view answers loopback names only)")
