@@ -377,7 +377,8 @@ def test_replay_view_frames_match_the_json_events(seed4_view: tuple[int, list[di
         latest = [e for e in events if e["event"] == "plan" and e["time"] <= t]
         if latest and open_at(events, t):
             assert tuple(latest[-1]["cluster"]) in planned
-        assert len(f["tracks"]) == (4 if t >= events[3]["time"] else len(f["tracks"]))
+        if t >= events[3]["time"]:  # all four reported
+            assert sorted(x["id"] for x in f["tracks"]) == ["sys:1", "sys:2", "sys:3", "sys:4"]
         checked += 1
     assert checked > 100
 
