@@ -237,11 +237,14 @@ _CIRCLE, _BOX = _circle(12), _box(12, 3, 0)
 @pytest.mark.parametrize("case, beam, phase, call", [
     (_CIRCLE, 0, "_rollout_from", 3), (_CIRCLE, 0, "_rollout_from", 400), (_BOX, 0, "_rollout_from", 30),
     (_BOX, 200, "plan_one", 5), (_BOX, 0, "_clear_first_conflict", 2), (_BOX, 0, "_pair_moves", 5),
-    (_BOX, 0, "_construct", 4)], ids=["circle-local-3", "circle-local-400", "box-local-30", "box-warm-5",
-                                      "box-clear-2", "box-pairs-5", "box-colony-4"])
+    (_BOX, 0, "_construct", 4), (_circle(16), 200, "plan_many", 60)],
+    ids=["circle-local-3", "circle-local-400", "box-local-30", "box-warm-5", "box-clear-2", "box-pairs-5",
+         "box-colony-4", "circle16-lns-60"])
 def test_cut_inside_a_phase_keeps_the_best_feasible_plan(case: Problem, beam: int, phase: str, call: int) -> None:
     """The deadline passes inside a phase: the best plan so far comes back (feasible if one was), at once."""
-    problem = replace(case, params=replace(case.params, patience=0, polish_after=2, iterations=12, beam_width=beam))
+    # (the large-neighbourhood search only where it is the phase cut: elsewhere it would end the solve early)
+    problem = replace(case, params=replace(case.params, patience=0, polish_after=2, iterations=12, beam_width=beam,
+                                           lns_tries=400 if phase == "plan_many" else 0))
     clock = _SwitchClock()
     feasible: list[float] = []  # the objective of every conflict-free plan the solve ranked best of a batch
     original = aco._best_of
@@ -252,7 +255,7 @@ def test_cut_inside_a_phase_keeps_the_best_feasible_plan(case: Problem, beam: in
             feasible.append(out[0].objective)
         return out
 
-    module = sequential if phase == "plan_one" else aco
+    module = sequential if phase in ("plan_one", "plan_many") else aco
     aco._best_of = best_of
     try:
         with _wrapped(module, phase, lambda k: clock.jump() if k == call else None) as calls:

@@ -155,8 +155,9 @@ class _TickClock:
 def test_deadline_returns_a_valid_plan_early(algorithm: str) -> None:
     problem = _table1()
     params = replace(problem.params, patience=0)  # never stop on convergence: only the deadline can
-    # (without the warm start, which alone solves Table 1 with zero delay and stops improved+ at once)
-    full = make_resolver(algorithm, replace(params, iterations=8, beam_width=0)).solve(problem, seed=0)
+    # (without the warm start, which alone solves Table 1 with zero delay and stops improved+ at once, nor
+    # the large-neighbourhood search, which does the same from the colony's first conflict-free plan)
+    full = make_resolver(algorithm, replace(params, iterations=8, beam_width=0, lns_tries=0)).solve(problem, seed=0)
     plan = make_resolver(algorithm, params).solve(problem, seed=0, deadline_s=0.5, now_s=_TickClock())
     assert full.iterations_run == 8
     # the clock reads 1 s more each time: the budget is spent after the first iteration

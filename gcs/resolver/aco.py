@@ -52,6 +52,7 @@ import numpy.typing as npt
 
 from gcs.resolver.deadline import Deadline, DeadlinePassedError
 from gcs.resolver.kinematics import Geometry, Move, State, advance, candidate_positions, delays, to_xy
+from gcs.resolver.lns import improve
 from gcs.resolver.model import (
     BoolArray,
     ComplexArray,
@@ -75,7 +76,9 @@ from gcs.resolver.work import WorkMeter
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
 _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
 _STALL_GAIN = 0.99  # in conflict, the shortfall must fall by 1 % to count as progress (stop when stalled)
-_SCORE_ROWS = 64  # with a deadline, rows are scored this many at a time, the deadline checked in between
+_WARM_SHARE = 0.3  # under a deadline, another warm-start order only while the warm start has used less than this
+_SCORE_ROWS = 64
+_REDRAW_ROWS = 4  # with a deadline, a step's redraws are made for this many rows at a time  # with a deadline, rows are scored this many at a time, the deadline checked in between
 
 
 @dataclass(frozen=True)
@@ -190,10 +193,11 @@ def _first_distinct(cands: IntArray) -> BoolArray:
 
 
 def _redraw(geom: Geometry, params: ResolverParams, state: State, weights: FloatArray, choice: IntArray,
-            rows: IntArray, step: int, rng: np.random.Generator) -> IntArray:
-    """Step 3: new joint choices for the conflicting batches ``rows``; returns the choice to keep per row."""
+            rows: IntArray, step: int, u: FloatArray) -> IntArray:
+    """Step 3: new joint choices for the conflicting batches ``rows``, drawn with the uniforms ``u``
+    (r, redraws, n); returns the choice to keep per row."""
     r, n = rows.size, geom.n
-    fresh = _sample(np.repeat(weights[rows][:, None], params.redraws, axis=1), rng.random((r, params.redraws, n)))
+    fresh = _sample(np.repeat(weights[rows][:, None], params.redraws, axis=1), u)
     cands = np.concatenate([choice[rows][:, None], fresh], axis=1)  # (r, B + 1, n), the failed draw first
     b = cands.shape[1]
     move = advance(geom, state.take(np.repeat(rows, b)), cands.reshape(-1, n))
@@ -209,7 +213,7 @@ def _construct(geom: Geometry, params: ResolverParams, variant: Variant, tau: Fl
                rng: np.random.Generator, late: Callable[[], bool] | None = None, abandon: bool = False) -> _Rollout:
     """One iteration's colony: ``batches`` joint plans built step by step (Steps 2-3).
 
-    ``late`` (improved+'s deadline) is asked before each step.  Once it says yes, the iteration
+    ``late`` (improved+'s deadline) is asked before each step and before its redraws.  Once it says yes, the iteration
     is abandoned (``DeadlinePassedError``) with ``abandon``, else finished without redraws (cheap: the
     solve's only plan may be this one).
     """
@@ -229,8 +233,16 @@ def _construct(geom: Geometry, params: ResolverParams, variant: Variant, tau: Fl
         move = advance(geom, state, choice)
         d = move_min_distances(geom, move, k)
         bad = np.flatnonzero((d <= geom.separation_m).any(axis=1))
-        if bad.size and redraws:
-            choice[bad] = _redraw(geom, params, state, weights, choice, bad, k, rng)
+        if bad.size and redraws:  # a step's big work: with a deadline, a few rows at a time, checked between
+            u = rng.random((bad.size, params.redraws, geom.n))  # drawn at once: the same plans however it is cut
+            chunk = bad.size if late is None else _REDRAW_ROWS
+            for c in range(0, bad.size, chunk):
+                if late is not None and late():
+                    if abandon:
+                        raise DeadlinePassedError
+                    break
+                rows = bad[c:c + chunk]
+                choice[rows] = _redraw(geom, params, state, weights, choice, rows, k, u[c:c + chunk])
             move = advance(geom, state, choice)
             d = move_min_distances(geom, move, k)
         choices.append(choice)
@@ -601,6 +613,16 @@ def _replan_one(geom: Geometry, params: ResolverParams, best: _Best, base: _Roll
     return best
 
 
+def _large_neighbourhood(geom: Geometry, params: ResolverParams, best: _Best, rng: np.random.Generator,
+                         out_of_time: Callable[[], bool], check: Callable[[], None] | None, repair: bool) -> _Best:
+    """The large-neighbourhood search (:mod:`gcs.resolver.lns`) on the conflict-free ``best``, its result re-checked."""
+    choice, _ = improve(geom, params, best.choice, rng, out_of_time, check)
+    if np.array_equal(choice, best.choice):
+        return best
+    cand, _, _ = _best_of(geom, params, simulate(geom, choice[None]), repair)
+    return cand if cand.beats(best, repair) else best
+
+
 def _tau_update(geom: Geometry, params: ResolverParams, variant: Variant, tau: FloatArray, rollout: _Rollout,
                 order: IntArray, score: FloatArray) -> FloatArray:
     """Evaporate and deposit (Eq. 12 + 16, or Eq. 17-18 for the ranked variants)."""
@@ -653,9 +675,25 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
     repair = variant.repair_first
     beam_rng = np.random.default_rng([seed, 1]) if variant.beam_search and params.beam_width else None
     if beam_rng is not None:
-        warm = sequential_plans(geom, params.beam_width, beam_rng, out_of_time, params.warm_starts, check)
+        cheap = None if timer is None or deadline_s is None or now_s is None else \
+            (lambda: now_s() - t_start < _WARM_SHARE * deadline_s)
+        warm = sequential_plans(geom, params.beam_width, beam_rng, out_of_time, params.warm_starts, check, cheap)
         if warm:
             best, _, _ = _best_of(geom, params, simulate(geom, np.stack(warm)), repair)
+    lns_rng = np.random.default_rng([seed, 2]) if variant.beam_search and params.lns_tries else None
+    lns_at = [np.inf]  # the objective the large-neighbourhood search last started from
+
+    def search_more(plan: _Best) -> _Best:
+        """The large-neighbourhood search from a conflict-free plan better than any it started from before."""
+        if lns_rng is None or plan.conflict or not plan.objective < lns_at[0] or out_of_time():
+            return plan
+        lns_at[0] = plan.objective
+        better = _large_neighbourhood(geom, params, plan, lns_rng, out_of_time, check, repair)
+        lns_at[0] = min(lns_at[0], better.objective)
+        return better
+
+    if best is not None:
+        best = search_more(best)
     history: list[float] = []
     stale, polished, reason = 0, False, "iterations"
     stalled, mark = 0, np.inf  # iterations in conflict since the shortfall last fell by 1 %, and its value then
@@ -670,6 +708,7 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
         cand, order, score = _best_of(geom, params, rollout, repair)
         if cand.beats(best, repair):
             best, stale, polished = cand, 0, False
+            best = search_more(best)
         else:
             stale += 1
         assert best is not None
@@ -679,7 +718,7 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
             better = _polish(geom, params, best, out_of_time, repair, beam_rng, check)
             polished = better is best  # a plan that improved may improve again once it stands
             if not polished:
-                best, stale = better, 0
+                best, stale = search_more(better), 0
         elif variant.local_search and best.conflict and idle and (idle % params.polish_after == 0 or last):
             # stuck in conflict: polish this iteration's best instead (the colony explores elsewhere),
             # and restart the colony when it has stood still for long

@@ -63,6 +63,11 @@ class ResolverParams:
     beam_width: int = 200  # improved+: beam of the prioritised warm start and re-planning (0 = neither)
     warm_starts: int = 3  # improved+: prioritised warm starts from this many first orders (1 to 3), the best kept
     min_batches: int = 24  # improved+: at least this many joint plans per iteration (grows M for big clusters)
+    lns_tries: int = 400  # improved+: at most this many large-neighbourhood tries on a conflict-free plan (0 = none)
+    lns_patience: int = 48  # improved+: end a large-neighbourhood search after this many tries without gain
+    lns_free: int = 4  # improved+: at most this many UAVs freed per large-neighbourhood try
+    lns_beam: int = 60  # improved+: beam of the large-neighbourhood search's re-planning
+    lns_batch: int = 8  # improved+: large-neighbourhood tries run together (one search for all), the best kept
 
     def __post_init__(self) -> None:
         checks: dict[str, tuple[bool, str]] = {
@@ -90,6 +95,11 @@ class ResolverParams:
             "beam_width": (self.beam_width >= 0, "must be >= 0"),
             "warm_starts": (1 <= self.warm_starts <= 3, "must be 1, 2 or 3"),
             "min_batches": (self.min_batches >= 1, "must be >= 1"),
+            "lns_tries": (self.lns_tries >= 0, "must be >= 0"),
+            "lns_patience": (self.lns_patience >= 1, "must be >= 1"),
+            "lns_free": (self.lns_free >= 1, "must be >= 1"),
+            "lns_beam": (self.lns_beam >= 1, "must be >= 1"),
+            "lns_batch": (1 <= self.lns_batch <= 256, "must be in 1..256"),
         }
         for f in fields(self):
             value = getattr(self, f.name)

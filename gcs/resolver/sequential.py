@@ -24,11 +24,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from gcs.resolver.deadline import DeadlinePassedError
-from gcs.resolver.kinematics import Geometry, State, advance
-from gcs.resolver.model import ComplexArray, FloatArray, IntArray
+from gcs.resolver.kinematics import Geometry, State, advance, delays
+from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray
 from gcs.resolver.separation import piece_min_distances, segment_min_distance
 
-_KEY_RANGE = 1 << 20  # cell indices and turn counts are packed into one int64 key
+# a beam state's cell indices, turn count and search are packed into one int64 key (18 + 18 + 12 + 8 bits)
+_CELL_RANGE = 1 << 18
+_TURN_RANGE = 1 << 12
+_TRY_RANGE = 1 << 8  # so plan_many runs at most this many searches at once
+TIES = ("late", "early", "random")  # plan_many: how equally near states are ranked
+_PAIR_CELLS = 1 << 12  # plan_pair: two cells and two turn counts in one key (12 + 12 + 12 + 12 + 6 + 6 bits)
+_PAIR_TURNS = 1 << 6
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,67 +92,284 @@ def _obstacles(geom: Geometry,
 
 
 def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.random.Generator,
-             check: Callable[[], None] | None = None) -> _Route | None:
-    """A conflict-free route for UAV ``uav`` among the intruders and ``routes``, or None.
+             check: Callable[[], None] | None = None, ties: str = "late") -> _Route | None:
+    """A conflict-free route for UAV ``uav`` among the intruders and ``routes``, or None (:func:`plan_many`)."""
+    return plan_many(geom, [uav], [routes], beam, rng, check, [ties])[0]
 
-    After an arrival its segments have ``t_end`` 0 (gone from the airspace).  ``check`` (improved+'s
-    deadline, :mod:`gcs.resolver.deadline`) is called before each step: it may raise ``DeadlinePassedError``.
+
+def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], beam: int, rng: np.random.Generator,
+              check: Callable[[], None] | None = None, ties: list[str] | None = None) -> list[_Route | None]:
+    """Independent beam searches, run together: for each ``t``, a conflict-free route for UAV ``uavs[t]`` among
+    the intruders and ``route_sets[t]``, or None.
+
+    One search per entry, each with its own beam of ``beam`` states (see the module); they share
+    every array operation, so T searches cost little more than one (the step's fixed overhead
+    dominates).  After an arrival a route's segments have ``t_end`` 0 (gone from the airspace).
+
+    ``ties`` (one per search, default all "late"): how states equally near the goal (to the mm) are
+    ranked; they are common, since the same turns in another order reach the same point.  "late"
+    prefers the state that made its turns latest (the sum of step x |turn|), "early" the earliest,
+    "random" a random one.  The choice shapes the route a lot (and so its effect on the UAVs
+    planned after it), so improved+ varies it between its warm starts and tries.
+    ``check`` (improved+'s deadline, :mod:`gcs.resolver.deadline`) is called before each step: it
+    may raise ``DeadlinePassedError``.
     """
-    obs_pos, obs_vel, obs_t, obs_from = _obstacles(geom, routes)
-    goal, k_count = geom.goal_m[uav], geom.k
-    speed = geom.speed_mps[uav]  # (K,) this UAV's options, within its limit
-    reach = speed * geom.step_s
-    s_count = k_count // 3
-    turn_step = np.repeat([-1, 0, 1], s_count)
-    cell = float(speed.min()) * geom.step_s / 2.0
-    pos, hdg, turns = np.array([geom.start_m[uav]]), np.array([geom.heading0_rad[uav]]), np.array([0])
+    n_try, k_count, step_s = len(uavs), geom.k, geom.step_s
+    if not 1 <= n_try <= _TRY_RANGE or len(route_sets) != n_try:
+        raise ValueError(f"plan_many: 1 to {_TRY_RANGE} searches, one route set each (got {n_try}, {len(route_sets)})")
+    obstacles = [_obstacles(geom, routes) for routes in route_sets]
+    width = max(o[0].shape[1] for o in obstacles)
+    o_pos = np.zeros((n_try, geom.steps, width), dtype=complex)
+    o_vel = np.zeros((n_try, geom.steps, width), dtype=complex)
+    o_to = np.zeros((n_try, geom.steps, width))  # padding: t_to 0 = t_from, never live
+    o_from = np.zeros((n_try, geom.steps, width))
+    for t, (pos_t, vel_t, to_t, from_t) in enumerate(obstacles):
+        m = pos_t.shape[1]
+        o_pos[t, :, :m], o_vel[t, :, :m], o_to[t, :, :m] = pos_t, vel_t, to_t
+        if from_t is not None:
+            o_from[t, :, :m] = from_t
+    o_live = o_to > o_from
+    o_run = np.abs(o_vel) * step_s  # (T, steps, M) how far each obstacle segment can fly in its step
+    who = np.asarray(uavs, dtype=np.int64)
+    speed_t = geom.speed_mps[who]  # (T, K) each search's options, within its UAV's limit
+    reach_t = speed_t * step_s
+    top_t = reach_t.max(axis=1)
+    rot_t = speed_t * np.exp(1j * geom.turn_rad)  # (T, K) each manoeuvre's velocity for heading 0
+    cell_t = speed_t.min(axis=1) * step_s / 2.0
+    goal_t = geom.goal_m[who]
+    turn_step = np.repeat([-1, 0, 1], k_count // 3)
+    tri = np.arange(n_try)
+    pos, hdg, turns = geom.start_m[who].copy(), geom.heading0_rad[who].copy(), np.zeros(n_try, dtype=np.int64)
+    late = np.zeros(n_try, dtype=np.int64)  # sum of step x |turn|: how late a state made its turns
+    modes = ["late"] * n_try if ties is None else list(ties)
+    if len(modes) != n_try or not set(modes) <= set(TIES):
+        raise ValueError(f"plan_many: ties must be one of {', '.join(TIES)} per search (got {modes!r})")
+    sign = np.array([{"late": -1, "early": 1, "random": 0}[m] for m in modes], dtype=np.int64)
+    shuffle = bool((sign == 0).any())
     history: list[_Layer] = []
-    arrived = False
+    arrival: dict[int, tuple[int, int, _Layer]] = {}  # try -> (step, its state's index in the beam, the leg)
     for k in range(geom.steps):
         if check is not None:
             check()
-        to_goal = goal - pos[:, None]  # (B, 1)
-        dist = np.abs(to_goal)
-        capture = dist <= reach  # (B, K)
-        heading = np.where(capture, np.angle(to_goal), hdg[:, None] + geom.turn_rad)
-        vel: ComplexArray = np.asarray(speed * np.exp(1j * heading), dtype=complex)
-        t_end = np.where(capture, dist / speed, geom.step_s)
-        if obs_from is None:
-            live = obs_t[k] > 0
-            d = segment_min_distance(pos[:, None, None] - obs_pos[k, live], vel[..., None] - obs_vel[k, live],
-                                     np.minimum(t_end[..., None], obs_t[k, live]))
-            ok = np.asarray((d > geom.separation_m).all(axis=-1), dtype=bool)
-        else:  # obstacle segments that start inside the step (an intruder's velocity changes there)
-            live = obs_t[k] > obs_from[k]
-            d = piece_min_distances(pos[:, None, None], vel[..., None], t_end[..., None], obs_pos[k, live],
-                                    obs_vel[k, live], obs_from[k, live], obs_t[k, live])
-            ok = np.asarray(d > geom.separation_m, dtype=bool)
-        arrive = np.flatnonzero((capture & ok).ravel())
-        if arrive.size:
-            history.append(_Layer.of(arrive[:1] // k_count, arrive[:1] % k_count, pos, vel, t_end))
-            arrived = True
+        if tri.size == 0:
             break
-        flat = np.flatnonzero((ok & ~capture).ravel())
+        goal, speed, reach = goal_t[tri], speed_t[tri], reach_t[tri]
+        to_goal = goal - pos  # (B,)
+        dist = np.abs(to_goal)
+        vel: ComplexArray = np.exp(1j * hdg)[:, None] * rot_t[tri]  # (B, K)
+        capture = None
+        if bool((dist <= top_t[tri]).any()):  # some state can reach its goal: its capture legs fly onto it
+            capture = dist[:, None] <= reach
+            vel = np.where(capture, speed * np.exp(1j * np.angle(to_goal))[:, None], vel)
+            t_end = np.where(capture, dist[:, None] / speed, step_s)
+        else:
+            t_end = np.full(vel.shape, step_s)
+        ok = _clear(geom, pos, vel, t_end, top_t[tri], o_pos[tri, k], o_vel[tri, k], o_to[tri, k],
+                    o_from[tri, k], o_live[tri, k], o_run[tri, k])
+        if capture is not None:
+            hit = np.flatnonzero((capture & ok).ravel())
+            if hit.size:  # each search's first capture ends it: the UAV arrives, delay 0
+                done, first = np.unique(tri[hit // k_count], return_index=True)
+                for t, f in zip(done.tolist(), hit[first].tolist(), strict=True):
+                    b, c = divmod(f, k_count)
+                    arrival[t] = (k, b, _Layer.of(np.array([b]), np.array([c]), pos, vel, t_end))
+                ok &= ~np.isin(tri, done)[:, None]
+            ok &= ~capture
+        flat = np.flatnonzero(ok.ravel())
+        row, col = flat // k_count, flat % k_count
+        t_row = tri[row]
+        nxt = pos[row] + vel[row, col] * step_s
+        nturn = turns[row] + turn_step[col]
+        # by search, then nearest its goal first (to the mm: one position reached by the same turns in another
+        # order is a tie, not rounding noise), then the state that turned earliest
+        nlate = late[row] + k * np.abs(turn_step[col])
+        tie = sign[t_row] * nlate
+        if shuffle:
+            tie = np.where(sign[t_row] == 0, rng.integers(0, 1 << 30, tie.size), tie)
+        order = np.lexsort((tie, np.round(np.abs(goal_t[t_row] - nxt) * 1000.0), t_row))
+        cell = cell_t[t_row]
+        key = (((np.round(nxt.real / cell).astype(np.int64) % _CELL_RANGE) * _CELL_RANGE
+                + np.round(nxt.imag / cell).astype(np.int64) % _CELL_RANGE) * _TURN_RANGE
+               + nturn % _TURN_RANGE) * _TRY_RANGE + t_row
+        _, first = np.unique(key[order], return_index=True)
+        keep = order[np.sort(first)]  # one state per cell and heading per search, in that order
+        keep = _beam(keep, t_row[keep], beam, rng)
+        history.append(_Layer.of(row[keep], col[keep], pos, vel, t_end))
+        pos, hdg, turns, tri = nxt[keep], hdg[row[keep]] + geom.turn_rad[col[keep]], nturn[keep], t_row[keep]
+        late = nlate[keep]
+    out: list[_Route | None] = [None] * n_try
+    for t, (k, b, leg) in arrival.items():
+        out[t] = _backtrack(geom, [*history[:k], leg], 0, 0.0, b)
+    if tri.size:  # the searches that never arrived: the state nearest the goal after the last step
+        gap = np.abs(goal_t[tri] - pos)
+        order = np.lexsort((gap, tri))
+        ends, first = np.unique(tri[order], return_index=True)
+        for t, e in zip(ends.tolist(), order[first].tolist(), strict=True):
+            out[t] = _backtrack(geom, history, e, float(gap[e]))
+    return out
+
+
+def plan_pair(geom: Geometry, a: int, b: int, routes: list[_Route], beam: int, rng: np.random.Generator,
+              check: Callable[[], None] | None = None) -> tuple[_Route, _Route] | None:
+    """Conflict-free routes for UAVs ``a`` and ``b`` planned jointly among the intruders and ``routes``, or None.
+
+    A beam search over joint states: each step tries all K x K pairs of manoeuvres, keeps those
+    where each UAV stays clear of the obstacles and the two of each other (exact closest
+    approach), one joint state per pair of cells and headings, and the ``beam`` nearest their
+    goals (the weighted sum of the two distances: half of them, and a random half of the rest).
+    The first joint state in which both have arrived ends the search.  For the two that no
+    sequential order can plan (each one's route blocks every route of the other).
+    """
+    k_count, step_s, sep = geom.k, geom.step_s, geom.separation_m
+    o_pos, o_vel, o_to, o_from = _obstacles(geom, routes)
+    o_from = np.zeros_like(o_to) if o_from is None else o_from
+    o_live, o_run = o_to > o_from, np.abs(o_vel) * step_s
+    turn_step = np.repeat([-1, 0, 1], k_count // 3)
+    w = geom.weight[[a, b]]
+    cell = float(min(geom.speed_mps[a].min(), geom.speed_mps[b].min())) * step_s / 2.0
+    # per UAV x (0: a, 1: b): position, heading, turn count, still flying; (B,) each
+    pos = [geom.start_m[[a]], geom.start_m[[b]]]
+    hdg = [geom.heading0_rad[[a]], geom.heading0_rad[[b]]]
+    turns = [np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)]
+    flying = [np.ones(1, dtype=bool), np.ones(1, dtype=bool)]
+    history: list[tuple[IntArray, IntArray, IntArray, list[ComplexArray], list[ComplexArray], list[FloatArray]]] = []
+    end: int | None = None
+    for k in range(geom.steps):
+        if check is not None:
+            check()
+        vel, t_end, ok, capture = [], [], [], []
+        for x, u in enumerate((a, b)):
+            speed = geom.speed_mps[u]
+            to_goal = geom.goal_m[u] - pos[x]
+            dist = np.abs(to_goal)
+            cap = (dist[:, None] <= speed * step_s) & flying[x][:, None]
+            v = np.where(cap, speed * np.exp(1j * np.angle(to_goal))[:, None],
+                         np.exp(1j * hdg[x])[:, None] * (speed * np.exp(1j * geom.turn_rad)))
+            te = np.where(cap, dist[:, None] / speed, step_s)
+            v, te = np.where(flying[x][:, None], v, 0.0), np.where(flying[x][:, None], te, 0.0)
+            rows = pos[x].size
+            clear = _clear(geom, pos[x], v, te, np.full(rows, float(speed.max()) * step_s),
+                           np.broadcast_to(o_pos[k], (rows, o_pos.shape[1])),
+                           np.broadcast_to(o_vel[k], (rows, o_vel.shape[1])),
+                           np.broadcast_to(o_to[k], (rows, o_to.shape[1])),
+                           np.broadcast_to(o_from[k], (rows, o_from.shape[1])),
+                           np.broadcast_to(o_live[k], (rows, o_live.shape[1])),
+                           np.broadcast_to(o_run[k], (rows, o_run.shape[1])))
+            clear &= flying[x][:, None] | (np.arange(k_count) == 0)  # one gone: its manoeuvre 0 stands for "gone"
+            vel.append(v)
+            t_end.append(te)
+            ok.append(clear)
+            capture.append(cap)
+        both = np.minimum(t_end[0][:, :, None], t_end[1][:, None, :])  # (B, K, K)
+        d = segment_min_distance((pos[0] - pos[1])[:, None, None], vel[0][:, :, None] - vel[1][:, None, :], both)
+        joint = ok[0][:, :, None] & ok[1][:, None, :] & ((d > sep) | (both <= 0.0))
+        done = ((capture[0] | ~flying[0][:, None])[:, :, None] & (capture[1] | ~flying[1][:, None])[:, None, :])
+        hit = np.flatnonzero((joint & done).ravel())
+        flat = np.flatnonzero((joint & ~done).ravel())
+        if hit.size:
+            flat, end = hit[:1], 0
         if flat.size == 0:
             return None
-        row, col = flat // k_count, flat % k_count
-        nxt = pos[row] + vel[row, col] * geom.step_s
-        nturn = turns[row] + turn_step[col]
-        order = np.argsort(np.abs(goal - nxt), kind="stable")
-        key = ((np.round(nxt.real / cell).astype(np.int64) % _KEY_RANGE) * _KEY_RANGE
-               + np.round(nxt.imag / cell).astype(np.int64) % _KEY_RANGE) * _KEY_RANGE + nturn % _KEY_RANGE
-        _, first = np.unique(key[order], return_index=True)
-        keep = order[np.sort(first)]  # one state per cell and heading, nearest the goal first
-        if keep.size > beam:  # the nearest half, and a random half of the rest
-            keep = np.concatenate([keep[:beam // 2], rng.choice(keep[beam // 2:], beam - beam // 2, replace=False)])
-        history.append(_Layer.of(row[keep], col[keep], pos, vel, t_end))
-        pos, hdg, turns = nxt[keep], heading[row[keep], col[keep]], nturn[keep]
-    end = 0 if arrived else int(np.argmin(np.abs(goal - pos)))
-    delay = 0.0 if arrived else float(np.abs(goal - pos[end]))
-    return _backtrack(geom, history, end, delay)
+        row, rest = flat // (k_count * k_count), flat % (k_count * k_count)
+        col = [rest // k_count, rest % k_count]
+        nxt, nh, nt, nf = [], [], [], []
+        for x, u in enumerate((a, b)):
+            c = col[x]
+            moved = pos[x][row] + vel[x][row, c] * t_end[x][row, c]
+            cap = capture[x][row, c]
+            nxt.append(np.where(cap, geom.goal_m[u], moved))
+            nh.append(hdg[x][row] + np.where(flying[x][row], geom.turn_rad[c], 0.0))
+            nt.append(turns[x][row] + np.where(flying[x][row], turn_step[c], 0))
+            nf.append(flying[x][row] & ~cap)
+        if end is None:
+            gap = (w[0] * np.where(nf[0], np.abs(geom.goal_m[a] - nxt[0]), 0.0)
+                   + w[1] * np.where(nf[1], np.abs(geom.goal_m[b] - nxt[1]), 0.0))
+            order = np.argsort(gap, kind="stable")
+            cells = [(np.round(z.real / cell).astype(np.int64) % _PAIR_CELLS) * _PAIR_CELLS
+                     + np.round(z.imag / cell).astype(np.int64) % _PAIR_CELLS for z in nxt]
+            key = ((cells[0] * _PAIR_CELLS * _PAIR_CELLS + cells[1]) * _PAIR_TURNS
+                   + nt[0] % _PAIR_TURNS) * _PAIR_TURNS + nt[1] % _PAIR_TURNS
+            _, first = np.unique(key[order], return_index=True)
+            keep = _beam(order[np.sort(first)], np.zeros(first.size, dtype=np.int64), beam, rng)
+        else:
+            keep = np.arange(1)
+        history.append((row[keep], col[0][keep], col[1][keep],
+                        [pos[0][row[keep]], pos[1][row[keep]]],
+                        [vel[0][row[keep], col[0][keep]], vel[1][row[keep], col[1][keep]]],
+                        [t_end[0][row[keep], col[0][keep]], t_end[1][row[keep], col[1][keep]]]))
+        pos, hdg, turns, flying = ([z[keep] for z in nxt], [z[keep] for z in nh], [z[keep] for z in nt],
+                                   [z[keep] for z in nf])
+        if end is not None:
+            break
+    if end is None:
+        gap = (w[0] * np.where(flying[0], np.abs(geom.goal_m[a] - pos[0]), 0.0)
+               + w[1] * np.where(flying[1], np.abs(geom.goal_m[b] - pos[1]), 0.0))
+        end = int(np.argmin(gap))
+    out = []
+    for x, u in enumerate((a, b)):
+        choice = np.full(geom.steps, k_count // 2, dtype=np.int64)
+        seg_pos = np.zeros(geom.steps, dtype=complex)
+        seg_vel = np.zeros(geom.steps, dtype=complex)
+        seg_t = np.zeros(geom.steps)
+        idx = end
+        for k in range(len(history) - 1, -1, -1):
+            parent, ca, cb, p_, v_, t_ = history[k]
+            if t_[x][idx] > 0.0:
+                choice[k], seg_pos[k], seg_vel[k], seg_t[k] = (ca, cb)[x][idx], p_[x][idx], v_[x][idx], t_[x][idx]
+            idx = int(parent[idx])
+        delay = 0.0 if not flying[x][end] else float(np.abs(geom.goal_m[u] - pos[x][end]))
+        out.append(_Route(choice, seg_pos, seg_vel, seg_t, delay))
+    return out[0], out[1]
 
 
-def _backtrack(geom: Geometry, history: list[_Layer], end: int, delay: float) -> _Route:
+def _beam(keep: IntArray, group: IntArray, beam: int, rng: np.random.Generator) -> IntArray:
+    """Of ``keep`` (grouped by search, ``group`` ascending, nearest the goal first within each), each search's
+    ``beam // 2`` nearest and a random ``beam - beam // 2`` of the rest, in the same order."""
+    if keep.size <= beam:
+        return keep
+    starts = np.flatnonzero(np.concatenate([[True], group[1:] != group[:-1]]))
+    rank = np.arange(keep.size) - np.repeat(starts, np.diff(np.append(starts, keep.size)))
+    near = rank < beam // 2
+    rest = np.flatnonzero(~near)
+    pick = rest[np.lexsort((rng.random(rest.size), group[rest]))]  # the rest of each search, shuffled
+    g = group[pick]
+    pstarts = np.flatnonzero(np.concatenate([[True], g[1:] != g[:-1]])) if pick.size else pick
+    prank = np.arange(pick.size) - np.repeat(pstarts, np.diff(np.append(pstarts, pick.size)))
+    chosen = np.concatenate([np.flatnonzero(near), pick[prank < beam - beam // 2]])
+    out: IntArray = keep[np.sort(chosen)]
+    return out
+
+
+def _clear(geom: Geometry, pos: ComplexArray, vel: ComplexArray, t_end: FloatArray, reach_m: FloatArray,
+           o_pos: ComplexArray, o_vel: ComplexArray, o_to: FloatArray, o_from: FloatArray, o_live: BoolArray,
+           o_run: FloatArray) -> BoolArray:
+    """(B, K) whether each state's manoeuvre (segment ``pos + vel t``, ``t`` in ``[0, t_end]``) keeps
+    separation from every live obstacle segment of its own (row ``b`` of the (B, M) ``o_*``: at ``o_pos``
+    at ``o_from`` s into the step, flying ``o_vel`` until ``o_to``; ``o_run`` = ``|o_vel| step_s``).
+
+    Exact, with a screen: a state flies at most ``reach_m`` (B,) in the step and an obstacle at most
+    ``o_run``, so a pair whose start points are farther apart than ``separation + reach + run``
+    keeps separation without being measured.  Only the other pairs are measured (exact closest
+    approach), all of a state's K manoeuvres at once.
+    """
+    ok = np.ones(vel.shape, dtype=bool)
+    if o_pos.shape[1] == 0:
+        return ok
+    near = o_live & (np.abs(pos[:, None] - o_pos) <= geom.separation_m + reach_m[:, None] + o_run)
+    b, j = np.nonzero(near)  # row-major: b ascending
+    if b.size == 0:
+        return ok
+    d = piece_min_distances(pos[b, None, None], vel[b][..., None], t_end[b][..., None], o_pos[b, j, None, None],
+                            o_vel[b, j, None, None], o_from[b, j, None, None], o_to[b, j, None, None])  # (P, K)
+    first = np.flatnonzero(np.concatenate([[True], b[1:] != b[:-1]]))
+    ok[b[first]] = np.minimum.reduceat(d, first, axis=0) > geom.separation_m
+    return ok
+
+
+def _backtrack(geom: Geometry, history: list[_Layer], end: int, delay: float, parent: int | None = None) -> _Route:
+    """The route ending at entry ``end`` of the last layer of ``history`` (each layer's ``parent`` indexes the
+    one before).  ``parent``: when given, the last layer is an arrival leg whose state is that entry of the
+    layer before (its own ``parent`` field is not used)."""
     steps = geom.steps
     choice = np.full(steps, geom.k // 2, dtype=np.int64)  # after arrival: never flown
     pos = np.zeros(steps, dtype=complex)
@@ -157,46 +380,110 @@ def _backtrack(geom: Geometry, history: list[_Layer], end: int, delay: float) ->
         layer = history[k]
         choice[k], pos[k], vel[k], t_end[k] = (layer.choice[idx], layer.pos_m[idx], layer.vel_mps[idx],
                                                layer.t_end_s[idx])
-        idx = int(layer.parent[idx])
+        idx = int(layer.parent[idx]) if parent is None or k < len(history) - 1 else parent
     return _Route(choice, pos, vel, t_end, delay)
 
 
 def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Generator,
-                 out_of_time: Callable[[], bool], check: Callable[[], None] | None) -> IntArray | None:
-    """Plan the UAVs in ``order``; a UAV that finds no route moves to the front (at most ``n + 2`` orders)."""
-    for _ in range(geom.n + 2):
-        routes: list[_Route] = []
-        for i in order:
-            if out_of_time():
-                return None
-            route = plan_one(geom, i, routes, beam, rng, check)
-            if route is None:
-                order = [i] + [j for j in order if j != i]
-                break
-            routes.append(route)
-        else:
-            choice = np.empty((geom.steps, geom.n), dtype=np.int64)
-            for i, r in zip(order, routes, strict=True):
-                choice[:, i] = r.choice
-            return choice
-    return None
+                 out_of_time: Callable[[], bool], check: Callable[[], None] | None, ties: str = "late") -> IntArray | None:
+    """Plan the UAVs in ``order``, each against those planned so far.
+
+    A UAV that finds no route among them is planned against the intruders and the UAVs it
+    must yield to alone, and the other routes that its new route conflicts with are un-planned
+    and queued again (at the end): a repair, not a restart.  A UAV bumped so yields to the one
+    that bumped it from then on (so two seldom bump each other for ever); one that cannot keep
+    clear even of those is planned against the intruders alone and yields to no one.  At most
+    ``3 n + 2`` beam searches; None when they run out, or when a UAV cannot keep clear of the
+    intruders.
+    """
+    routes: dict[int, _Route] = {}
+    yields: dict[int, set[int]] = {i: set() for i in order}
+    queue = list(order)
+    searches = 3 * geom.n + 2
+    while queue:
+        if out_of_time() or searches <= 0:
+            return None
+        i = queue.pop(0)
+        searches -= 1
+        route = plan_one(geom, i, list(routes.values()), beam, rng, check, ties)
+        if route is None:
+            searches -= 1
+            route = plan_one(geom, i, [routes[u] for u in routes if u in yields[i]], beam, rng, check, ties)
+            placed: list[tuple[int, _Route]] = [(i, route)] if route is not None else []
+            if route is None:  # not even among those: jointly with the one in its way, or alone
+                searches -= 2
+                placed = _with_partner(geom, i, routes, yields, beam, rng, check, ties)
+                if not placed:
+                    searches -= 1
+                    yields[i].clear()
+                    route = plan_one(geom, i, [], beam, rng, check, ties)
+                    if route is None:
+                        return None
+                    placed = [(i, route)]
+            for v, r in placed:
+                routes[v] = r
+                for u in _conflicting(geom, r, {u: x for u, x in routes.items()
+                                               if u not in yields[i] and u not in (i, v)}):
+                    del routes[u]
+                    yields[u].add(v)
+                    queue.append(u)
+            continue
+        routes[i] = route
+    choice = np.empty((geom.steps, geom.n), dtype=np.int64)
+    for i, r in routes.items():
+        choice[:, i] = r.choice
+    return choice
+
+
+def _with_partner(geom: Geometry, i: int, routes: dict[int, _Route], yields: dict[int, set[int]], beam: int,
+                  rng: np.random.Generator, check: Callable[[], None] | None,
+                  ties: str = "late") -> list[tuple[int, _Route]]:
+    """UAV ``i`` planned jointly (:func:`plan_pair`) with the UAV ``j`` it yields to whose route blocks
+    its route alone, against the others it yields to: ``[(i, route), (j, route)]``, or ``[]`` when there
+    is no such UAV or no joint plan."""
+    mine = [u for u in routes if u in yields[i]]
+    alone = plan_one(geom, i, [], beam, rng, check, ties)
+    blocking = [] if alone is None else _conflicting(geom, alone, {u: routes[u] for u in mine})
+    if not blocking:
+        return []
+    j = blocking[0]
+    pair = plan_pair(geom, i, j, [routes[u] for u in mine if u != j], beam, rng, check)
+    return [] if pair is None else [(i, pair[0]), (j, pair[1])]
+
+
+def _conflicting(geom: Geometry, route: _Route, routes: dict[int, _Route]) -> list[int]:
+    """The UAVs of ``routes`` whose route loses separation with ``route`` in some step (exact), in key order."""
+    if not routes:
+        return []
+    keys = list(routes)
+    pos = np.stack([routes[u].pos_m for u in keys], axis=1)  # (steps, r)
+    vel = np.stack([routes[u].vel_mps for u in keys], axis=1)
+    t_end = np.minimum(np.stack([routes[u].t_end_s for u in keys], axis=1), route.t_end_s[:, None])
+    d = segment_min_distance(route.pos_m[:, None] - pos, route.vel_mps[:, None] - vel, t_end)
+    hit = np.asarray(((d <= geom.separation_m) & (t_end > 0)).any(axis=0), dtype=bool)
+    return [u for u, h in zip(keys, hit.tolist(), strict=True) if h]
 
 
 def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of_time: Callable[[], bool],
-                     starts: int = 1, check: Callable[[], None] | None = None) -> list[IntArray]:
+                     starts: int = 1, check: Callable[[], None] | None = None,
+                     another: Callable[[], bool] | None = None) -> list[IntArray]:
     """Joint choices (steps, n) by prioritised planning from up to ``starts`` first orders (see the module).
 
-    The orders are: highest priority first, and among equal priorities the given order,
-    then the shortest trip first, then the longest first.  When ``check`` raises
+    The starts are: highest priority first, and among equal priorities the given order (ties
+    "late", then "random": :func:`plan_many`), then the shortest trip first ("late").  When ``check`` raises
     ``DeadlinePassedError`` (checked at every step of every beam search), the plans found so far.
+    ``another``, when given, is asked before each order after the first: False ends the warm start
+    there (improved+ under a deadline: a second order only while the first were cheap).
     """
     trip = np.abs(geom.goal_m - geom.start_m)
-    keys = [np.arange(geom.n), trip, -trip]
+    plans = [(np.arange(geom.n), "late"), (np.arange(geom.n), "random"), (trip, "late")]
     found: list[IntArray] = []
-    for key in keys[:starts]:
+    for m, (key, ties) in enumerate(plans[:starts]):
+        if m and found and another is not None and not another():
+            break
         order = [int(i) for i in np.lexsort((np.arange(geom.n), key, -geom.weight))]
         try:
-            choice = _prioritised(geom, order, beam, rng, out_of_time, check)
+            choice = _prioritised(geom, order, beam, rng, out_of_time, check, ties)
         except DeadlinePassedError:
             break
         if choice is not None:
@@ -205,7 +492,7 @@ def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of
 
 
 def routes_of(geom: Geometry, choice: IntArray) -> list[_Route]:
-    """Every UAV's route when the joint choice (steps, n) is flown."""
+    """Every UAV's route when the joint choice (steps, n) is flown, with its delay."""
     state = State.initial(geom, 1)
     pos, vel, t_end = [], [], []
     for k in range(geom.steps):
@@ -215,7 +502,8 @@ def routes_of(geom: Geometry, choice: IntArray) -> list[_Route]:
         t_end.append(move.t_end_s[0])
         state = move.end
     p, v, t = np.stack(pos), np.stack(vel), np.stack(t_end)
-    return [_Route(choice[:, i], p[:, i], v[:, i], t[:, i], 0.0) for i in range(geom.n)]
+    late = delays(geom, state)[0]
+    return [_Route(choice[:, i], p[:, i], v[:, i], t[:, i], float(late[i])) for i in range(geom.n)]
 
 
 def replan(geom: Geometry, choice: IntArray, uav: int, beam: int, rng: np.random.Generator,

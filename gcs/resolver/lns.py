@@ -1,0 +1,137 @@
+"""``improved+``'s large-neighbourhood search on a conflict-free joint plan (issue 10; ours, not the seed's).
+
+Each try frees a few UAVs (at most ``lns_free``) and re-plans them one at a time, in a random
+order, by the beam search of :mod:`gcs.resolver.sequential` (beam ``lns_beam``) against the
+intruders, the routes of the UAVs not freed and those of the freed ones re-planned so far.  The new joint plan is kept when its objective
+(sum w_i D_i, Eq. 7) is no worse: equal plans are kept too, so the search drifts across
+plateaus.  A try stops as soon as its partial objective (the fixed UAVs' delays plus the
+re-planned ones') exceeds the current one, since delays only add.
+
+Which UAVs are freed, per try (seeded):
+
+* with probability 0.6, when some UAV is delayed: a delayed UAV (drawn in proportion to its
+  weighted delay) and the UAVs that come nearest to it at a common step (drawn among its
+  ``2 k`` nearest), so that the ones in its way move with it;
+* otherwise ``k`` UAVs drawn uniformly.
+
+``k`` is drawn uniformly from ``1..lns_free``.  Every route is conflict-free against the fixed
+ones by construction (exact closest approach per step), so every kept plan is conflict-free;
+the caller re-checks the result all the same.
+
+The search ends at zero objective, after ``lns_tries`` tries, after ``lns_patience`` tries
+without a strict improvement, when ``out_of_time`` says so (deadline or work budget, asked
+before each try), or when ``check`` raises :class:`~gcs.resolver.deadline.DeadlinePassedError`
+inside a beam search (the try is dropped).  The best plan so far is returned in every case.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from gcs.resolver.deadline import DeadlinePassedError
+from gcs.resolver.kinematics import Geometry
+from gcs.resolver.model import IntArray, ResolverParams
+from gcs.resolver.sequential import _conflicting, _Route, plan_many, routes_of
+
+_NEAR_SHARE = 0.6  # share of tries built around a delayed UAV
+_BLOCKER_SHARE = 0.5  # of those, the share that frees the UAVs in the way of its route alone
+_TIE = 1e-9  # objectives this close (relative) are equal
+
+
+def improve(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.random.Generator,
+            out_of_time: Callable[[], bool], check: Callable[[], None] | None = None) -> tuple[IntArray, int]:
+    """A joint choice (steps, n) no worse than the conflict-free ``choice``, and the tries spent (see the module)."""
+    routes = routes_of(geom, choice)
+    n, w = geom.n, geom.weight
+    current = _objective(routes, w)
+    stale = tries = 0
+    alone: list[_Route | None] = [None] * n  # each UAV's route among the intruders alone, once it is delayed
+    try:
+        while (current > 0.0 and tries < params.lns_tries and stale < params.lns_patience
+               and not out_of_time()):
+            todo = [i for i, r in enumerate(routes) if r.delay_m > 0 and alone[i] is None]
+            if todo:
+                for i, r in zip(todo, plan_many(geom, todo, [[] for _ in todo], params.lns_beam, rng, check),
+                                strict=True):
+                    alone[i] = r
+            batch = min(params.lns_batch, params.lns_tries - tries)
+            tries += batch
+            best = _round(geom, params, routes, current, [_pick(geom, routes, rng, min(params.lns_free, n), alone)
+                                                          for _ in range(batch)], rng, check)
+            if best is None:
+                stale += batch
+                continue
+            trial, new = best
+            stale = 0 if new < current - _TIE * max(1.0, current) else stale + batch
+            routes, current = trial, new
+    except DeadlinePassedError:
+        pass
+    out = np.empty_like(choice)
+    for i, r in enumerate(routes):
+        out[:, i] = r.choice
+    return out, tries
+
+
+def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current: float, frees: list[list[int]],
+           rng: np.random.Generator, check: Callable[[], None] | None) -> tuple[list[_Route], float] | None:
+    """Tries ``frees`` on ``routes``, run together (:func:`~gcs.resolver.sequential.plan_many`: the r-th
+    freed UAV of every try is re-planned in one search): the best joint plan no worse than ``current``
+    and its objective, or None (the first such, on ties)."""
+    n, w = geom.n, geom.weight
+    trials = [list(routes) for _ in frees]
+    cost = [current - sum(float(w[i]) * routes[i].delay_m for i in free) for free in frees]
+    alive = list(range(len(frees)))
+    ties = [str(m) for m in rng.choice(["late", "random"], len(frees))]  # each try ranks ties its own way
+    limit = current + _TIE * max(1.0, current)
+    for r in range(max(len(f) for f in frees)):
+        now = [t for t in alive if len(frees[t]) > r]
+        if not now:
+            break
+        sets = []
+        for t in now:
+            pending = set(frees[t][r:])  # the freed UAVs not yet re-planned are no obstacles
+            sets.append([trials[t][j] for j in range(n) if j not in pending])
+        found = plan_many(geom, [frees[t][r] for t in now], sets, params.lns_beam, rng, check,
+                          [ties[t] for t in now])
+        for t, route in zip(now, found, strict=True):
+            i = frees[t][r]
+            if route is not None:
+                trials[t][i] = route
+                cost[t] += float(w[i]) * route.delay_m
+            if route is None or cost[t] > limit:
+                alive.remove(t)
+    if not alive:
+        return None
+    t = min(alive, key=lambda a: (_objective(trials[a], w), a))
+    return trials[t], _objective(trials[t], w)
+
+
+def _objective(routes: list[_Route], weight: np.ndarray) -> float:
+    return float(sum(float(wi) * r.delay_m for wi, r in zip(weight, routes, strict=True)))
+
+
+def _pick(geom: Geometry, routes: list[_Route], rng: np.random.Generator, most: int,
+          alone: list[_Route | None]) -> list[int]:
+    """The UAVs to free in one try, in the order they are re-planned (see the module)."""
+    n = geom.n
+    k = int(rng.integers(1, most + 1))
+    late = np.array([geom.weight[i] * r.delay_m for i, r in enumerate(routes)])
+    draw = rng.random()
+    if late.sum() > 0.0 and draw < _NEAR_SHARE:
+        i0 = int(rng.choice(n, p=late / late.sum()))
+        own = alone[i0]
+        blockers = [] if own is None else _conflicting(geom, own, {j: r for j, r in enumerate(routes) if j != i0})
+        if blockers and draw < _NEAR_SHARE * _BLOCKER_SHARE:  # i0 first, on its own route if it can, then those in its way
+            return [i0, *(int(j) for j in rng.permutation(blockers)[:max(k, 2) - 1])]
+        pos = np.stack([r.pos_m for r in routes])  # (n, steps) segment starts
+        flying = np.stack([r.t_end_s > 0 for r in routes])
+        both = flying & flying[i0]
+        gap = np.where(both, np.abs(pos - pos[i0]), np.inf).min(axis=1)
+        gap[i0] = np.inf
+        near = np.argsort(gap, kind="stable")[:2 * k]
+        free = [i0, *(int(j) for j in rng.permutation(near)[:k - 1])]
+    else:
+        free = [int(j) for j in rng.permutation(n)[:k]]
+    return [int(j) for j in rng.permutation(free)]

@@ -1,0 +1,197 @@
+"""improved+'s search at scale (issue 10): the screened beam step, the repairing prioritised planner and
+the large-neighbourhood search.  Every plan is re-checked by the independent referee
+(:func:`sitl_fixtures.resolve_scale.referee`: its own kinematics and exact separation)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gcs.resolver import ImprovedPlusACO, Intruder, Problem, ResolverParams, UavState, lns, sequential
+from gcs.resolver.aco import build_plan, simulate
+from gcs.resolver.kinematics import Geometry, delays
+from gcs.resolver.separation import piece_min_distances, segment_min_distance
+from sitl_fixtures import resolve_scale as sc
+
+
+def _uav(name: str, start: tuple[float, float], goal: tuple[float, float], speed: float = 10.0) -> UavState:
+    heading = float(np.angle(complex(goal[0] - start[0], goal[1] - start[1])))
+    return UavState(name, start, goal, heading, speed)
+
+
+def _referee_ok(problem: Problem, choice: np.ndarray) -> sc.Verdict:
+    geom = Geometry.from_problem(problem)
+    plan = build_plan(problem, geom, "improved+", 0, choice, (), "x")
+    return sc.referee(problem, plan.to_dict(history=False)["uavs"])
+
+
+# --- the screened beam step -------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("pieces", [False, True], ids=["constant", "pieces"])
+def test_screened_step_equals_measuring_every_pair(pieces: bool) -> None:
+    """_clear skips the pairs too far apart to meet: it must agree with measuring them all, exactly."""
+    rng = np.random.default_rng(7)
+    geom = Geometry.from_problem(Problem((_uav("A", (0.0, 0.0), (1.0, 0.0)),), (), ResolverParams()))
+    sep = geom.separation_m
+    kept = lost = 0
+    for trial in range(60):
+        b, m = int(rng.integers(1, 40)), int(rng.integers(0, 30))
+        pos = rng.uniform(-8000, 8000, b) + 1j * rng.uniform(-8000, 8000, b)
+        vel = rng.uniform(-15, 15, (b, geom.k)) + 1j * rng.uniform(-15, 15, (b, geom.k))
+        t_end = np.where(rng.random((b, geom.k)) < 0.2, rng.uniform(0, geom.step_s, (b, geom.k)), geom.step_s)
+        o_pos = rng.uniform(-8000, 8000, m) + 1j * rng.uniform(-8000, 8000, m)
+        o_vel = rng.uniform(-45, 45, m) + 1j * rng.uniform(-45, 45, m)
+        o_to = rng.uniform(1.0, geom.step_s, m)
+        o_from = rng.uniform(0.0, 1.0, m) * o_to if pieces else None
+        reach = np.full(b, float(np.abs(vel).max() * geom.step_s))
+        frm = np.zeros(m) if o_from is None else o_from
+        rows = [np.broadcast_to(a, (b, m)) for a in (o_pos, o_vel, o_to, frm, o_to > frm,
+                                                      np.abs(o_vel) * geom.step_s)]  # each state, the same obstacles
+        got = sequential._clear(geom, pos, vel, t_end, reach, *rows)
+        if o_from is None:
+            d = segment_min_distance(pos[:, None, None] - o_pos, vel[..., None] - o_vel,
+                                     np.minimum(t_end[..., None], o_to))
+            want = (d > sep).all(axis=-1)
+        else:
+            want = piece_min_distances(pos[:, None, None], vel[..., None], t_end[..., None], o_pos, o_vel, o_from,
+                                       o_to) > sep
+        assert got.shape == (b, geom.k) and np.array_equal(got, want), trial
+        kept += int(want.sum())
+        lost += int((~want).sum())
+    assert kept and lost  # the draws reach both outcomes
+    # and a pair just inside the screen's reach that does meet is caught
+    one = np.ones((1, 1))
+    got = sequential._clear(geom, np.array([0j]), np.full((1, geom.k), 15.0 + 0j), np.full((1, geom.k), geom.step_s),
+                            np.array([15.0 * geom.step_s]), 2000.0 + 0j * one, 0j * one, geom.step_s * one,
+                            0.0 * one, one > 0, 0.0 * one)
+    assert not got.any()
+
+
+# --- the repairing prioritised planner ----------------------------------------------------------------------
+
+def test_no_route_past_the_intruders_gives_none() -> None:
+    params = ResolverParams(steps=6, step_s=60.0, separation_m=1000.0)
+    # the intruder sits on the UAV's start: no manoeuvre keeps separation
+    problem = Problem((_uav("A", (0.0, 0.0), (5000.0, 0.0)),), (Intruder("X", (100.0, 0.0), (0.0, 0.0)),), params)
+    geom = Geometry.from_problem(problem)
+    assert sequential._prioritised(geom, [0], 50, np.random.default_rng(0), lambda: False, None) is None
+
+
+def test_box40_is_repaired_not_restarted() -> None:
+    """A dense 40-UAV box (seed 3; the benchmark's is seed 0): in the first order some UAVs find no route
+    among those planned before them, and two (UAVs 30 and 37 here) block each other in either order.
+    The repair bumps the routes in the way, plans that pair jointly, and ends conflict-free in one
+    pass (the old planner restarted with a new order at each failure, and ran out of orders)."""
+    problem = sc.scale_case("box", 40, 3)
+    geom = Geometry.from_problem(problem)
+    failed: list[int] = []
+    pairs: list[tuple[int, int, bool]] = []
+    one, two = sequential.plan_one, sequential.plan_pair
+
+    def spy_one(g: Geometry, uav: int, routes: list[sequential._Route], *args: Any, **kw: Any) -> Any:
+        out = one(g, uav, routes, *args, **kw)
+        if out is None and routes:
+            failed.append(uav)
+        return out
+
+    def spy_two(g: Geometry, a: int, b: int, *args: Any, **kw: Any) -> Any:
+        out = two(g, a, b, *args, **kw)
+        pairs.append((a, b, out is not None))
+        return out
+
+    sequential.plan_one, sequential.plan_pair = spy_one, spy_two  # type: ignore[assignment]
+    try:
+        found = sequential.sequential_plans(geom, 200, np.random.default_rng([0, 1]), lambda: False, 1)
+    finally:
+        sequential.plan_one, sequential.plan_pair = one, two  # type: ignore[assignment]
+    assert len(found) == 1
+    assert len(set(failed)) >= 2
+    assert any(ok for _, _, ok in pairs)  # a joint plan of a pair that blocked each other
+    assert _referee_ok(problem, found[0]).feasible
+
+
+@pytest.mark.parametrize("seed", [1, 2, 4, 5])
+def test_unseen_box40_warm_starts_are_conflict_free(seed: int) -> None:
+    problem = sc.scale_case("box", 40, seed)
+    geom = Geometry.from_problem(problem)
+    found = sequential.sequential_plans(geom, 200, np.random.default_rng([0, 1]), lambda: False, 1)
+    assert len(found) == 1 and _referee_ok(problem, found[0]).feasible
+
+
+def test_joint_pair_plan_is_conflict_free_and_reaches_both_goals() -> None:
+    """Head-on on one line, 3 separations apart: the pair plan must split them, and both arrive."""
+    params = ResolverParams(steps=10, step_s=60.0, separation_m=500.0)
+    problem = Problem((_uav("A", (0.0, 0.0), (6000.0, 0.0)), _uav("B", (6000.0, 0.0), (0.0, 0.0))), (), params)
+    geom = Geometry.from_problem(problem)
+    pair = sequential.plan_pair(geom, 0, 1, [], 100, np.random.default_rng(0))
+    assert pair is not None
+    choice = np.stack([pair[0].choice, pair[1].choice], axis=1)
+    verdict = _referee_ok(problem, choice)
+    assert verdict.feasible and verdict.total_delay_m == 0.0
+    assert pair[0].delay_m == pair[1].delay_m == 0.0
+    # the routes it reports are the ones the kinematics fly
+    flown = sequential.routes_of(geom, choice)
+    for mine, theirs in zip(pair, flown, strict=True):
+        live = theirs.t_end_s > 0
+        assert np.array_equal(mine.t_end_s > 0, live)
+        assert np.allclose(mine.pos_m[live], theirs.pos_m[live], atol=1e-6)
+
+
+# --- the large-neighbourhood search -------------------------------------------------------------------------
+
+def _warm(problem: Problem) -> tuple[Geometry, np.ndarray]:
+    geom = Geometry.from_problem(problem)
+    found = sequential.sequential_plans(geom, 200, np.random.default_rng([0, 1]), lambda: False, 1)
+    assert found
+    return geom, found[0]
+
+
+@pytest.mark.parametrize(("kind", "size", "seed"), [("tight", 18, 1), ("live", 12, 1), ("circle", 16, 0)])
+def test_lns_never_worse_always_conflict_free_and_reproducible(kind: str, size: int, seed: int) -> None:
+    problem = sc.scale_case(kind, size, seed)
+    params = replace(problem.params, lns_tries=60)
+    geom, choice = _warm(problem)
+    before = float(delays(geom, simulate(geom, choice[None]).final)[0] @ geom.weight)
+    out, tries = lns.improve(geom, params, choice, np.random.default_rng(5), lambda: False)
+    again, _ = lns.improve(geom, params, choice, np.random.default_rng(5), lambda: False)
+    assert np.array_equal(out, again)
+    assert 1 <= tries <= 60
+    after = float(delays(geom, simulate(geom, out[None]).final)[0] @ geom.weight)
+    assert after <= before + 1e-6
+    verdict = _referee_ok(problem, out)
+    assert verdict.feasible and verdict.total_delay_m == pytest.approx(after, abs=1e-3)
+
+
+def test_lns_improves_the_circle() -> None:
+    """circle 16: the warm start leaves thousands of metres of delay; the search takes off a good part."""
+    problem = sc.scale_case("circle", 16, 0)
+    geom, choice = _warm(problem)
+    before = float(delays(geom, simulate(geom, choice[None]).final)[0].sum())
+    out, _ = lns.improve(geom, replace(problem.params, lns_tries=64), choice, np.random.default_rng(0),
+                         lambda: False)
+    after = float(delays(geom, simulate(geom, out[None]).final)[0].sum())
+    assert before > 2000.0 and after < 0.8 * before
+
+
+def test_lns_stops_when_told_and_at_zero_delay() -> None:
+    problem = sc.scale_case("circle", 16, 0)
+    geom, choice = _warm(problem)
+    out, tries = lns.improve(geom, problem.params, choice, np.random.default_rng(0), lambda: True)
+    assert tries == 0 and np.array_equal(out, choice)
+    zero = sc.scale_case("circle", 12, 0)
+    geom, choice = _warm(zero)
+    assert float(delays(geom, simulate(geom, choice[None]).final).sum()) == 0.0
+    assert lns.improve(geom, zero.params, choice, np.random.default_rng(0), lambda: False)[1] == 0
+
+
+def test_improved_plus_runs_the_lns_and_without_it_does_not() -> None:
+    problem = sc.scale_case("circle", 16, 0)
+    params = replace(problem.params, iterations=3)
+    with_lns = ImprovedPlusACO(params).solve(problem, seed=0)
+    without = ImprovedPlusACO(replace(params, lns_tries=0)).solve(problem, seed=0)
+    for plan in (with_lns, without):
+        assert sc.referee(problem, plan.to_dict(history=False)["uavs"]).feasible
+    assert with_lns.total_delay_m < without.total_delay_m
