@@ -227,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default=None, help="case ids starting with this only (e.g. circle32)")
     parser.add_argument("--write", action="store_true", help=f"update the '{SECTION}' section of {DOC}")
     parser.add_argument("--resolver-note", default=None, help="what resolver code this is (default: from git)")
+    parser.add_argument("--section", default=SECTION, help=f"the heading to write (default: '{SECTION}')")
     args = parser.parse_args(argv)
     if args.build_refs:
         build_refs(args.minutes, args.only)
@@ -261,8 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     header = ["| case | algorithm | conflict-free | reference delay m | total delay m, conflict-free runs: mean (max) |"
               " delay / reference: mean (max) | wall s, median | wall s, max |",
               "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    lines = [SECTION, "",
-             f"`python bench/bench_resolver_scale.py --seeds {args.seeds} --write`, "
+    lines = [args.section, "",
+             f"`python bench/bench_resolver_scale.py --seeds {args.seeds} --write"
+             + ("" if args.section == SECTION else f" --section '{args.section}'") + "`, "
              f"{datetime.date.today().isoformat()}, {machine('numpy')}; `deadline_s = {DEADLINE_S}` "
              f"(`time.perf_counter`), resolver seeds 0..{args.seeds - 1}; {args.resolver_note or resolver_code()}; "
              "each plan re-checked by the independent "
@@ -297,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:
-        write_section(SECTION, text)
+        write_section(args.section, text)
         print(f"updated {DOC}", file=sys.stderr)
     return 0
 

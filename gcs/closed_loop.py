@@ -54,7 +54,7 @@ from gcs.lifecycle import ActiveConflict
 from gcs.model import AckReport, vehicle_track_id
 from gcs.orders import Autopilot, OrderKind, Orders, Setpoint, VehicleOrder
 from gcs.resolution import PlanEvent, ResolutionHandler, clusters
-from gcs.resolver import Intruder
+from gcs.resolver import Hint, Intruder
 from gcs.tracks import TrackSnapshot
 from gcs.vehicles import Vehicle, VehicleRegistry
 
@@ -673,7 +673,7 @@ class ClosedLoop:
         start_s = time_s + self.res.lead_s
         self.plans_made += 1
         ev = self.planner.plan_cluster(time_s, members, trigger, snap, goals_m, start_s=start_s,
-                                       plannable=plannable, max_speed_mps=caps)
+                                       plannable=plannable, max_speed_mps=caps, hints=self._hints(members, start_s))
         if ev is None:
             return ()
         plan_id = f"{'+'.join(ev.cluster)}@{time_s:.3f}"
@@ -748,6 +748,29 @@ class ClosedLoop:
             if not ev.plan.feasible and self.res.on_infeasible == "hold":
                 events.append(CommandEvent(time_s, t, "hold", plan_id))
         return (*ev.cluster, *sorted(suspects))
+
+    def _hints(self, members: tuple[str, ...], start_s: float) -> tuple[Hint, ...]:
+        """The plan each member is flying, from the step nearest ``start_s`` to its arrival: a replan's start.
+
+        A replan's step 0 starts at ``start_s``; step ``k`` of the hint is the old plan's step
+        ``round((start_s - t0) / step_s) + k`` (headings in the seed convention, as planned).
+        None for a member told to keep its velocity, or with no active plan.
+        """
+        out = []
+        for t in members:
+            c = self.commanded.get(t)
+            plan = None if c is None else self.plans.get(c.plan_id)
+            if plan is None or plan.status != "active" or t in plan.steady:
+                continue
+            u = next((u for u in plan.event.plan.uavs if u.id == t), None)
+            if u is None:
+                continue
+            first = max(0, round((start_s - plan.t0_s) / plan.step_s))
+            last = len(u.speed_mps) if u.arrived_step is None else u.arrived_step + 1
+            if first < last:
+                out.append(Hint(t, tuple(math.radians(float(h)) for h in u.heading_deg[first:last]),
+                                tuple(float(v) for v in u.speed_mps[first:last])))
+        return tuple(out)
 
     def _retire_plans(self) -> None:
         for plan in self.active_plans():

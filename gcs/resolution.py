@@ -51,7 +51,7 @@ from gcs.geodesy import seed_to_compass_deg
 from gcs.intents import IntentBook, intent_intruder
 from gcs.lifecycle import ActiveConflict
 from gcs.model import IntentReport, vehicle_track_id
-from gcs.resolver import Intruder, Plan, Problem, Resolver, UavState, make_resolver
+from gcs.resolver import Hint, Intruder, Plan, Problem, Resolver, UavState, make_resolver
 from gcs.tracks import TrackSnapshot
 
 _log = logging.getLogger("gcs.resolution")
@@ -253,22 +253,24 @@ class ResolutionHandler:
     def plan_cluster(self, time_s: float, members: Sequence[str], trigger: tuple[tuple[str, str], ...],
                      snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *, start_s: float | None = None,
                      plannable: Callable[[str], bool] | None = None,
-                     max_speed_mps: Mapping[str, float] | None = None) -> PlanEvent | None:
+                     max_speed_mps: Mapping[str, float] | None = None,
+                     hints: Sequence[Hint] = ()) -> PlanEvent | None:
         """Plan the fleet vehicles ``members`` (the closed loop's entry point).
 
         ``start_s``: step 0 starts then (every track extrapolated to it); ``plannable``:
         which fleet vehicles may be planned (others are kept clear of, as traffic);
-        ``max_speed_mps``: per-vehicle speed limits.
+        ``max_speed_mps``: per-vehicle speed limits; ``hints``: routes to start the search
+        from (the plans in flight, shifted to ``start_s``), used for the members planned.
         """
         snap = snapshot if start_s is None else shifted(snapshot, start_s - snapshot.time_s)
         ok = plannable or (lambda t: True)
         return self._plan(time_s, tuple(m for m in members if ok(m)), trigger, snap, goals_m,
-                          plannable=ok, max_speed_mps=max_speed_mps or {})
+                          plannable=ok, max_speed_mps=max_speed_mps or {}, hints=tuple(hints))
 
     def _plan(self, time_s: float, ours: tuple[str, ...], trigger: tuple[tuple[str, str], ...],
               snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *,
               plannable: Callable[[str], bool] = lambda t: True,
-              max_speed_mps: Mapping[str, float] | None = None) -> PlanEvent | None:
+              max_speed_mps: Mapping[str, float] | None = None, hints: tuple[Hint, ...] = ()) -> PlanEvent | None:
         params = self.config.resolver
         cluster = ours
         caps = max_speed_mps or {}
@@ -286,7 +288,7 @@ class ResolutionHandler:
             models = tuple(self._intruder(t, snapshot, intents.get(t)) for t in others)
             problem = Problem(uavs=tuple(self._uav(t, snapshot, g, caps.get(t)) for t, g in goals.items()
                                          if g is not None),
-                              intruders=models, params=params)
+                              intruders=models, params=params, hints=tuple(h for h in hints if h.id in cluster))
             seed = (self.config.resolution.seed + zlib.crc32((",".join(cluster) + f"@{time_s:.3f}").encode())) \
                 % (2**31)
             plan = self._solve(self.resolver, problem, seed)

@@ -6,6 +6,8 @@ the registry fed with the reports the translator would give.  No I/O.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -229,3 +231,46 @@ def test_min_distance_is_exact_between_samples() -> None:
     t = np.linspace(0, 1, 100001)
     d = np.hypot(-10 + 20 * t - 0.0, 0.0 - (-7 + 20 * t)).min()
     assert _min_distance(own, other) == pytest.approx(d, abs=1e-6)
+
+
+def test_a_replan_starts_from_the_plan_in_flight(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    """The pilot takes sys:2: sys:1 is replanned, and the resolver is handed sys:1's plan in flight (from the
+    step nearest the new plan's start) as the route to start from."""
+    loop, reg = world
+    problems = []
+    resolver = loop.planner.resolver
+
+    class Spy:  # the real resolver, with each problem it is given kept
+        def solve(self, problem: Any, **kw: Any) -> Any:
+            problems.append(problem)
+            return resolver.solve(problem, **kw)
+
+    loop.planner.resolver = Spy()
+    c = conflict(T0)
+    events, _ = loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    first = next(e for e in events if e.to_dict()["event"] == "plan")
+    assert problems[0].hints == ()  # nothing in flight yet
+    flying = loop.plans[first.plan_id]
+
+    def on_plan(t: float) -> TrackSnapshot:  # both where the plan has them, at its velocity
+        pos = {m: flying.expected_m(m, t) for m in ("sys:1", "sys:2")}
+        ahead = {m: flying.expected_m(m, t + 0.1) for m in pos}
+        return snapshot(t, pos, {m: ((ahead[m][0] - pos[m][0]) / 0.1, (ahead[m][1] - pos[m][1]) / 0.1) for m in pos})
+
+    for t in np.arange(T0 + 1, T0 + 5):
+        for s in (1, 2):
+            reg.ingest(heartbeat(s, float(t), "GUIDED"))
+        loop.on_cycle(float(t), [], [c], on_plan(float(t)), GOALS)
+    assert len(problems) == 1  # no replan while they fly it
+    reg.ingest(heartbeat(1, T0 + 5, "GUIDED"))
+    reg.ingest(heartbeat(2, T0 + 5, "STABILIZE"))
+    events, _ = loop.on_cycle(T0 + 5, [], [c], on_plan(T0 + 5), GOALS)
+    assert any(e.to_dict()["event"] == "plan" for e in events)
+    hints = problems[-1].hints
+    assert [h.id for h in hints] == ["sys:1"]
+    old = next(u for u in first.plan.uavs if u.id == "sys:1")
+    k = round(((T0 + 5 + 2.0) - (T0 + 2.0)) / 6.0)  # the new start (lead 2 s) against the old plan's step 0
+    last = len(old.speed_mps) if old.arrived_step is None else old.arrived_step + 1
+    assert k == 1
+    assert hints[0].speed_mps == tuple(float(v) for v in old.speed_mps[k:last])
+    assert hints[0].heading_rad == pytest.approx([np.deg2rad(h) for h in old.heading_deg[k:last]])

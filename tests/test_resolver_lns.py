@@ -10,7 +10,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from gcs.resolver import ImprovedPlusACO, Intruder, Problem, ResolverParams, UavState, lns, sequential
+from gcs.resolver import (
+    Hint,
+    ImprovedPlusACO,
+    Intruder,
+    Plan,
+    Problem,
+    ResolverParams,
+    UavState,
+    lns,
+    sequential,
+)
 from gcs.resolver.aco import build_plan, simulate
 from gcs.resolver.kinematics import Geometry, delays
 from gcs.resolver.separation import piece_min_distances, segment_min_distance
@@ -49,7 +59,7 @@ def test_screened_step_equals_measuring_every_pair(pieces: bool) -> None:
         reach = np.full(b, float(np.abs(vel).max() * geom.step_s))
         frm = np.zeros(m) if o_from is None else o_from
         rows = [np.broadcast_to(a, (b, m)) for a in (o_pos, o_vel, o_to, frm, o_to > frm,
-                                                      np.abs(o_vel) * geom.step_s)]  # each state, the same obstacles
+                                                      o_vel * (o_to - frm))]  # each state, the same obstacles
         got = sequential._clear(geom, pos, vel, t_end, reach, *rows)
         if o_from is None:
             d = segment_min_distance(pos[:, None, None] - o_pos, vel[..., None] - o_vel,
@@ -66,7 +76,7 @@ def test_screened_step_equals_measuring_every_pair(pieces: bool) -> None:
     one = np.ones((1, 1))
     got = sequential._clear(geom, np.array([0j]), np.full((1, geom.k), 15.0 + 0j), np.full((1, geom.k), geom.step_s),
                             np.array([15.0 * geom.step_s]), 2000.0 + 0j * one, 0j * one, geom.step_s * one,
-                            0.0 * one, one > 0, 0.0 * one)
+                            0.0 * one, one > 0, 0j * one)
     assert not got.any()
 
 
@@ -195,3 +205,104 @@ def test_improved_plus_runs_the_lns_and_without_it_does_not() -> None:
     for plan in (with_lns, without):
         assert sc.referee(problem, plan.to_dict(history=False)["uavs"]).feasible
     assert with_lns.total_delay_m < without.total_delay_m
+
+
+# --- hints: the plan in flight as the start of a replan ----------------------------------------------------
+
+def _hints_of(plan: Plan, first: int = 0) -> tuple[Hint, ...]:
+    out = []
+    for u in plan.uavs:
+        last = len(u.speed_mps) if u.arrived_step is None else u.arrived_step + 1
+        out.append(Hint(u.id, tuple(float(np.deg2rad(h)) for h in u.heading_deg[first:last]),
+                        tuple(float(v) for v in u.speed_mps[first:last])))
+    return tuple(out)
+
+
+def test_a_hint_flies_the_plan_it_came_from_and_shifted_its_remainder() -> None:
+    problem = sc.scale_case("live", 9, 0)
+    plan = ImprovedPlusACO(replace(problem.params, iterations=3)).solve(problem, seed=0)
+    assert plan.feasible
+    geom = Geometry.from_problem(problem)
+    choice = sequential.hinted_choice(geom, replace(problem, hints=_hints_of(plan)))
+    assert choice is not None
+    flown = build_plan(problem, geom, "x", 0, choice, (), "x")
+    for mine, theirs in zip(flown.uavs, plan.uavs, strict=True):
+        assert np.allclose(mine.path_m, theirs.path_m, atol=1e-6) and mine.arrived_step == theirs.arrived_step
+    # mid-flight: the UAVs where the plan has them after 5 steps, the plan's remainder as the hint
+    j = 5
+    moved = tuple(replace(u, start_m=tuple(p.path_m[j]), heading_rad=float(np.deg2rad(p.heading_deg[j - 1])))
+                  for u, p in zip(problem.uavs, plan.uavs, strict=True) if p.arrived_step is None or p.arrived_step >= j)
+    later = replace(problem, uavs=moved, hints=tuple(h for h in _hints_of(plan, j) if h.id in {u.id for u in moved}))
+    geom = Geometry.from_problem(later)
+    choice = sequential.hinted_choice(geom, later)
+    assert choice is not None
+    again = build_plan(later, geom, "x", 0, choice, (), "x")
+    by_id = {p.id: p for p in plan.uavs}
+    for mine in again.uavs:
+        theirs = by_id[mine.id]
+        n = len(theirs.path_m) - j
+        assert np.allclose(mine.path_m[:n], theirs.path_m[j:], atol=1e-6)
+    assert sc.referee(later, again.to_dict(history=False)["uavs"]).feasible  # the rest of a conflict-free plan
+
+
+def test_improved_plus_starts_from_a_conflict_free_hint() -> None:
+    """With a tiny work budget nothing else gets planned: the hint's plan (or a better one) comes back."""
+    problem = sc.scale_case("live", 9, 0)
+    plan = ImprovedPlusACO(replace(problem.params, iterations=3)).solve(problem, seed=0)
+    hinted = replace(problem, hints=_hints_of(plan))
+    got = ImprovedPlusACO().solve(hinted, seed=1, work_evals=1)
+    assert got.feasible and got.objective <= plan.objective + 1e-6
+    blind = ImprovedPlusACO().solve(problem, seed=1, work_evals=1)
+    assert not blind.feasible or blind.objective > got.objective
+    # the seed's variants ignore hints
+    from gcs.resolver import ImprovedACO
+    a, b = (ImprovedACO(replace(problem.params, iterations=2)).solve(p, seed=0) for p in (problem, hinted))
+    assert a.objective == b.objective and a.min_separation_m == b.min_separation_m
+
+
+def test_bad_hints_are_refused() -> None:
+    with pytest.raises(ValueError, match="as many finite headings as speeds"):
+        Hint("U1", (0.0, 1.0), (5.0,))
+    with pytest.raises(ValueError, match="finite"):
+        Hint("U1", (float("nan"),), (5.0,))
+
+
+# --- searches run together ----------------------------------------------------------------------------------
+
+def test_searches_run_together_give_each_ones_own_route() -> None:
+    """plan_many of several UAVs, each against its own obstacles, equals planning each alone when nothing
+    random is drawn (a beam wider than the states, ties "late")."""
+    problem = sc.scale_case("live", 6, 3)
+    problem = replace(problem, params=replace(problem.params, steps=8))
+    geom = Geometry.from_problem(problem)
+    routes = sequential.routes_of(geom, np.full((geom.steps, geom.n), geom.k // 2 + 1))  # all straight, faster
+    sets = [[r for j, r in enumerate(routes) if j != i] for i in range(geom.n)]
+    rng = np.random.default_rng(0)
+    together = sequential.plan_many(geom, list(range(geom.n)), sets, 10**6, rng)
+    for i in range(geom.n):
+        alone = sequential.plan_one(geom, i, sets[i], 10**6, np.random.default_rng(1))
+        a, b = together[i], alone
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert np.array_equal(a.choice, b.choice) and a.delay_m == b.delay_m
+    assert any(r is not None for r in together)
+
+
+def test_tie_rules_shape_the_route_and_bad_ones_are_refused() -> None:
+    problem = sc.scale_case("circle", 12, 0)
+    geom = Geometry.from_problem(problem)
+    straight = sequential.routes_of(geom, np.full((geom.steps, geom.n), geom.k // 2 + 1))  # all at the centre
+    late, early = (sequential.plan_one(geom, 0, straight[1:], 200, np.random.default_rng(0), ties=t)
+                   for t in ("late", "early"))
+    assert late is not None and early is not None
+
+    def lateness(r: sequential._Route) -> int:  # sum of step x |turn|
+        flown = np.flatnonzero(r.t_end_s > 0)
+        return int((flown * np.abs(r.choice[flown] // (geom.k // 3) - 1)).sum())
+
+    assert not np.array_equal(late.choice, early.choice)
+    assert lateness(late) > lateness(early) > 0  # it had to turn: later with "late", earlier with "early"
+    with pytest.raises(ValueError, match="ties must be one of"):
+        sequential.plan_many(geom, [0], [[]], 10, np.random.default_rng(0), ties=["soon"])
+    with pytest.raises(ValueError, match="one route set each"):
+        sequential.plan_many(geom, [0, 1], [[]], 10, np.random.default_rng(0))

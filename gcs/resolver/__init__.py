@@ -8,13 +8,14 @@ from +x/east).
 """
 
 from gcs.resolver.aco import ALGORITHMS, BasicACO, ImprovedACO, ImprovedPlusACO, make_resolver
-from gcs.resolver.model import Intruder, Plan, Problem, Resolver, ResolverParams, UavPlan, UavState
+from gcs.resolver.model import Hint, Intruder, Plan, Problem, Resolver, ResolverParams, UavPlan, UavState
 from gcs.resolver.scenario import parse_scenario
 from gcs.resolver.separation import flying_on_min_separation, plan_min_separation, segment_min_distance
 
 __all__ = [
     "ALGORITHMS",
     "BasicACO",
+    "Hint",
     "ImprovedACO",
     "ImprovedPlusACO",
     "Intruder",

@@ -24,8 +24,11 @@ Variants (see docs/resolver.md):
 * ``improved+``: ours.  The heuristic is the candidate's progress towards the goal from
   the CURRENT node, ``eta = (1 + (d_now - d_next) / L) / 2`` with ``L`` the longest step
   (it rewards heading at the goal and flying fast; power ``progress_weight``), the
-  ranked deposit, and on top of the colony: a prioritised beam-search warm start
-  (:mod:`gcs.resolver.sequential`); plans in conflict ranked by shortfall first; a local
+  ranked deposit, and on top of the colony: a start from the problem's hints (the plan in
+  flight, :class:`~gcs.resolver.model.Hint`) when they are conflict-free, else a prioritised
+  beam-search warm start that repairs rather than restarts (:mod:`gcs.resolver.sequential`);
+  a large-neighbourhood search (:mod:`gcs.resolver.lns`) from every conflict-free plan better
+  than the last it started from; plans in conflict ranked by shortfall first; a local
   search (:func:`_polish`) on the best plan once it has stood ``polish_after`` iterations
   (and at the last iteration), with pair moves, single-UAV re-planning and an exact
   clearing of the first conflicting step (:func:`_clear_first_conflict`); when stuck in
@@ -70,7 +73,7 @@ from gcs.resolver.separation import (
     piece_min_distances,
     segment_min_distance,
 )
-from gcs.resolver.sequential import replan, sequential_plans
+from gcs.resolver.sequential import hinted_choice, replan, sequential_plans
 from gcs.resolver.work import WorkMeter
 
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
@@ -674,12 +677,16 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
     best: _Best | None = None
     repair = variant.repair_first
     beam_rng = np.random.default_rng([seed, 1]) if variant.beam_search and params.beam_width else None
-    if beam_rng is not None:
+    hinted = hinted_choice(geom, problem) if variant.beam_search and problem.hints else None
+    if hinted is not None:  # e.g. the plan in flight: when it is conflict-free, the search starts from it
+        best, _, _ = _best_of(geom, params, simulate(geom, hinted[None]), repair)
+    if beam_rng is not None and (best is None or best.conflict):
         cheap = None if timer is None or deadline_s is None or now_s is None else \
             (lambda: now_s() - t_start < _WARM_SHARE * deadline_s)
         warm = sequential_plans(geom, params.beam_width, beam_rng, out_of_time, params.warm_starts, check, cheap)
         if warm:
-            best, _, _ = _best_of(geom, params, simulate(geom, np.stack(warm)), repair)
+            cand, _, _ = _best_of(geom, params, simulate(geom, np.stack(warm)), repair)
+            best = cand if cand.beats(best, repair) else best
     lns_rng = np.random.default_rng([seed, 2]) if variant.beam_search and params.lns_tries else None
     lns_at = [np.inf]  # the objective the large-neighbourhood search last started from
 

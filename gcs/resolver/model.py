@@ -61,7 +61,7 @@ class ResolverParams:
     local_search_window: int = 5  # improved+: longest span (steps) of a two-step move on a conflict-free plan
     polish_after: int = 10  # improved+: polish the best plan once it has stood this many iterations
     beam_width: int = 200  # improved+: beam of the prioritised warm start and re-planning (0 = neither)
-    warm_starts: int = 3  # improved+: prioritised warm starts from this many first orders (1 to 3), the best kept
+    warm_starts: int = 4  # improved+: this many prioritised warm starts (1 to 4, gcs.resolver.sequential), the best kept
     min_batches: int = 24  # improved+: at least this many joint plans per iteration (grows M for big clusters)
     lns_tries: int = 400  # improved+: at most this many large-neighbourhood tries on a conflict-free plan (0 = none)
     lns_patience: int = 48  # improved+: end a large-neighbourhood search after this many tries without gain
@@ -93,7 +93,7 @@ class ResolverParams:
             "local_search_window": (self.local_search_window >= 1, "must be >= 1"),
             "polish_after": (self.polish_after >= 0, "must be >= 0"),
             "beam_width": (self.beam_width >= 0, "must be >= 0"),
-            "warm_starts": (1 <= self.warm_starts <= 3, "must be 1, 2 or 3"),
+            "warm_starts": (1 <= self.warm_starts <= 4, "must be 1, 2, 3 or 4"),
             "min_batches": (self.min_batches >= 1, "must be >= 1"),
             "lns_tries": (self.lns_tries >= 0, "must be >= 0"),
             "lns_patience": (self.lns_patience >= 1, "must be >= 1"),
@@ -197,13 +197,35 @@ class Intruder:
 
 
 @dataclass(frozen=True)
+class Hint:
+    """A route for UAV ``id`` to start the search from: per step from t0, the heading (seed
+    convention, radians) and speed to fly.  For example the plan in flight, shifted to the new
+    t0 (the closed loop's replans).  Only a start: ``improved+`` flies it in its own step model
+    (each heading change rounded to the nearest of -yaw, 0, +yaw, each speed to the nearest
+    option) and keeps it when it ranks best; after the hint's last step, and for a UAV with no
+    hint, the route turns towards the goal at the top speed.  The seed's variants ignore it.
+    """
+
+    id: str
+    heading_rad: tuple[float, ...]
+    speed_mps: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.heading_rad) != len(self.speed_mps) or not all(
+                math.isfinite(x) for x in (*self.heading_rad, *self.speed_mps)):
+            raise ValueError(f"hint {self.id!r}: needs as many finite headings as speeds")
+
+
+@dataclass(frozen=True)
 class Problem:
-    """A conflict cluster to resolve, at time ``t0_s`` (the plan's time origin)."""
+    """A conflict cluster to resolve, at time ``t0_s`` (the plan's time origin); ``hints``: routes to start
+    from (:class:`Hint`, at most one per UAV)."""
 
     uavs: tuple[UavState, ...]
     intruders: tuple[Intruder, ...] = ()
     params: ResolverParams = ResolverParams()
     t0_s: float = 0.0
+    hints: tuple[Hint, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,7 +25,7 @@ import numpy as np
 
 from gcs.resolver.deadline import DeadlinePassedError
 from gcs.resolver.kinematics import Geometry, State, advance, delays
-from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray
+from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Problem
 from gcs.resolver.separation import piece_min_distances, segment_min_distance
 
 # a beam state's cell indices, turn count and search are packed into one int64 key (18 + 18 + 12 + 8 bits)
@@ -129,7 +129,7 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
         if from_t is not None:
             o_from[t, :, :m] = from_t
     o_live = o_to > o_from
-    o_run = np.abs(o_vel) * step_s  # (T, steps, M) how far each obstacle segment can fly in its step
+    o_run = o_vel * (o_to - o_from)  # (T, steps, M) each obstacle segment's displacement within its step
     who = np.asarray(uavs, dtype=np.int64)
     speed_t = geom.speed_mps[who]  # (T, K) each search's options, within its UAV's limit
     reach_t = speed_t * step_s
@@ -223,7 +223,7 @@ def plan_pair(geom: Geometry, a: int, b: int, routes: list[_Route], beam: int, r
     k_count, step_s, sep = geom.k, geom.step_s, geom.separation_m
     o_pos, o_vel, o_to, o_from = _obstacles(geom, routes)
     o_from = np.zeros_like(o_to) if o_from is None else o_from
-    o_live, o_run = o_to > o_from, np.abs(o_vel) * step_s
+    o_live, o_run = o_to > o_from, o_vel * (o_to - o_from)
     turn_step = np.repeat([-1, 0, 1], k_count // 3)
     w = geom.weight[[a, b]]
     cell = float(min(geom.speed_mps[a].min(), geom.speed_mps[b].min())) * step_s / 2.0
@@ -342,20 +342,23 @@ def _beam(keep: IntArray, group: IntArray, beam: int, rng: np.random.Generator) 
 
 def _clear(geom: Geometry, pos: ComplexArray, vel: ComplexArray, t_end: FloatArray, reach_m: FloatArray,
            o_pos: ComplexArray, o_vel: ComplexArray, o_to: FloatArray, o_from: FloatArray, o_live: BoolArray,
-           o_run: FloatArray) -> BoolArray:
+           o_run: ComplexArray) -> BoolArray:
     """(B, K) whether each state's manoeuvre (segment ``pos + vel t``, ``t`` in ``[0, t_end]``) keeps
     separation from every live obstacle segment of its own (row ``b`` of the (B, M) ``o_*``: at ``o_pos``
-    at ``o_from`` s into the step, flying ``o_vel`` until ``o_to``; ``o_run`` = ``|o_vel| step_s``).
+    at ``o_from`` s into the step, flying ``o_vel`` until ``o_to``; ``o_run`` = ``o_vel (o_to - o_from)``).
 
-    Exact, with a screen: a state flies at most ``reach_m`` (B,) in the step and an obstacle at most
-    ``o_run``, so a pair whose start points are farther apart than ``separation + reach + run``
-    keeps separation without being measured.  Only the other pairs are measured (exact closest
-    approach), all of a state's K manoeuvres at once.
+    Exact, with a screen: a state stays within ``reach_m`` (B,) of ``pos`` during the step and an
+    obstacle on its segment, so a pair whose point-to-segment distance exceeds ``separation +
+    reach`` keeps separation without being measured.  Only the other pairs are measured (exact
+    closest approach), all of a state's K manoeuvres at once.
     """
     ok = np.ones(vel.shape, dtype=bool)
     if o_pos.shape[1] == 0:
         return ok
-    near = o_live & (np.abs(pos[:, None] - o_pos) <= geom.separation_m + reach_m[:, None] + o_run)
+    w = pos[:, None] - o_pos  # (B, M) from each obstacle segment's start to the state
+    run2 = o_run.real ** 2 + o_run.imag ** 2
+    along = np.clip((w.real * o_run.real + w.imag * o_run.imag) / np.where(run2 > 0.0, run2, 1.0), 0.0, 1.0)
+    near = o_live & (np.abs(w - along * o_run) <= geom.separation_m + reach_m[:, None])
     b, j = np.nonzero(near)  # row-major: b ascending
     if b.size == 0:
         return ok
@@ -469,14 +472,15 @@ def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of
                      another: Callable[[], bool] | None = None) -> list[IntArray]:
     """Joint choices (steps, n) by prioritised planning from up to ``starts`` first orders (see the module).
 
-    The starts are: highest priority first, and among equal priorities the given order (ties
-    "late", then "random": :func:`plan_many`), then the shortest trip first ("late").  When ``check`` raises
+    The starts are: highest priority first, and among equal priorities the given order, then the
+    shortest trip first, then the longest first (ties "late": :func:`plan_many`), then the given
+    order again with ties "random".  When ``check`` raises
     ``DeadlinePassedError`` (checked at every step of every beam search), the plans found so far.
     ``another``, when given, is asked before each order after the first: False ends the warm start
     there (improved+ under a deadline: a second order only while the first were cheap).
     """
     trip = np.abs(geom.goal_m - geom.start_m)
-    plans = [(np.arange(geom.n), "late"), (np.arange(geom.n), "random"), (trip, "late")]
+    plans = [(np.arange(geom.n), "late"), (trip, "late"), (-trip, "late"), (np.arange(geom.n), "random")]
     found: list[IntArray] = []
     for m, (key, ties) in enumerate(plans[:starts]):
         if m and found and another is not None and not another():
@@ -519,3 +523,32 @@ def replan(geom: Geometry, choice: IntArray, uav: int, beam: int, rng: np.random
     out = choice.copy()
     out[:, uav] = route.choice
     return out
+
+
+def hinted_choice(geom: Geometry, problem: Problem) -> IntArray | None:
+    """The joint choice (steps, n) that flies ``problem.hints`` in the step model (see
+    :class:`~gcs.resolver.model.Hint`), or None when no UAV of the problem has a hint.
+
+    Each step's heading change is rounded to the nearest manoeuvre (-yaw, straight, +yaw: at
+    most one yaw per step) and the speed to the UAV's nearest option; without a hint (or past
+    its end), the UAV turns towards its goal at its top speed.
+    """
+    hints = {h.id: h for h in problem.hints}
+    if not any(u.id in hints for u in problem.uavs):
+        return None
+    s_count = geom.k // 3
+    yaw = float(geom.turn_rad[-1])
+    state = State.initial(geom, 1)
+    choice = np.empty((geom.steps, geom.n), dtype=np.int64)
+    for k in range(geom.steps):
+        for i, u in enumerate(problem.uavs):
+            h = hints.get(u.id)
+            if h is not None and k < len(h.heading_rad):
+                want, speed = h.heading_rad[k], h.speed_mps[k]
+            else:
+                want, speed = float(np.angle(geom.goal_m[i] - state.pos_m[0, i])), float(geom.top_speed_mps[i])
+            off = (want - float(state.heading_rad[0, i]) + np.pi) % (2 * np.pi) - np.pi
+            turn = int(np.clip(np.round(off / yaw), -1, 1)) + 1
+            choice[k, i] = turn * s_count + int(np.argmin(np.abs(geom.speed_mps[i, :s_count] - speed)))
+        state = advance(geom, state, choice[None, k]).end
+    return choice
