@@ -477,7 +477,8 @@ def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of
     order again with ties "random".  When ``check`` raises
     ``DeadlinePassedError`` (checked at every step of every beam search), the plans found so far.
     ``another``, when given, is asked before each order after the first: False ends the warm start
-    there (improved+ under a deadline: a second order only while the first were cheap).
+    there (improved+ under a deadline: a second order only while the first were cheap).  A plan
+    with zero delay ends it too.
     """
     trip = np.abs(geom.goal_m - geom.start_m)
     plans = [(np.arange(geom.n), "late"), (trip, "late"), (-trip, "late"), (np.arange(geom.n), "random")]
@@ -492,6 +493,8 @@ def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of
             break
         if choice is not None:
             found.append(choice)
+            if all(r.delay_m == 0.0 for r in routes_of(geom, choice)):
+                break  # zero delay: no other start can beat it
     return found
 
 
