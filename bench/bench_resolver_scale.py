@@ -2,6 +2,7 @@
 
     python bench/bench_resolver_scale.py [--seeds 5] [--write]      # the benchmark
     python bench/bench_resolver_scale.py --build-refs [--minutes M]  # rebuild bench/resolver_refs/
+    python bench/bench_resolver_scale.py --unseen [--write]          # never-tuned cases, no references
 
 Cases (:data:`CASES`) come from :func:`sitl_fixtures.resolve_scale.scale_case`.  Each has a
 long-run reference in ``bench/resolver_refs/<case>.json``: the best plan of a slow seeded search
@@ -55,6 +56,12 @@ CASES: tuple[tuple[str, int, int], ...] = (
     *(("tight", n, s) for s in (0, 1) for n in (17, 18, 19)),
 )
 WEIGHT = {"circle": 3.0, "box": 3.0, "live": 1.0, "tight": 1.0}  # share of the reference-building time
+# Cases never used to tune the resolver (issue 10's "cases that you have never seen"): other sizes and seeds.
+UNSEEN: tuple[tuple[str, int, int], ...] = (
+    ("circle", 14, 21), ("circle", 20, 22), ("circle", 28, 23), ("box", 25, 24), ("box", 35, 25), ("box", 40, 26),
+    ("live", 7, 27), ("live", 10, 28), ("live", 12, 29), ("tight", 17, 30), ("tight", 18, 31), ("tight", 19, 32),
+)
+UNSEEN_SECTION = "## Resolver at scale: unseen cases"
 
 
 def case_id(kind: str, size: int, seed: int) -> str:
@@ -219,6 +226,39 @@ def resolver_code() -> str:
     return f"`gcs/resolver` of commit {head}" + (" with uncommitted changes" if dirty.strip() else "")
 
 
+def unseen(seeds: int, write: bool) -> int:
+    """Every algorithm on :data:`UNSEEN`: conflict-free runs (by the referee), delay, wall time."""
+    algorithms = ("improved+", "improved", "basic")
+    lines = [UNSEEN_SECTION, "",
+             f"`python bench/bench_resolver_scale.py --unseen --seeds {seeds} --write`, "
+             f"{datetime.date.today().isoformat()}, {machine('numpy')}; `deadline_s = {DEADLINE_S}`, resolver seeds "
+             f"0..{seeds - 1}; {resolver_code()}. Cases of the same kinds and sizes as the benchmark's, at seeds never "
+             "used while the resolver was tuned (`UNSEEN` in the script). They have no long-run reference yet, so "
+             "the delay is shown without a ratio.", "",
+             "| case | UAVs + intruders | algorithm | conflict-free | total delay m, conflict-free runs: mean (max) | "
+             "wall s, median | wall s, max |", "| --- | ---: | --- | ---: | ---: | ---: | ---: |"]
+    totals = {a: [0, 0, 0] for a in algorithms}  # conflict-free, runs, over 1.1 s
+    for kind, size, seed in UNSEEN:
+        problem = scale_case(kind, size, seed)
+        for a in algorithms:
+            runs = run_case(problem, a, seeds)
+            ok = [r.delay_m for r in runs if r.feasible]
+            walls = [r.wall_s for r in runs]
+            delay = "-" if not ok else f"{statistics.mean(ok):.0f} ({max(ok):.0f})"
+            lines.append(f"| {kind} {size} (seed {seed}) | {len(problem.uavs)} + {len(problem.intruders)} | `{a}` | "
+                         f"{len(ok)}/{len(runs)} | {delay} | {statistics.median(walls):.2f} | {max(walls):.2f} |")
+            print(lines[-1], file=sys.stderr)
+            t = totals[a]
+            t[0], t[1], t[2] = t[0] + len(ok), t[1] + len(runs), t[2] + sum(w > 1.1 * DEADLINE_S for w in walls)
+    lines += ["", "| algorithm | conflict-free runs | runs over 1.1 s |", "| --- | ---: | ---: |"]
+    lines += [f"| `{a}` | {t[0]}/{t[1]} | {t[2]}/{t[1]} |" for a, t in totals.items()]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if write:
+        write_section(UNSEEN_SECTION, text)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5, help="resolver seeds per algorithm and case")
@@ -228,10 +268,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--write", action="store_true", help=f"update the '{SECTION}' section of {DOC}")
     parser.add_argument("--resolver-note", default=None, help="what resolver code this is (default: from git)")
     parser.add_argument("--section", default=SECTION, help=f"the heading to write (default: '{SECTION}')")
+    parser.add_argument("--unseen", action="store_true", help="run the never-tuned cases (no references: "
+                        f"conflict-free runs, delay and runtime), '{UNSEEN_SECTION}'")
     args = parser.parse_args(argv)
     if args.build_refs:
         build_refs(args.minutes, args.only)
         return 0
+    if args.unseen:
+        return unseen(args.seeds, args.write)
     load_before = load()
     algorithms = ("improved+", "improved", "basic")
     assert set(algorithms) == set(ALGORITHMS)
