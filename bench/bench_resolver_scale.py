@@ -160,9 +160,9 @@ def build_ref(kind: str, size: int, seed: int, budget_cpu_s: float) -> dict[str,
     return record
 
 
-def build_refs(minutes: float, only: str | None) -> None:
+def build_refs(minutes: float, only: str | None, of: tuple[tuple[str, int, int], ...] = CASES) -> None:
     REFS.mkdir(parents=True, exist_ok=True)
-    cases = [c for c in CASES if only is None or case_id(*c).startswith(only)]
+    cases = [c for c in of if only is None or case_id(*c).startswith(only)]
     unit = minutes * 60.0 / sum(WEIGHT[k] for k, _, _ in cases)
     for kind, size, seed in cases:
         rec = build_ref(kind, size, seed, unit * WEIGHT[kind])
@@ -233,25 +233,41 @@ def unseen(seeds: int, write: bool) -> int:
              f"`python bench/bench_resolver_scale.py --unseen --seeds {seeds} --write`, "
              f"{datetime.date.today().isoformat()}, {machine('numpy')}; `deadline_s = {DEADLINE_S}`, resolver seeds "
              f"0..{seeds - 1}; {resolver_code()}. Cases of the same kinds and sizes as the benchmark's, at seeds never "
-             "used while the resolver was tuned (`UNSEEN` in the script). They have no long-run reference yet, so "
-             "the delay is shown without a ratio.", "",
-             "| case | UAVs + intruders | algorithm | conflict-free | total delay m, conflict-free runs: mean (max) | "
-             "wall s, median | wall s, max |", "| --- | ---: | --- | ---: | ---: | ---: | ---: |"]
-    totals = {a: [0, 0, 0] for a in algorithms}  # conflict-free, runs, over 1.1 s
+             "used while the resolver was tuned (`UNSEEN` in the script). Their long-run references were built "
+             "after the resolver was frozen (`--build-refs --unseen`, the same slow search as the benchmark's, "
+             "with less time: their 'found by' and CPU are in each `bench/resolver_refs/<case>.json`).", "",
+             "| case | UAVs + intruders | algorithm | conflict-free | reference delay m | total delay m, conflict-free "
+             "runs: mean (max) | delay / reference: mean (max) | wall s, median | wall s, max |",
+             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    totals = {a: [0, 0, 0, 0, 0] for a in algorithms}  # conflict-free, runs, over 1.1 s, over 1.25x, with a ref
     for kind, size, seed in UNSEEN:
         problem = scale_case(kind, size, seed)
+        path = REFS / f"{case_id(kind, size, seed)}.json"
+        ref_m = json.loads(path.read_text())["total_delay_m"] if path.exists() else None
         for a in algorithms:
             runs = run_case(problem, a, seeds)
             ok = [r.delay_m for r in runs if r.feasible]
             walls = [r.wall_s for r in runs]
             delay = "-" if not ok else f"{statistics.mean(ok):.0f} ({max(ok):.0f})"
+            if not ok or ref_m is None:
+                ratio = "-"
+            elif ref_m > 1e-6:
+                ratio = f"{statistics.mean(ok) / ref_m:.2f} ({max(ok) / ref_m:.2f})"
+            else:
+                ratio = "= 0" if max(ok) <= 1e-6 else "> 0"
+            ref_text = "-" if ref_m is None else f"{ref_m:.0f}"
             lines.append(f"| {kind} {size} (seed {seed}) | {len(problem.uavs)} + {len(problem.intruders)} | `{a}` | "
-                         f"{len(ok)}/{len(runs)} | {delay} | {statistics.median(walls):.2f} | {max(walls):.2f} |")
+                         f"{len(ok)}/{len(runs)} | {ref_text} | {delay} | {ratio} | {statistics.median(walls):.2f} | "
+                         f"{max(walls):.2f} |")
             print(lines[-1], file=sys.stderr)
             t = totals[a]
             t[0], t[1], t[2] = t[0] + len(ok), t[1] + len(runs), t[2] + sum(w > 1.1 * DEADLINE_S for w in walls)
-    lines += ["", "| algorithm | conflict-free runs | runs over 1.1 s |", "| --- | ---: | ---: |"]
-    lines += [f"| `{a}` | {t[0]}/{t[1]} | {t[2]}/{t[1]} |" for a, t in totals.items()]
+            if ref_m is not None:
+                t[3] += sum(d > 1.25 * ref_m + 1e-6 for d in ok)
+                t[4] += len(ok)
+    lines += ["", "| algorithm | conflict-free runs | runs over 1.25x reference (of the conflict-free with one) | "
+              "runs over 1.1 s |", "| --- | ---: | ---: | ---: |"]
+    lines += [f"| `{a}` | {t[0]}/{t[1]} | {t[3]}/{t[4]} | {t[2]}/{t[1]} |" for a, t in totals.items()]
     text = "\n".join(lines) + "\n"
     print(text)
     if write:
@@ -272,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"conflict-free runs, delay and runtime), '{UNSEEN_SECTION}'")
     args = parser.parse_args(argv)
     if args.build_refs:
-        build_refs(args.minutes, args.only)
+        build_refs(args.minutes, args.only, UNSEEN if args.unseen else CASES)
         return 0
     if args.unseen:
         return unseen(args.seeds, args.write)

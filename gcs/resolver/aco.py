@@ -80,8 +80,8 @@ _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
 _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
 _STALL_GAIN = 0.99  # in conflict, the shortfall must fall by 1 % to count as progress (stop when stalled)
 _WARM_SHARE = 0.3  # under a deadline, another warm-start order only while the warm start has used less than this
-_SCORE_ROWS = 64
-_REDRAW_ROWS = 4  # with a deadline, a step's redraws are made for this many rows at a time  # with a deadline, rows are scored this many at a time, the deadline checked in between
+_SCORE_ROWS = 64  # with a deadline, rows are scored this many at a time, the deadline checked in between
+_REDRAW_ROWS = 4  # with a deadline, a step's redraws are made for this many rows at a time
 
 
 @dataclass(frozen=True)

@@ -1,17 +1,23 @@
 """``improved+``'s large-neighbourhood search on a conflict-free joint plan (issue 10; ours, not the seed's).
 
 Each try frees a few UAVs (at most ``lns_free``) and re-plans them one at a time, in a random
-order, by the beam search of :mod:`gcs.resolver.sequential` (beam ``lns_beam``) against the
-intruders, the routes of the UAVs not freed and those of the freed ones re-planned so far.  The new joint plan is kept when its objective
-(sum w_i D_i, Eq. 7) is no worse: equal plans are kept too, so the search drifts across
-plateaus.  A try stops as soon as its partial objective (the fixed UAVs' delays plus the
-re-planned ones') exceeds the current one, since delays only add.
+order, by the beam search of :mod:`gcs.resolver.sequential` (beam ``lns_beam``, a tie rule drawn
+per try: "late" or "random") against the intruders, the routes of the UAVs not freed and those of
+the freed ones re-planned so far.  A try stops as soon as its partial objective (the fixed UAVs'
+delays plus the re-planned ones') exceeds the current one, since delays only add.
+
+``lns_batch`` tries run together: the r-th re-planning of every try is one
+:func:`~gcs.resolver.sequential.plan_many` call.  Of a batch, the best joint plan whose
+objective (sum w_i D_i, Eq. 7) is no worse than the current one is kept; equal plans are kept
+too, so the search drifts across plateaus.
 
 Which UAVs are freed, per try (seeded):
 
 * with probability 0.6, when some UAV is delayed: a delayed UAV (drawn in proportion to its
-  weighted delay) and the UAVs that come nearest to it at a common step (drawn among its
-  ``2 k`` nearest), so that the ones in its way move with it;
+  weighted delay) and then, half of the time, the UAVs that its route alone (among the
+  intruders only, planned once per UAV) conflicts with, re-planned after it so that they make
+  way; otherwise those that come nearest to it at a common step (drawn among its ``2 k``
+  nearest), in a random order;
 * otherwise ``k`` UAVs drawn uniformly.
 
 ``k`` is drawn uniformly from ``1..lns_free``.  Every route is conflict-free against the fixed
@@ -20,8 +26,8 @@ the caller re-checks the result all the same.
 
 The search ends at zero objective, after ``lns_tries`` tries, after ``lns_patience`` tries
 without a strict improvement, when ``out_of_time`` says so (deadline or work budget, asked
-before each try), or when ``check`` raises :class:`~gcs.resolver.deadline.DeadlinePassedError`
-inside a beam search (the try is dropped).  The best plan so far is returned in every case.
+before each batch), or when ``check`` raises :class:`~gcs.resolver.deadline.DeadlinePassedError`
+inside a beam search (the batch is dropped).  The best plan so far is returned in every case.
 """
 
 from __future__ import annotations

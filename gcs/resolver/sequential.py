@@ -7,13 +7,17 @@ colony (:mod:`gcs.resolver.kinematics`): every state of the beam tries all K
 manoeuvres, keeps those that stay strictly more than ``separation_m`` from every
 obstacle during the step (exact closest approach), and the beam keeps one state per
 cell (half the UAV's shortest step) and heading.  It keeps the ``beam`` states nearest the
-goal, half of them, and a random half of the rest.  The first manoeuvre that captures
-the goal ends the search (the UAV arrives, delay 0, and leaves the airspace).  Without
-an arrival, the state nearest the goal after the last step wins.
+goal, half of them, and a random half of the rest (states equally near: by a tie rule,
+:func:`plan_many`).  The first manoeuvre that captures the goal ends the search (the UAV
+arrives, delay 0, and leaves the airspace).  Without an arrival, the state nearest the goal
+after the last step wins.  Several such searches run together in :func:`plan_many`;
+:func:`plan_pair` plans two UAVs jointly.
 
-When one UAV finds no conflict-free route, it moves to the front of the order, and the
-planning starts again (at most ``n + 2`` orders).  The result is a joint choice
-(steps, n) for the colony to fly and check, or None.
+When one UAV finds no conflict-free route, the plan is repaired, not restarted
+(:func:`_prioritised`): the routes in its way are un-planned and queued again, and two UAVs
+that block each other in either order are planned jointly.  The result is a joint choice
+(steps, n) for the colony to fly and check, or None.  :func:`hinted_choice` flies the
+problem's hints (the plan in flight) instead.
 """
 
 from __future__ import annotations
