@@ -175,15 +175,15 @@ def test_lns_never_worse_always_conflict_free_and_reproducible(kind: str, size: 
     assert verdict.feasible and verdict.total_delay_m == pytest.approx(after, abs=1e-3)
 
 
-def test_lns_improves_the_circle() -> None:
-    """circle 16: the warm start leaves thousands of metres of delay; the search takes off a good part."""
-    problem = sc.scale_case("circle", 16, 0)
+def test_lns_improves_the_warm_start() -> None:
+    """live 12 (seed 1): the first warm start leaves about 900 m of delay; 96 tries take off most of it."""
+    problem = sc.scale_case("live", 12, 1)
     geom, choice = _warm(problem)
     before = float(delays(geom, simulate(geom, choice[None]).final)[0].sum())
-    out, _ = lns.improve(geom, replace(problem.params, lns_tries=64), choice, np.random.default_rng(0),
+    out, _ = lns.improve(geom, replace(problem.params, lns_tries=96), choice, np.random.default_rng(0),
                          lambda: False)
     after = float(delays(geom, simulate(geom, out[None]).final)[0].sum())
-    assert before > 2000.0 and after < 0.8 * before
+    assert before > 500.0 and after < 0.5 * before
 
 
 def test_lns_stops_when_told_and_at_zero_delay() -> None:
@@ -191,7 +191,7 @@ def test_lns_stops_when_told_and_at_zero_delay() -> None:
     geom, choice = _warm(problem)
     out, tries = lns.improve(geom, problem.params, choice, np.random.default_rng(0), lambda: True)
     assert tries == 0 and np.array_equal(out, choice)
-    zero = sc.scale_case("circle", 12, 0)
+    zero = sc.scale_case("box", 20, 0)
     geom, choice = _warm(zero)
     assert float(delays(geom, simulate(geom, choice[None]).final).sum()) == 0.0
     assert lns.improve(geom, zero.params, choice, np.random.default_rng(0), lambda: False)[1] == 0

@@ -39,7 +39,7 @@ import numpy as np
 from gcs.resolver.deadline import DeadlinePassedError
 from gcs.resolver.kinematics import Geometry
 from gcs.resolver.model import IntArray, ResolverParams
-from gcs.resolver.sequential import _conflicting, _Route, plan_many, routes_of
+from gcs.resolver.sequential import GREED, _conflicting, _Route, plan_many, routes_of
 
 _NEAR_SHARE = 0.6  # share of tries built around a delayed UAV
 _BLOCKER_SHARE = 0.5  # of those, the share that frees the UAVs in the way of its route alone
@@ -89,7 +89,8 @@ def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current
     trials = [list(routes) for _ in frees]
     cost = [current - sum(float(w[i]) * routes[i].delay_m for i in free) for free in frees]
     alive = list(range(len(frees)))
-    ties = [str(m) for m in rng.choice(["late", "random"], len(frees))]  # each try ranks ties its own way
+    ties = [str(m) for m in rng.choice(["late", "random"], len(frees))]  # each try ranks ties its own way,
+    greed = [float(g) for g in rng.choice([0.5, GREED], len(frees))]  # and keeps its own share of the nearest
     limit = current + _TIE * max(1.0, current)
     for r in range(max(len(f) for f in frees)):
         now = [t for t in alive if len(frees[t]) > r]
@@ -100,7 +101,7 @@ def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current
             pending = set(frees[t][r:])  # the freed UAVs not yet re-planned are no obstacles
             sets.append([trials[t][j] for j in range(n) if j not in pending])
         found = plan_many(geom, [frees[t][r] for t in now], sets, params.lns_beam, rng, check,
-                          [ties[t] for t in now])
+                          [ties[t] for t in now], [greed[t] for t in now])
         for t, route in zip(now, found, strict=True):
             i = frees[t][r]
             if route is not None:

@@ -7,8 +7,8 @@ colony (:mod:`gcs.resolver.kinematics`): every state of the beam tries all K
 manoeuvres, keeps those that stay strictly more than ``separation_m`` from every
 obstacle during the step (exact closest approach), and the beam keeps one state per
 cell (half the UAV's shortest step) and heading.  It keeps the ``beam`` states nearest the
-goal, half of them, and a random half of the rest (states equally near: by a tie rule,
-:func:`plan_many`).  The first manoeuvre that captures the goal ends the search (the UAV
+goal, a share of them (the greed), and a random draw of the rest (states equally near: by a
+tie rule, :func:`plan_many`).  The first manoeuvre that captures the goal ends the search (the UAV
 arrives, delay 0, and leaves the airspace).  Without an arrival, the state nearest the goal
 after the last step wins.  Several such searches run together in :func:`plan_many`;
 :func:`plan_pair` plans two UAVs jointly.
@@ -37,6 +37,8 @@ _CELL_RANGE = 1 << 18
 _TURN_RANGE = 1 << 12
 _TRY_RANGE = 1 << 8  # so plan_many runs at most this many searches at once
 TIES = ("late", "early", "random")  # plan_many: how equally near states are ranked
+_CELL_SHARE = 0.5  # a beam cell is this share of the UAV's shortest step
+GREED = 0.75  # default share of a beam kept for the states nearest the goal (the rest: drawn at random)
 _PAIR_CELLS = 1 << 12  # plan_pair: two cells and two turn counts in one key (12 + 12 + 12 + 12 + 6 + 6 bits)
 _PAIR_TURNS = 1 << 6
 
@@ -96,13 +98,14 @@ def _obstacles(geom: Geometry,
 
 
 def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.random.Generator,
-             check: Callable[[], None] | None = None, ties: str = "late") -> _Route | None:
+             check: Callable[[], None] | None = None, ties: str = "late", greed: float = GREED) -> _Route | None:
     """A conflict-free route for UAV ``uav`` among the intruders and ``routes``, or None (:func:`plan_many`)."""
-    return plan_many(geom, [uav], [routes], beam, rng, check, [ties])[0]
+    return plan_many(geom, [uav], [routes], beam, rng, check, [ties], [greed])[0]
 
 
 def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], beam: int, rng: np.random.Generator,
-              check: Callable[[], None] | None = None, ties: list[str] | None = None) -> list[_Route | None]:
+              check: Callable[[], None] | None = None, ties: list[str] | None = None,
+              greed: list[float] | None = None) -> list[_Route | None]:
     """Independent beam searches, run together: for each ``t``, a conflict-free route for UAV ``uavs[t]`` among
     the intruders and ``route_sets[t]``, or None.
 
@@ -114,7 +117,9 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
     ranked; they are common, since the same turns in another order reach the same point.  "late"
     prefers the state that made its turns latest (the sum of step x |turn|), "early" the earliest,
     "random" a random one.  The choice shapes the route a lot (and so its effect on the UAVs
-    planned after it), so improved+ varies it between its warm starts and tries.
+    planned after it), so improved+ varies it between its warm starts and tries.  ``greed`` (one per
+    search, in [0, 1], default :data:`GREED`): the share of the beam kept for the states nearest
+    the goal; the rest is a random draw of the others.
     ``check`` (improved+'s deadline, :mod:`gcs.resolver.deadline`) is called before each step: it
     may raise ``DeadlinePassedError``.
     """
@@ -139,7 +144,7 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
     reach_t = speed_t * step_s
     top_t = reach_t.max(axis=1)
     rot_t = speed_t * np.exp(1j * geom.turn_rad)  # (T, K) each manoeuvre's velocity for heading 0
-    cell_t = speed_t.min(axis=1) * step_s / 2.0
+    cell_t = speed_t.min(axis=1) * step_s * _CELL_SHARE
     goal_t = geom.goal_m[who]
     turn_step = np.repeat([-1, 0, 1], k_count // 3)
     tri = np.arange(n_try)
@@ -150,6 +155,10 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
         raise ValueError(f"plan_many: ties must be one of {', '.join(TIES)} per search (got {modes!r})")
     sign = np.array([{"late": -1, "early": 1, "random": 0}[m] for m in modes], dtype=np.int64)
     shuffle = bool((sign == 0).any())
+    shares = [GREED] * n_try if greed is None else list(greed)
+    if len(shares) != n_try or not all(0.0 <= g <= 1.0 for g in shares):
+        raise ValueError(f"plan_many: greed must be a share in [0, 1] per search (got {shares!r})")
+    nearest_t = np.array([int(beam * g) for g in shares], dtype=np.int64)
     history: list[_Layer] = []
     arrival: dict[int, tuple[int, int, _Layer]] = {}  # try -> (step, its state's index in the beam, the leg)
     for k in range(geom.steps):
@@ -197,7 +206,7 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
                + nturn % _TURN_RANGE) * _TRY_RANGE + t_row
         _, first = np.unique(key[order], return_index=True)
         keep = order[np.sort(first)]  # one state per cell and heading per search, in that order
-        keep = _beam(keep, t_row[keep], beam, rng)
+        keep = _beam(keep, t_row[keep], beam, rng, nearest_t)
         history.append(_Layer.of(row[keep], col[keep], pos, vel, t_end))
         pos, hdg, turns, tri = nxt[keep], hdg[row[keep]] + geom.turn_rad[col[keep]], nturn[keep], t_row[keep]
         late = nlate[keep]
@@ -220,7 +229,7 @@ def plan_pair(geom: Geometry, a: int, b: int, routes: list[_Route], beam: int, r
     A beam search over joint states: each step tries all K x K pairs of manoeuvres, keeps those
     where each UAV stays clear of the obstacles and the two of each other (exact closest
     approach), one joint state per pair of cells and headings, and the ``beam`` nearest their
-    goals (the weighted sum of the two distances: half of them, and a random half of the rest).
+    goals (the weighted sum of the two distances: a share :data:`GREED` of them, and a random draw of the rest).
     The first joint state in which both have arrived ends the search.  For the two that no
     sequential order can plan (each one's route blocks every route of the other).
     """
@@ -294,7 +303,8 @@ def plan_pair(geom: Geometry, a: int, b: int, routes: list[_Route], beam: int, r
             key = ((cells[0] * _PAIR_CELLS * _PAIR_CELLS + cells[1]) * _PAIR_TURNS
                    + nt[0] % _PAIR_TURNS) * _PAIR_TURNS + nt[1] % _PAIR_TURNS
             _, first = np.unique(key[order], return_index=True)
-            keep = _beam(order[np.sort(first)], np.zeros(first.size, dtype=np.int64), beam, rng)
+            keep = _beam(order[np.sort(first)], np.zeros(first.size, dtype=np.int64), beam, rng,
+                         np.array([int(beam * GREED)]))
         else:
             keep = np.arange(1)
         history.append((row[keep], col[0][keep], col[1][keep],
@@ -326,20 +336,20 @@ def plan_pair(geom: Geometry, a: int, b: int, routes: list[_Route], beam: int, r
     return out[0], out[1]
 
 
-def _beam(keep: IntArray, group: IntArray, beam: int, rng: np.random.Generator) -> IntArray:
+def _beam(keep: IntArray, group: IntArray, beam: int, rng: np.random.Generator, nearest: IntArray) -> IntArray:
     """Of ``keep`` (grouped by search, ``group`` ascending, nearest the goal first within each), each search's
-    ``beam // 2`` nearest and a random ``beam - beam // 2`` of the rest, in the same order."""
+    ``nearest[group]`` nearest and a random ``beam - nearest[group]`` of the rest, in the same order."""
     if keep.size <= beam:
         return keep
     starts = np.flatnonzero(np.concatenate([[True], group[1:] != group[:-1]]))
     rank = np.arange(keep.size) - np.repeat(starts, np.diff(np.append(starts, keep.size)))
-    near = rank < beam // 2
+    near = rank < nearest[group]
     rest = np.flatnonzero(~near)
     pick = rest[np.lexsort((rng.random(rest.size), group[rest]))]  # the rest of each search, shuffled
     g = group[pick]
     pstarts = np.flatnonzero(np.concatenate([[True], g[1:] != g[:-1]])) if pick.size else pick
     prank = np.arange(pick.size) - np.repeat(pstarts, np.diff(np.append(pstarts, pick.size)))
-    chosen = np.concatenate([np.flatnonzero(near), pick[prank < beam - beam // 2]])
+    chosen = np.concatenate([np.flatnonzero(near), pick[prank < beam - nearest[g]]])
     out: IntArray = keep[np.sort(chosen)]
     return out
 
@@ -392,7 +402,8 @@ def _backtrack(geom: Geometry, history: list[_Layer], end: int, delay: float, pa
 
 
 def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Generator,
-                 out_of_time: Callable[[], bool], check: Callable[[], None] | None, ties: str = "late") -> IntArray | None:
+                 out_of_time: Callable[[], bool], check: Callable[[], None] | None, ties: str = "late",
+                 greed: float = GREED) -> IntArray | None:
     """Plan the UAVs in ``order``, each against those planned so far.
 
     A UAV that finds no route among them is planned against the intruders and the UAVs it
@@ -412,18 +423,18 @@ def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Gen
             return None
         i = queue.pop(0)
         searches -= 1
-        route = plan_one(geom, i, list(routes.values()), beam, rng, check, ties)
+        route = plan_one(geom, i, list(routes.values()), beam, rng, check, ties, greed)
         if route is None:
             searches -= 1
-            route = plan_one(geom, i, [routes[u] for u in routes if u in yields[i]], beam, rng, check, ties)
+            route = plan_one(geom, i, [routes[u] for u in routes if u in yields[i]], beam, rng, check, ties, greed)
             placed: list[tuple[int, _Route]] = [(i, route)] if route is not None else []
             if route is None:  # not even among those: jointly with the one in its way, or alone
                 searches -= 2
-                placed = _with_partner(geom, i, routes, yields, beam, rng, check, ties)
+                placed = _with_partner(geom, i, routes, yields, beam, rng, check, ties, greed)
                 if not placed:
                     searches -= 1
                     yields[i].clear()
-                    route = plan_one(geom, i, [], beam, rng, check, ties)
+                    route = plan_one(geom, i, [], beam, rng, check, ties, greed)
                     if route is None:
                         return None
                     placed = [(i, route)]
@@ -444,12 +455,12 @@ def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Gen
 
 def _with_partner(geom: Geometry, i: int, routes: dict[int, _Route], yields: dict[int, set[int]], beam: int,
                   rng: np.random.Generator, check: Callable[[], None] | None,
-                  ties: str = "late") -> list[tuple[int, _Route]]:
+                  ties: str = "late", greed: float = GREED) -> list[tuple[int, _Route]]:
     """UAV ``i`` planned jointly (:func:`plan_pair`) with the UAV ``j`` it yields to whose route blocks
     its route alone, against the others it yields to: ``[(i, route), (j, route)]``, or ``[]`` when there
     is no such UAV or no joint plan."""
     mine = [u for u in routes if u in yields[i]]
-    alone = plan_one(geom, i, [], beam, rng, check, ties)
+    alone = plan_one(geom, i, [], beam, rng, check, ties, greed)
     blocking = [] if alone is None else _conflicting(geom, alone, {u: routes[u] for u in mine})
     if not blocking:
         return []
@@ -477,22 +488,23 @@ def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of
     """Joint choices (steps, n) by prioritised planning from up to ``starts`` first orders (see the module).
 
     The starts are: highest priority first, and among equal priorities the given order, then the
-    shortest trip first, then the longest first (ties "late": :func:`plan_many`), then the given
-    order again with ties "random".  When ``check`` raises
+    shortest trip first (ties "late", greed :data:`GREED`: :func:`plan_many`), then the longest
+    first (ties "late", greed 0.5), then the given order again (ties "random", greed 0.5).  When ``check`` raises
     ``DeadlinePassedError`` (checked at every step of every beam search), the plans found so far.
     ``another``, when given, is asked before each order after the first: False ends the warm start
     there (improved+ under a deadline: a second order only while the first were cheap).  A plan
     with zero delay ends it too.
     """
     trip = np.abs(geom.goal_m - geom.start_m)
-    plans = [(np.arange(geom.n), "late"), (trip, "late"), (-trip, "late"), (np.arange(geom.n), "random")]
+    plans = [(np.arange(geom.n), "late", GREED), (trip, "late", GREED), (-trip, "late", 0.5),
+             (np.arange(geom.n), "random", 0.5)]
     found: list[IntArray] = []
-    for m, (key, ties) in enumerate(plans[:starts]):
+    for m, (key, ties, greed) in enumerate(plans[:starts]):
         if m and found and another is not None and not another():
             break
         order = [int(i) for i in np.lexsort((np.arange(geom.n), key, -geom.weight))]
         try:
-            choice = _prioritised(geom, order, beam, rng, out_of_time, check, ties)
+            choice = _prioritised(geom, order, beam, rng, out_of_time, check, ties, greed)
         except DeadlinePassedError:
             break
         if choice is not None:
