@@ -306,3 +306,18 @@ def test_tie_rules_shape_the_route_and_bad_ones_are_refused() -> None:
         sequential.plan_many(geom, [0], [[]], 10, np.random.default_rng(0), ties=["soon"])
     with pytest.raises(ValueError, match="one route set each"):
         sequential.plan_many(geom, [0, 1], [[]], 10, np.random.default_rng(0))
+
+
+def test_a_try_never_frees_a_uav_twice() -> None:
+    """When no UAV flies at the same time as the delayed one (every gap infinite), its 'nearest' must still
+    exclude it: freed twice, its delay would be counted out twice and a worse plan could be kept."""
+    problem = sc.scale_case("live", 6, 0)
+    geom, choice = _warm(problem)
+    routes = sequential.routes_of(geom, choice)
+    routes = [replace(r, delay_m=100.0) if i == 0 else replace(r, t_end_s=np.zeros_like(r.t_end_s))
+              for i, r in enumerate(routes)]
+    rng = np.random.default_rng(0)
+    alone: list[sequential._Route | None] = [None] * geom.n
+    for _ in range(300):
+        free = lns._pick(geom, routes, rng, 4, alone)
+        assert len(set(free)) == len(free) <= 4 and free

@@ -70,6 +70,9 @@ def improve(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.ra
                 stale += batch
                 continue
             trial, new = best
+            if new > current + _TIE * max(1.0, current):  # cannot happen (a try is dropped once over): a guard
+                stale += batch
+                continue
             stale = 0 if new < current - _TIE * max(1.0, current) else stale + batch
             routes, current = trial, new
     except DeadlinePassedError:
@@ -136,8 +139,7 @@ def _pick(geom: Geometry, routes: list[_Route], rng: np.random.Generator, most: 
         flying = np.stack([r.t_end_s > 0 for r in routes])
         both = flying & flying[i0]
         gap = np.where(both, np.abs(pos - pos[i0]), np.inf).min(axis=1)
-        gap[i0] = np.inf
-        near = np.argsort(gap, kind="stable")[:2 * k]
+        near = np.array([j for j in np.argsort(gap, kind="stable") if j != i0][:2 * k], dtype=np.int64)
         free = [i0, *(int(j) for j in rng.permutation(near)[:k - 1])]
     else:
         free = [int(j) for j in rng.permutation(n)[:k]]
