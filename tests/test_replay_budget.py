@@ -31,11 +31,11 @@ from gcs.resolver import (
     Problem,
     Resolver,
     make_resolver,
-    parse_scenario,
     plan_min_separation,
     segment_min_distance,
 )
 from gcs.resolver.work import WorkMeter
+from sitl_fixtures.resolve_scale import scale_case
 from sitl_fixtures.storm import StormParams, storm_config_toml, write_storm
 
 STORM = StormParams(seed=3, vehicles=12, group_size=4, duration_s=90.0)  # three clusters of four, 90 s
@@ -152,9 +152,9 @@ def test_the_default_budgets_leave_the_canned_replays_unchanged(command: bool) -
 
 
 def test_a_work_budget_cuts_a_solve_reproducibly() -> None:
-    text = (Path(__file__).resolve().parent.parent / "sitl_fixtures" / "scenarios" / "seed_table1_resolve.toml")
-    problem = parse_scenario(text.read_text())
-    problem = dataclasses.replace(problem, params=dataclasses.replace(problem.params, patience=0, iterations=60))
+    # a case no phase solves with zero delay (Table 1 is solved by the first warm start, too cheaply to be cut)
+    problem = scale_case("tight", 17, 1)
+    problem = dataclasses.replace(problem, params=dataclasses.replace(problem.params, patience=0, iterations=6))
     resolver = make_resolver("improved+")
     full = resolver.solve(problem, seed=5)
     limit = full.work_evals // 4
