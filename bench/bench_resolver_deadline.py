@@ -13,68 +13,20 @@ p50 and max (and max / D), how many seeds found a conflict-free plan, and the st
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 import time
 from collections import Counter
 
-import numpy as np
-
-from gcs.resolver import ImprovedPlusACO, Intruder, Problem, ResolverParams, UavState
-
-
-def dense_box(n: int, intruders: int, seed: int) -> Problem:
-    """``n`` UAVs with random starts and goals in a square of about 1.6 separations per UAV, ``intruders``
-    crossing it at 1-3x the top UAV speed (Table 1's parameters otherwise)."""
-    rng = np.random.default_rng([seed, n, intruders])
-    params = ResolverParams()
-    side_m = 16000.0 + 400.0 * n
-    pts: list[complex] = []
-    while len(pts) < 2 * n:  # starts (and goals) 1.5 separations apart, each trip within 0.9 of the reach
-        p = complex(*rng.uniform(0.0, side_m, 2))
-        if all(abs(p - q) > 1.5 * params.separation_m for q in pts[(len(pts) // n) * n:]):
-            pts.append(p)
-    reach_m = 0.9 * params.horizon_s * max(params.speeds_mps)
-    uavs = []
-    for i in range(n):
-        s, g = pts[i], pts[n + i]
-        if abs(g - s) > reach_m:
-            g = s + (g - s) / abs(g - s) * reach_m
-        uavs.append(UavState(f"U{i}", (s.real, s.imag), (g.real, g.imag), math.atan2(g.imag - s.imag, g.real - s.real),
-                             10.0))
-    centre = complex(side_m / 2, side_m / 2)
-    xs = []
-    for j in range(intruders):
-        ang = rng.uniform(0, 2 * math.pi)
-        speed = rng.uniform(1.0, 3.0) * max(params.speeds_mps)
-        start = centre + 0.75 * side_m * np.exp(1j * ang) + complex(*rng.normal(0, 2000.0, 2))
-        aim = centre + complex(*rng.normal(0, side_m / 6, 2))
-        v = (aim - start) / abs(aim - start) * speed
-        xs.append(Intruder(f"X{j}", (start.real, start.imag), (v.real, v.imag)))
-    return Problem(tuple(uavs), tuple(xs), params)
-
-
-def circle(n: int, slack: float = 0.075) -> Problem:
-    """``n`` UAVs evenly on a circle bound for the antipodes; the horizon at top speed is ``1 + slack`` diameters."""
-    params = ResolverParams()
-    top = max(params.speeds_mps)
-    radius_m = max(params.horizon_s * top / (2 * (1 + slack)), 1.2 * n * params.separation_m / math.pi)
-    params = ResolverParams(step_s=2 * radius_m * (1 + slack) / (top * params.steps))
-    uavs = []
-    for i in range(n):
-        a = 2 * math.pi * i / n
-        s, g = radius_m * np.exp(1j * a), -radius_m * np.exp(1j * a)
-        uavs.append(UavState(f"U{i}", (s.real, s.imag), (g.real, g.imag), a + math.pi, top))
-    return Problem(tuple(uavs), (), params)
-
+from gcs.resolver import ImprovedPlusACO
+from sitl_fixtures.resolve_scale import antipodal_circle, dense_box
 
 CASES = {
     "box20": lambda s: dense_box(20, 4, s),
     "box30": lambda s: dense_box(30, 5, s),
     "box40": lambda s: dense_box(40, 6, s),
-    "circle24": lambda s: circle(24),
-    "circle32": lambda s: circle(32),
+    "circle24": lambda s: antipodal_circle(24),
+    "circle32": lambda s: antipodal_circle(32),
 }
 
 

@@ -32,12 +32,17 @@ from gcs.resolver import (
 from gcs.resolver.deadline import RESERVE, Deadline, DeadlinePassedError
 from gcs.resolver.kinematics import Geometry
 from gcs.resolver.work import WorkMeter, counted
+from sitl_fixtures.resolve_scale import antipodal_circle
 
 _S_PER_EVAL = 1e-7  # the work clock: 10 M separation evaluations a second (about this machine's rate)
 
 
 def _box(n: int, intruders: int, seed: int) -> Problem:
-    """A dense box: ``n`` UAVs with random starts and goals 1.5 separations apart, ``intruders`` at 1-3x top speed."""
+    """A dense box: ``n`` UAVs with random starts and goals 1.5 separations apart, ``intruders`` at 1-3x top speed.
+
+    Not the benchmark's :func:`sitl_fixtures.resolve_scale.dense_box` (which draws the intruders differently): on
+    these boxes the colony alone stays in conflict long enough for every local-search phase to run, which the
+    phase cuts below need."""
     rng = np.random.default_rng([seed, n, intruders])
     params = ResolverParams()
     side = 16000.0 + 400.0 * n
@@ -62,17 +67,6 @@ def _box(n: int, intruders: int, seed: int) -> Problem:
         v = (aim - start) / abs(aim - start) * rng.uniform(1.0, 3.0) * max(params.speeds_mps)
         xs.append(Intruder(f"X{j}", (start.real, start.imag), (v.real, v.imag)))
     return Problem(tuple(uavs), tuple(xs), params)
-
-
-def _circle(n: int) -> Problem:
-    """``n`` UAVs on a circle bound for the antipodes, 7.5 % slack at top speed."""
-    top, steps = 15.0, 20
-    radius = max(27000.0 / (2 * 1.075), 1.2 * n * 1000.0 / math.pi)
-    params = ResolverParams(step_s=2 * radius * 1.075 / (top * steps))
-    uavs = tuple(UavState(f"U{i}", (radius * math.cos(a), radius * math.sin(a)),
-                          (-radius * math.cos(a), -radius * math.sin(a)), a + math.pi, top)
-                 for i, a in ((i, 2 * math.pi * i / n) for i in range(n)))
-    return Problem(uavs, (), params)
 
 
 class _WorkClock:
@@ -171,7 +165,7 @@ def test_chunked_scores_are_the_same_bits() -> None:
         assert a.dtype == b.dtype and np.array_equal(a, b)
 
 
-@pytest.mark.parametrize("make", [lambda: _box(12, 3, 0), lambda: _box(16, 4, 1), lambda: _circle(12)],
+@pytest.mark.parametrize("make", [lambda: _box(12, 3, 0), lambda: _box(16, 4, 1), lambda: antipodal_circle(12)],
                          ids=["box12", "box16", "circle12"])
 def test_a_deadline_that_does_not_bind_changes_nothing(make: Callable[[], Problem]) -> None:
     problem = make()
@@ -185,7 +179,7 @@ def test_a_deadline_that_does_not_bind_changes_nothing(make: Callable[[], Proble
 
 # --- punctuality on the solve's own work --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("make", [lambda: _box(12, 3, 0), lambda: _box(20, 4, 2), lambda: _circle(16)],
+@pytest.mark.parametrize("make", [lambda: _box(12, 3, 0), lambda: _box(20, 4, 2), lambda: antipodal_circle(16)],
                          ids=["box12", "box20", "circle16"])
 @pytest.mark.parametrize("deadline_s", [0.05, 0.2, 1.0])
 def test_returns_within_a_tenth_of_the_deadline_of_its_own_work(make: Callable[[], Problem],
@@ -231,13 +225,13 @@ def test_cut_after_the_warm_start_returns_its_plan_and_does_no_more() -> None:
     _consistent(problem, plan)
 
 
-_CIRCLE, _BOX = _circle(12), _box(12, 3, 0)
+_CIRCLE, _BOX = antipodal_circle(12), _box(12, 3, 0)
 
 
 @pytest.mark.parametrize("case, beam, phase, call", [
     (_CIRCLE, 0, "_rollout_from", 3), (_CIRCLE, 0, "_rollout_from", 400), (_BOX, 0, "_rollout_from", 30),
     (_BOX, 200, "plan_one", 5), (_BOX, 0, "_clear_first_conflict", 2), (_BOX, 0, "_pair_moves", 5),
-    (_BOX, 0, "_construct", 4), (_circle(16), 200, "plan_many", 60)],
+    (_BOX, 0, "_construct", 4), (antipodal_circle(16), 200, "plan_many", 60)],
     ids=["circle-local-3", "circle-local-400", "box-local-30", "box-warm-5", "box-clear-2", "box-pairs-5",
          "box-colony-4", "circle16-lns-60"])
 def test_cut_inside_a_phase_keeps_the_best_feasible_plan(case: Problem, beam: int, phase: str, call: int) -> None:
