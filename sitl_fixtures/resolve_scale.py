@@ -249,22 +249,10 @@ def _rs_traffic(x: Intruder) -> rs.Traffic:
 
 def to_toml(problem: Problem, header: str = "") -> str:
     """A ``gcs resolve`` scenario file of ``problem`` (the model's ``[resolver]`` keys only)."""
-    p = problem.params
     lines = [f"# {line}" for line in header.splitlines()]
     lines += [f"# {len(problem.uavs)} UAVs, {len(problem.intruders)} intruders.",
-              "# Local metres, x east, y north; headings in degrees counter-clockwise from +x (east).", "",
-              "[resolver]", f"steps = {p.steps}", f"step_s = {p.step_s!r}",
-              f"speeds_mps = [{', '.join(repr(float(v)) for v in p.speeds_mps)}]", f"yaw_deg = {p.yaw_deg!r}",
-              f"separation_m = {p.separation_m!r}"]
-    for u in problem.uavs:
-        lines += ["", "[[uav]]", f'id = "{u.id}"', f"start_m = [{u.start_m[0]!r}, {u.start_m[1]!r}]",
-                  f"goal_m = [{u.goal_m[0]!r}, {u.goal_m[1]!r}]", f"speed_mps = {u.speed_mps!r}",
-                  f"heading_deg = {round(math.degrees(u.heading_rad), 9)!r}"]
-        if u.priority != 1.0:
-            lines.append(f"priority = {u.priority!r}")
-    for x in problem.intruders:
-        lines += ["", "[[intruder]]", f'id = "{x.id}"', f"start_m = [{x.start_m[0]!r}, {x.start_m[1]!r}]",
-                  f"velocity_mps = [{x.velocity_mps[0]!r}, {x.velocity_mps[1]!r}]"]
+              *rs.scenario_body(_rs_params(problem.params), [_rs_uav(u) for u in problem.uavs],
+                                [_rs_traffic(x) for x in problem.intruders])]
     return "\n".join(lines) + "\n"
 
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,20 +128,27 @@ class ResolveScenario:
         lines = [f"# generated: python -m sitl_fixtures.resolve_scenarios --seed {self.seed} --kind {self.kind}"
                  f"{'' if self.witness is not None else ' --uncertified'}",
                  f"# {len(self.uavs)} UAVs, {len(self.intruders)} intruders; {known}.",
-                 "# Local metres, x east, y north; headings in degrees counter-clockwise from +x (east).", "",
-                 "[resolver]", f"steps = {p.steps}", f"step_s = {p.step_s!r}",
-                 f"speeds_mps = [{', '.join(repr(v) for v in p.speeds_mps)}]", f"yaw_deg = {p.yaw_deg!r}",
-                 f"separation_m = {p.separation_m!r}"]
-        for u in self.uavs:
-            lines += ["", "[[uav]]", f'id = "{u.id}"', f"start_m = [{u.start_m[0]!r}, {u.start_m[1]!r}]",
-                      f"goal_m = [{u.goal_m[0]!r}, {u.goal_m[1]!r}]", f"speed_mps = {u.speed_mps!r}",
-                      f"heading_deg = {u.heading_deg!r}"]
-            if u.priority != 1.0:
-                lines.append(f"priority = {u.priority!r}")
-        for x in self.intruders:
-            lines += ["", "[[intruder]]", f'id = "{x.id}"', f"start_m = [{x.start_m[0]!r}, {x.start_m[1]!r}]",
-                      f"velocity_mps = [{x.velocity_mps[0]!r}, {x.velocity_mps[1]!r}]"]
+                 *scenario_body(p, self.uavs, self.intruders)]
         return "\n".join(lines) + "\n"
+
+
+def scenario_body(p: Params, uavs: Sequence[Uav], intruders: Sequence[Traffic]) -> list[str]:
+    """The lines of a ``gcs resolve`` scenario file after its header comment: the frame's comment, the
+    model's ``[resolver]`` keys, then every ``[[uav]]`` and ``[[intruder]]``."""
+    lines = ["# Local metres, x east, y north; headings in degrees counter-clockwise from +x (east).", "",
+             "[resolver]", f"steps = {p.steps}", f"step_s = {p.step_s!r}",
+             f"speeds_mps = [{', '.join(repr(v) for v in p.speeds_mps)}]", f"yaw_deg = {p.yaw_deg!r}",
+             f"separation_m = {p.separation_m!r}"]
+    for u in uavs:
+        lines += ["", "[[uav]]", f'id = "{u.id}"', f"start_m = [{u.start_m[0]!r}, {u.start_m[1]!r}]",
+                  f"goal_m = [{u.goal_m[0]!r}, {u.goal_m[1]!r}]", f"speed_mps = {u.speed_mps!r}",
+                  f"heading_deg = {u.heading_deg!r}"]
+        if u.priority != 1.0:
+            lines.append(f"priority = {u.priority!r}")
+    for x in intruders:
+        lines += ["", "[[intruder]]", f'id = "{x.id}"', f"start_m = [{x.start_m[0]!r}, {x.start_m[1]!r}]",
+                  f"velocity_mps = [{x.velocity_mps[0]!r}, {x.velocity_mps[1]!r}]"]
+    return lines
 
 
 # --- geometry: an exact closest approach of linear relative motion, and the step model --------------------
