@@ -186,14 +186,12 @@ def scale_case(kind: str, size: int, seed: int) -> Problem:
 
 # --- the deadline cases (bench/bench_resolver_deadline.py, tests/test_resolver_deadline.py) --------------
 
-def dense_box(n: int, intruders: int, seed: int) -> Problem:
-    """``n`` UAVs with random starts and goals in a square of about 1.6 separations per UAV, ``intruders``
-    crossing it at 1-3x the top UAV speed (Table 1's parameters otherwise)."""
-    rng = np.random.default_rng([seed, n, intruders])
-    params = ResolverParams()
+def box_uavs(rng: np.random.Generator, n: int, params: ResolverParams) -> tuple[list[UavState], float]:
+    """``n`` UAVs at 10 m/s with random starts and goals in a square of side ``16 km + 400 m x n`` (returned):
+    starts (and goals) 1.5 separations apart, each trip within 0.9 of the top speed's reach."""
     side_m = 16000.0 + 400.0 * n
     pts: list[complex] = []
-    while len(pts) < 2 * n:  # starts (and goals) 1.5 separations apart, each trip within 0.9 of the reach
+    while len(pts) < 2 * n:
         p = complex(*rng.uniform(0.0, side_m, 2))
         if all(abs(p - q) > 1.5 * params.separation_m for q in pts[(len(pts) // n) * n:]):
             pts.append(p)
@@ -205,6 +203,15 @@ def dense_box(n: int, intruders: int, seed: int) -> Problem:
             g = s + (g - s) / abs(g - s) * reach_m
         uavs.append(UavState(f"U{i}", (s.real, s.imag), (g.real, g.imag), math.atan2(g.imag - s.imag, g.real - s.real),
                              10.0))
+    return uavs, side_m
+
+
+def dense_box(n: int, intruders: int, seed: int) -> Problem:
+    """``n`` UAVs with random starts and goals in a square of about 1.6 separations per UAV, ``intruders``
+    crossing it at 1-3x the top UAV speed (Table 1's parameters otherwise)."""
+    rng = np.random.default_rng([seed, n, intruders])
+    params = ResolverParams()
+    uavs, side_m = box_uavs(rng, n, params)
     centre = complex(side_m / 2, side_m / 2)
     xs = []
     for j in range(intruders):

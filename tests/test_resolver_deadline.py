@@ -26,13 +26,12 @@ from gcs.resolver import (
     Plan,
     Problem,
     ResolverParams,
-    UavState,
     plan_min_separation,
 )
 from gcs.resolver.deadline import RESERVE, Deadline, DeadlinePassedError
 from gcs.resolver.kinematics import Geometry
 from gcs.resolver.work import WorkMeter, counted
-from sitl_fixtures.resolve_scale import antipodal_circle
+from sitl_fixtures.resolve_scale import antipodal_circle, box_uavs
 
 _S_PER_EVAL = 1e-7  # the work clock: 10 M separation evaluations a second (about this machine's rate)
 
@@ -45,20 +44,7 @@ def _box(n: int, intruders: int, seed: int) -> Problem:
     phase cuts below need."""
     rng = np.random.default_rng([seed, n, intruders])
     params = ResolverParams()
-    side = 16000.0 + 400.0 * n
-    pts: list[complex] = []
-    while len(pts) < 2 * n:
-        p = complex(*rng.uniform(0.0, side, 2))
-        if all(abs(p - q) > 1.5 * params.separation_m for q in pts[(len(pts) // n) * n:]):
-            pts.append(p)
-    reach = 0.9 * params.horizon_s * max(params.speeds_mps)
-    uavs = []
-    for i in range(n):
-        s, g = pts[i], pts[n + i]
-        if abs(g - s) > reach:
-            g = s + (g - s) / abs(g - s) * reach
-        uavs.append(UavState(f"U{i}", (s.real, s.imag), (g.real, g.imag), math.atan2(g.imag - s.imag, g.real - s.real),
-                             10.0))
+    uavs, side = box_uavs(rng, n, params)
     xs = []
     centre = complex(side / 2, side / 2)
     for j in range(intruders):
