@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +97,7 @@ def test_tight() -> None:
 def test_referee_agrees_with_the_resolver() -> None:
     for kind, size, seed in (("live", 6, 0), ("tight", 18, 0), ("box", 20, 1)):
         pr = sc.scale_case(kind, size, seed)
-        plan = make_resolver("basic").solve(pr, seed=0, deadline_s=0.3, now_s=time.perf_counter)
+        plan = make_resolver("basic").solve(pr, seed=0, work_evals=3_000_000)  # a counted budget: the same plan on any machine
         verdict = sc.referee(pr, plan.to_dict()["uavs"])
         assert not verdict.errors
         assert verdict.min_separation_m == pytest.approx(plan_min_separation(pr, plan), abs=1e-6)
@@ -130,7 +129,7 @@ def test_referee_catches_a_conflict_between_samples() -> None:
 
 def test_referee_catches_kinematic_faults() -> None:
     pr = sc.scale_case("live", 6, 0)
-    plan = make_resolver("basic").solve(pr, seed=0, deadline_s=0.2, now_s=time.perf_counter).to_dict()["uavs"]
+    plan = make_resolver("basic").solve(pr, seed=0, work_evals=2_000_000).to_dict()["uavs"]
     bent = json.loads(json.dumps(plan))
     bent[0]["path_m"][3][0] += 5.0  # a step that is no manoeuvre of the model
     assert sc.referee(pr, bent).errors
