@@ -8,6 +8,14 @@ from pathlib import Path
 import pytest
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Build improved+'s compiled beam search once, before any test (on a fresh clone numba compiles it, ~15 s,
+    and caches it on disk): so that no test's deadline, and no daemon a test starts, pays for it."""
+    from gcs.resolver import beam_kernel
+
+    beam_kernel.ready()
+
+
 @pytest.fixture
 def script_under_bin(tmp_path: Path) -> tuple[Path, Path]:
     """An executable at ``.../bin/vehicle`` that touches a marker file if anything runs it.

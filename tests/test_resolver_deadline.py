@@ -217,9 +217,9 @@ _CIRCLE, _BOX = antipodal_circle(12), _box(12, 3, 0)
 @pytest.mark.parametrize("case, beam, phase, call", [
     (_CIRCLE, 0, "_rollout_from", 3), (_CIRCLE, 0, "_rollout_from", 400), (_BOX, 0, "_rollout_from", 30),
     (_BOX, 200, "plan_one", 5), (_BOX, 0, "_clear_first_conflict", 2), (_BOX, 0, "_pair_moves", 5),
-    (_BOX, 0, "_construct", 4), (antipodal_circle(16), 200, "plan_many", 60)],
+    (_BOX, 0, "_construct", 4), (antipodal_circle(20), 200, "plan_many", 60)],
     ids=["circle-local-3", "circle-local-400", "box-local-30", "box-warm-5", "box-clear-2", "box-pairs-5",
-         "box-colony-4", "circle16-lns-60"])
+         "box-colony-4", "circle20-lns-60"])
 def test_cut_inside_a_phase_keeps_the_best_feasible_plan(case: Problem, beam: int, phase: str, call: int) -> None:
     """The deadline passes inside a phase: the best plan so far comes back (feasible if one was), at once."""
     # (the large-neighbourhood search only where it is the phase cut: elsewhere it would end the solve early)

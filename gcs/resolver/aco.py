@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from gcs.resolver import beam_kernel
 from gcs.resolver.deadline import Deadline, DeadlinePassedError
 from gcs.resolver.kinematics import Geometry, Move, State, advance, candidate_positions, delays, to_xy
 from gcs.resolver.lns import improve
@@ -815,6 +816,7 @@ class ImprovedPlusACO(ColonyResolver):
 
     def __init__(self, params: ResolverParams | None = None) -> None:
         super().__init__(IMPROVED_PLUS, params)
+        beam_kernel.ready()  # its beam search is compiled: built or loaded now, not under a solve's deadline
 
 
 ALGORITHMS: dict[str, Callable[[ResolverParams | None], ColonyResolver]] = {

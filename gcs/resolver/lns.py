@@ -104,7 +104,8 @@ def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current
             pending = set(frees[t][r:])  # the freed UAVs not yet re-planned are no obstacles
             sets.append([trials[t][j] for j in range(n) if j not in pending])
         found = plan_many(geom, [frees[t][r] for t in now], sets, params.lns_beam, rng, check,
-                          [ties[t] for t in now], [greed[t] for t in now])
+                          [ties[t] for t in now], [greed[t] for t in now],
+                          [(limit - cost[t]) / float(w[frees[t][r]]) for t in now])
         for t, route in zip(now, found, strict=True):
             i = frees[t][r]
             if route is not None:

@@ -27,10 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gcs.resolver import beam_kernel
 from gcs.resolver.deadline import DeadlinePassedError
 from gcs.resolver.kinematics import Geometry, State, advance, delays
 from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Problem
 from gcs.resolver.separation import piece_min_distances, segment_min_distance
+from gcs.resolver.work import charge
 
 # a beam state's cell indices, turn count and search are packed into one int64 key (18 + 18 + 12 + 8 bits)
 _CELL_RANGE = 1 << 18
@@ -105,7 +107,7 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
 
 def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], beam: int, rng: np.random.Generator,
               check: Callable[[], None] | None = None, ties: list[str] | None = None,
-              greed: list[float] | None = None) -> list[_Route | None]:
+              greed: list[float] | None = None, max_delay: list[float] | None = None) -> list[_Route | None]:
     """Independent beam searches, run together: for each ``t``, a conflict-free route for UAV ``uavs[t]`` among
     the intruders and ``route_sets[t]``, or None.
 
@@ -123,102 +125,35 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
     ``check`` (improved+'s deadline, :mod:`gcs.resolver.deadline`) is called before each step: it
     may raise ``DeadlinePassedError``.
     """
-    n_try, k_count, step_s = len(uavs), geom.k, geom.step_s
+    n_try = len(uavs)
     if not 1 <= n_try <= _TRY_RANGE or len(route_sets) != n_try:
         raise ValueError(f"plan_many: 1 to {_TRY_RANGE} searches, one route set each (got {n_try}, {len(route_sets)})")
-    obstacles = [_obstacles(geom, routes) for routes in route_sets]
-    width = max(o[0].shape[1] for o in obstacles)
-    o_pos = np.zeros((n_try, geom.steps, width), dtype=complex)
-    o_vel = np.zeros((n_try, geom.steps, width), dtype=complex)
-    o_to = np.zeros((n_try, geom.steps, width))  # padding: t_to 0 = t_from, never live
-    o_from = np.zeros((n_try, geom.steps, width))
-    for t, (pos_t, vel_t, to_t, from_t) in enumerate(obstacles):
-        m = pos_t.shape[1]
-        o_pos[t, :, :m], o_vel[t, :, :m], o_to[t, :, :m] = pos_t, vel_t, to_t
-        if from_t is not None:
-            o_from[t, :, :m] = from_t
-    o_live = o_to > o_from
-    o_run = o_vel * (o_to - o_from)  # (T, steps, M) each obstacle segment's displacement within its step
-    who = np.asarray(uavs, dtype=np.int64)
-    speed_t = geom.speed_mps[who]  # (T, K) each search's options, within its UAV's limit
-    reach_t = speed_t * step_s
-    top_t = reach_t.max(axis=1)
-    rot_t = speed_t * np.exp(1j * geom.turn_rad)  # (T, K) each manoeuvre's velocity for heading 0
-    cell_t = speed_t.min(axis=1) * step_s * _CELL_SHARE
-    goal_t = geom.goal_m[who]
-    turn_step = np.repeat([-1, 0, 1], k_count // 3)
-    tri = np.arange(n_try)
-    pos, hdg, turns = geom.start_m[who].copy(), geom.heading0_rad[who].copy(), np.zeros(n_try, dtype=np.int64)
-    late = np.zeros(n_try, dtype=np.int64)  # sum of step x |turn|: how late a state made its turns
     modes = ["late"] * n_try if ties is None else list(ties)
     if len(modes) != n_try or not set(modes) <= set(TIES):
         raise ValueError(f"plan_many: ties must be one of {', '.join(TIES)} per search (got {modes!r})")
-    sign = np.array([{"late": -1, "early": 1, "random": 0}[m] for m in modes], dtype=np.int64)
-    shuffle = bool((sign == 0).any())
     shares = [GREED] * n_try if greed is None else list(greed)
     if len(shares) != n_try or not all(0.0 <= g <= 1.0 for g in shares):
         raise ValueError(f"plan_many: greed must be a share in [0, 1] per search (got {shares!r})")
-    nearest_t = np.array([int(beam * g) for g in shares], dtype=np.int64)
-    history: list[_Layer] = []
-    arrival: dict[int, tuple[int, int, _Layer]] = {}  # try -> (step, its state's index in the beam, the leg)
-    for k in range(geom.steps):
-        if check is not None:
-            check()
-        if tri.size == 0:
-            break
-        goal, speed, reach = goal_t[tri], speed_t[tri], reach_t[tri]
-        to_goal = goal - pos  # (B,)
-        dist = np.abs(to_goal)
-        vel: ComplexArray = np.exp(1j * hdg)[:, None] * rot_t[tri]  # (B, K)
-        capture = None
-        if bool((dist <= top_t[tri]).any()):  # some state can reach its goal: its capture legs fly onto it
-            capture = dist[:, None] <= reach
-            vel = np.where(capture, speed * np.exp(1j * np.angle(to_goal))[:, None], vel)
-            t_end = np.where(capture, dist[:, None] / speed, step_s)
-        else:
-            t_end = np.full(vel.shape, step_s)
-        ok = _clear(geom, pos, vel, t_end, top_t[tri], o_pos[tri, k], o_vel[tri, k], o_to[tri, k],
-                    o_from[tri, k], o_live[tri, k], o_run[tri, k])
-        if capture is not None:
-            hit = np.flatnonzero((capture & ok).ravel())
-            if hit.size:  # each search's first capture ends it: the UAV arrives, delay 0
-                done, first = np.unique(tri[hit // k_count], return_index=True)
-                for t, f in zip(done.tolist(), hit[first].tolist(), strict=True):
-                    b, c = divmod(f, k_count)
-                    arrival[t] = (k, b, _Layer.of(np.array([b]), np.array([c]), pos, vel, t_end))
-                ok &= ~np.isin(tri, done)[:, None]
-            ok &= ~capture
-        flat = np.flatnonzero(ok.ravel())
-        row, col = flat // k_count, flat % k_count
-        t_row = tri[row]
-        nxt = pos[row] + vel[row, col] * step_s
-        nturn = turns[row] + turn_step[col]
-        # by search, then nearest its goal first (to the mm: one position reached by the same turns in another
-        # order is a tie, not rounding noise), then the state that turned earliest
-        nlate = late[row] + k * np.abs(turn_step[col])
-        tie = sign[t_row] * nlate
-        if shuffle:
-            tie = np.where(sign[t_row] == 0, rng.integers(0, 1 << 30, tie.size), tie)
-        order = np.lexsort((tie, np.round(np.abs(goal_t[t_row] - nxt) * 1000.0), t_row))
-        cell = cell_t[t_row]
-        key = (((np.round(nxt.real / cell).astype(np.int64) % _CELL_RANGE) * _CELL_RANGE
-                + np.round(nxt.imag / cell).astype(np.int64) % _CELL_RANGE) * _TURN_RANGE
-               + nturn % _TURN_RANGE) * _TRY_RANGE + t_row
-        _, first = np.unique(key[order], return_index=True)
-        keep = order[np.sort(first)]  # one state per cell and heading per search, in that order
-        keep = _beam(keep, t_row[keep], beam, rng, nearest_t)
-        history.append(_Layer.of(row[keep], col[keep], pos, vel, t_end))
-        pos, hdg, turns, tri = nxt[keep], hdg[row[keep]] + geom.turn_rad[col[keep]], nturn[keep], t_row[keep]
-        late = nlate[keep]
-    out: list[_Route | None] = [None] * n_try
-    for t, (k, b, leg) in arrival.items():
-        out[t] = _backtrack(geom, [*history[:k], leg], 0, 0.0, b)
-    if tri.size:  # the searches that never arrived: the state nearest the goal after the last step
-        gap = np.abs(goal_t[tri] - pos)
-        order = np.lexsort((gap, tri))
-        ends, first = np.unique(tri[order], return_index=True)
-        for t, e in zip(ends.tolist(), order[first].tolist(), strict=True):
-            out[t] = _backtrack(geom, history, e, float(gap[e]))
+    turn_step = np.repeat(np.array([-1, 0, 1], dtype=np.int64), geom.k // 3)
+    seeds = rng.integers(0, 1 << 62, n_try)
+    if check is not None:
+        check()
+    jobs = []
+    for t, (uav, routes) in enumerate(zip(uavs, route_sets, strict=True)):
+        o_pos, o_vel, o_to, o_from = _obstacles(geom, routes)
+        speed = geom.speed_mps[uav]
+        jobs.append((complex(geom.start_m[uav]), float(geom.heading0_rad[uav]), complex(geom.goal_m[uav]),
+                     np.ascontiguousarray(speed), geom.turn_rad, turn_step, geom.step_s, geom.separation_m,
+                     float(speed.min()) * geom.step_s * _CELL_SHARE, beam, int(beam * shares[t]),
+                     {"late": -1, "early": 1, "random": 0}[modes[t]], int(seeds[t]),
+                     np.inf if max_delay is None else max_delay[t], np.ascontiguousarray(o_pos),
+                     np.ascontiguousarray(o_vel),
+                     np.zeros(o_to.shape) if o_from is None else np.ascontiguousarray(o_from),
+                     np.ascontiguousarray(o_to)))
+    out: list[_Route | None] = []
+    for status, choice, pos, vel, t_end, delay, evals in (beam_kernel.search(*j) for j in jobs):
+        charge(evals)
+        out.append(_Route(choice, pos, vel, t_end, delay) if status else None)
     return out
 
 
