@@ -676,6 +676,7 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
         return cut[0] or cut_work[0]
 
     best: _Best | None = None
+    others: list[IntArray] = []  # the warm starts not taken
     repair = variant.repair_first
     beam_rng = np.random.default_rng([seed, 1]) if variant.beam_search and params.beam_width else None
     hinted = hinted_choice(geom, problem) if variant.beam_search and problem.hints else None
@@ -686,8 +687,9 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
             (lambda: now_s() - t_start < _WARM_SHARE * deadline_s)
         warm = sequential_plans(geom, params.beam_width, beam_rng, out_of_time, params.warm_starts, check, cheap)
         if warm:
-            cand, _, _ = _best_of(geom, params, simulate(geom, np.stack(warm)), repair)
+            cand, order, _ = _best_of(geom, params, simulate(geom, np.stack(warm)), repair)
             best = cand if cand.beats(best, repair) else best
+            others = [warm[int(i)] for i in order[1:]]  # the other starts, best first
     lns_rng = np.random.default_rng([seed, 2]) if variant.beam_search and params.lns_tries else None
     lns_at = [np.inf]  # the objective the large-neighbourhood search last started from
 
@@ -702,6 +704,16 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
 
     if best is not None:
         best = search_more(best)
+        # when that search stalls (it ends before the deadline and the work budget), the basin it started in
+        # is spent: search again from each other warm start in turn (the best start is not always the best
+        # basin), keeping the best plan found
+        for start in others:
+            if lns_rng is None or best.objective <= 0.0 or out_of_time():
+                break
+            plan, _, _ = _best_of(geom, params, simulate(geom, start[None]), repair)
+            if not plan.conflict:
+                better = _large_neighbourhood(geom, params, plan, lns_rng, out_of_time, check, repair)
+                best = better if better.beats(best, repair) else best
     history: list[float] = []
     stale, polished, reason = 0, False, "iterations"
     stalled, mark = 0, np.inf  # iterations in conflict since the shortfall last fell by 1 %, and its value then

@@ -60,11 +60,11 @@ class ResolverParams:
     local_search_rounds: int = 30  # improved+: at most this many local-search moves per polish
     local_search_window: int = 5  # improved+: longest span (steps) of a two-step move on a conflict-free plan
     polish_after: int = 10  # improved+: polish the best plan once it has stood this many iterations
-    beam_width: int = 200  # improved+: beam of the prioritised warm start and re-planning (0 = neither)
+    beam_width: int = 100  # improved+: beam of the prioritised warm start and re-planning (0 = neither)
     warm_starts: int = 4  # improved+: this many prioritised warm starts (1 to 4, gcs.resolver.sequential), the best kept
     min_batches: int = 24  # improved+: at least this many joint plans per iteration (grows M for big clusters)
     lns_tries: int = 4000  # improved+: at most this many large-neighbourhood tries on a conflict-free plan (0 = none)
-    lns_patience: int = 400  # improved+: end a large-neighbourhood search after this many tries without gain
+    lns_patience: int = 120  # improved+: end a large-neighbourhood search after this many tries without gain
     lns_free: int = 4  # improved+: at most this many UAVs freed per large-neighbourhood try
     lns_beam: int = 60  # improved+: beam of the large-neighbourhood search's re-planning
     lns_batch: int = 8  # improved+: large-neighbourhood tries run together (one search for all), the best kept
