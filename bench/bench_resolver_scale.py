@@ -227,11 +227,12 @@ def resolver_code() -> str:
     return f"`gcs/resolver` of commit {head}" + (" with uncommitted changes" if dirty.strip() else "")
 
 
-def unseen(seeds: int, write: bool) -> int:
+def unseen(seeds: int, write: bool, section: str = UNSEEN_SECTION) -> int:
     """Every algorithm on :data:`UNSEEN`: conflict-free runs (by the referee), delay, wall time."""
     algorithms = ("improved+", "improved", "basic")
-    lines = [UNSEEN_SECTION, "",
-             f"`python bench/bench_resolver_scale.py --unseen --seeds {seeds} --write`, "
+    lines = [section, "",
+             f"`python bench/bench_resolver_scale.py --unseen --seeds {seeds} --write"
+             + ("" if section == UNSEEN_SECTION else f" --section '{section}'") + "`, "
              f"{datetime.date.today().isoformat()}, {machine('numpy')}; `deadline_s = {DEADLINE_S}`, resolver seeds "
              f"0..{seeds - 1}; {resolver_code()}. Cases of the same kinds and sizes as the benchmark's, at seeds never "
              "used while the resolver was tuned (`UNSEEN` in the script). Their long-run references were built "
@@ -272,7 +273,7 @@ def unseen(seeds: int, write: bool) -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if write:
-        write_section(UNSEEN_SECTION, text)
+        write_section(section, text)
     return 0
 
 
@@ -284,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default=None, help="case ids starting with this only (e.g. circle32)")
     parser.add_argument("--write", action="store_true", help=f"update the '{SECTION}' section of {DOC}")
     parser.add_argument("--resolver-note", default=None, help="what resolver code this is (default: from git)")
-    parser.add_argument("--section", default=SECTION, help=f"the heading to write (default: '{SECTION}')")
+    parser.add_argument("--section", default=None, help=f"the heading to write (default: '{SECTION}', with "
+                        f"--unseen '{UNSEEN_SECTION}')")
     parser.add_argument("--unseen", action="store_true", help="run the never-tuned cases (no references: "
                         f"conflict-free runs, delay and runtime), '{UNSEEN_SECTION}'")
     args = parser.parse_args(argv)
@@ -292,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
         build_refs(args.minutes, args.only, UNSEEN if args.unseen else CASES)
         return 0
     if args.unseen:
-        return unseen(args.seeds, args.write)
+        return unseen(args.seeds, args.write, args.section or UNSEEN_SECTION)
+    args.section = args.section or SECTION
     load_before = load()
     algorithms = ("improved+", "improved", "basic")
     assert set(algorithms) == set(ALGORITHMS)
