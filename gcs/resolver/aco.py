@@ -56,7 +56,7 @@ import numpy.typing as npt
 from gcs.resolver import beam_kernel
 from gcs.resolver.deadline import Deadline, DeadlinePassedError
 from gcs.resolver.kinematics import Geometry, Move, State, advance, candidate_positions, delays, to_xy
-from gcs.resolver.lns import improve
+from gcs.resolver.lns import improve, kick
 from gcs.resolver.model import (
     BoolArray,
     ComplexArray,
@@ -80,6 +80,8 @@ from gcs.resolver.work import WorkMeter
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
 _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
 _STALL_GAIN = 0.99  # in conflict, the shortfall must fall by 1 % to count as progress (stop when stalled)
+_RESTART_PATIENCE = 3  # a search from another start or a perturbation gets this share (1/x) of the patience
+_KICKS = 64  # at most this many perturbations of the best plan to search again from, once the search stalls
 _WARM_SHARE = 0.3  # under a deadline, another warm-start order only while the warm start has used less than this
 _SCORE_ROWS = 64  # with a deadline, rows are scored this many at a time, the deadline checked in between
 _REDRAW_ROWS = 4  # with a deadline, a step's redraws are made for this many rows at a time
@@ -618,13 +620,15 @@ def _replan_one(geom: Geometry, params: ResolverParams, best: _Best, base: _Roll
 
 
 def _large_neighbourhood(geom: Geometry, params: ResolverParams, best: _Best, rng: np.random.Generator,
-                         out_of_time: Callable[[], bool], check: Callable[[], None] | None, repair: bool) -> _Best:
-    """The large-neighbourhood search (:mod:`gcs.resolver.lns`) on the conflict-free ``best``, its result re-checked."""
-    choice, _ = improve(geom, params, best.choice, rng, out_of_time, check)
+                         out_of_time: Callable[[], bool], check: Callable[[], None] | None,
+                         repair: bool) -> tuple[_Best, int]:
+    """The large-neighbourhood search (:mod:`gcs.resolver.lns`) on the conflict-free ``best``, its result
+    re-checked, and the tries it spent."""
+    choice, tries = improve(geom, params, best.choice, rng, out_of_time, check)
     if np.array_equal(choice, best.choice):
-        return best
+        return best, tries
     cand, _, _ = _best_of(geom, params, simulate(geom, choice[None]), repair)
-    return cand if cand.beats(best, repair) else best
+    return (cand if cand.beats(best, repair) else best), tries
 
 
 def _tau_update(geom: Geometry, params: ResolverParams, variant: Variant, tau: FloatArray, rollout: _Rollout,
@@ -692,13 +696,18 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
             others = [warm[int(i)] for i in order[1:]]  # the other starts, best first
     lns_rng = np.random.default_rng([seed, 2]) if variant.beam_search and params.lns_tries else None
     lns_at = [np.inf]  # the objective the large-neighbourhood search last started from
+    lns_left = [params.lns_tries]  # its tries left: lns_tries is the whole solve's, restarts included
 
-    def search_more(plan: _Best) -> _Best:
-        """The large-neighbourhood search from a conflict-free plan better than any it started from before."""
-        if lns_rng is None or plan.conflict or not plan.objective < lns_at[0] or out_of_time():
+    def search_more(plan: _Best, patience: int = params.lns_patience, restart: bool = False) -> _Best:
+        """The large-neighbourhood search from a conflict-free plan better than any it started from before
+        (``restart``: from any conflict-free plan)."""
+        if (lns_rng is None or plan.conflict or not (restart or plan.objective < lns_at[0]) or lns_left[0] <= 0
+                or out_of_time()):
             return plan
-        lns_at[0] = plan.objective
-        better = _large_neighbourhood(geom, params, plan, lns_rng, out_of_time, check, repair)
+        lns_at[0] = min(lns_at[0], plan.objective)
+        budget = replace(params, lns_tries=lns_left[0], lns_patience=patience)
+        better, tries = _large_neighbourhood(geom, budget, plan, lns_rng, out_of_time, check, repair)
+        lns_left[0] -= tries
         lns_at[0] = min(lns_at[0], better.objective)
         return better
 
@@ -707,13 +716,26 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
         # when that search stalls (it ends before the deadline and the work budget), the basin it started in
         # is spent: search again from each other warm start in turn (the best start is not always the best
         # basin), keeping the best plan found
-        for start in others:
-            if lns_rng is None or best.objective <= 0.0 or out_of_time():
-                break
+        # (then, while time is left, from perturbations of the best plan: iterated local search)
+        kicks = 0
+        while (lns_rng is not None and not best.conflict and best.objective > 0.0 and lns_left[0] > 0
+               and not out_of_time()):
+            if others:
+                start: IntArray | None = others.pop(0)
+            else:
+                kicks += 1
+                if kicks > _KICKS:
+                    break
+                try:
+                    start = kick(geom, params, best.choice, lns_rng, check)
+                except DeadlinePassedError:
+                    break
+            if start is None:
+                continue
             plan, _, _ = _best_of(geom, params, simulate(geom, start[None]), repair)
-            if not plan.conflict:
-                better = _large_neighbourhood(geom, params, plan, lns_rng, out_of_time, check, repair)
-                best = better if better.beats(best, repair) else best
+            # (a shorter patience: most restarts lead nowhere, the rare good one fast)
+            better = search_more(plan, max(1, params.lns_patience // _RESTART_PATIENCE), restart=True)
+            best = better if better.beats(best, repair) else best
     history: list[float] = []
     stale, polished, reason = 0, False, "iterations"
     stalled, mark = 0, np.inf  # iterations in conflict since the shortfall last fell by 1 %, and its value then

@@ -83,8 +83,33 @@ def improve(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.ra
     return out, tries
 
 
+def kick(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.random.Generator,
+         check: Callable[[], None] | None = None) -> IntArray | None:
+    """A perturbed copy of the conflict-free ``choice``, to search again from (iterated local search): a third of
+    the UAVs (at least 2), a delayed one and those nearest it, re-planned one at a time in a random order with
+    random ties and no bound on their delay; conflict-free like every plan here, but usually worse.  None when
+    some freed UAV finds no route."""
+    routes = routes_of(geom, choice)
+    size = min(geom.n, max(2, geom.n // 3))
+    alone: list[_Route | None] = [None] * geom.n
+    free = _pick(geom, routes, rng, 1, alone)[:1]
+    pos = np.stack([r.pos_m for r in routes])
+    flying = np.stack([r.t_end_s > 0 for r in routes])
+    gap = np.where(flying & flying[free[0]], np.abs(pos - pos[free[0]]), np.inf).min(axis=1)
+    free += [int(j) for j in np.argsort(gap, kind="stable") if j != free[0]][:size - 1]
+    free = [int(j) for j in rng.permutation(free)]
+    found = _round(geom, params, routes, np.inf, [free], rng, check, ties=["random"])
+    if found is None:
+        return None
+    out = np.empty_like(choice)
+    for i, r in enumerate(found[0]):
+        out[:, i] = r.choice
+    return out
+
+
 def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current: float, frees: list[list[int]],
-           rng: np.random.Generator, check: Callable[[], None] | None) -> tuple[list[_Route], float] | None:
+           rng: np.random.Generator, check: Callable[[], None] | None,
+           ties: list[str] | None = None) -> tuple[list[_Route], float] | None:
     """Tries ``frees`` on ``routes``, run together (:func:`~gcs.resolver.sequential.plan_many`: the r-th
     freed UAV of every try is re-planned in one search): the best joint plan no worse than ``current``
     and its objective, or None (the first such, on ties)."""
@@ -92,7 +117,7 @@ def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current
     trials = [list(routes) for _ in frees]
     cost = [current - sum(float(w[i]) * routes[i].delay_m for i in free) for free in frees]
     alive = list(range(len(frees)))
-    ties = [str(m) for m in rng.choice(["late", "random"], len(frees))]  # each try ranks ties its own way,
+    ties = ties or [str(m) for m in rng.choice(["late", "random"], len(frees))]  # each try ranks ties its own way,
     greed = [float(g) for g in rng.choice([0.5, GREED], len(frees))]  # and keeps its own share of the nearest
     limit = current + _TIE * max(1.0, current)
     for r in range(max(len(f) for f in frees)):
@@ -105,7 +130,8 @@ def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current
             sets.append([trials[t][j] for j in range(n) if j not in pending])
         found = plan_many(geom, [frees[t][r] for t in now], sets, params.lns_beam, rng, check,
                           [ties[t] for t in now], [greed[t] for t in now],
-                          [(limit - cost[t]) / float(w[frees[t][r]]) for t in now])
+                          [(limit - cost[t]) / float(w[frees[t][r]]) if np.isfinite(limit) else np.inf
+                           for t in now])
         for t, route in zip(now, found, strict=True):
             i = frees[t][r]
             if route is not None:

@@ -63,7 +63,7 @@ class ResolverParams:
     beam_width: int = 100  # improved+: beam of the prioritised warm start and re-planning (0 = neither)
     warm_starts: int = 4  # improved+: this many prioritised warm starts (1 to 4, gcs.resolver.sequential), the best kept
     min_batches: int = 24  # improved+: at least this many joint plans per iteration (grows M for big clusters)
-    lns_tries: int = 4000  # improved+: at most this many large-neighbourhood tries on a conflict-free plan (0 = none)
+    lns_tries: int = 2000  # improved+: at most this many large-neighbourhood tries on a conflict-free plan (0 = none)
     lns_patience: int = 120  # improved+: end a large-neighbourhood search after this many tries without gain
     lns_free: int = 4  # improved+: at most this many UAVs freed per large-neighbourhood try
     lns_beam: int = 60  # improved+: beam of the large-neighbourhood search's re-planning
