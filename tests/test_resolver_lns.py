@@ -321,3 +321,42 @@ def test_a_try_never_frees_a_uav_twice() -> None:
     for _ in range(300):
         free = lns._pick(geom, routes, rng, 4, alone)
         assert len(set(free)) == len(free) <= 4 and free
+
+
+# --- restarts: the other warm starts, then perturbations of the best plan --------------------------------------
+
+def test_a_kick_is_a_conflict_free_perturbation_and_reproducible() -> None:
+    problem = sc.scale_case("live", 12, 0)
+    geom, choice = _warm(problem)
+    kicked = lns.kick(geom, problem.params, choice, np.random.default_rng(3))
+    again = lns.kick(geom, problem.params, choice, np.random.default_rng(3))
+    assert kicked is not None and again is not None and np.array_equal(kicked, again)
+    moved = [i for i in range(geom.n) if not np.array_equal(kicked[:, i], choice[:, i])]
+    assert 1 <= len(moved) <= geom.n // 3  # only the freed third may change
+    verdict = _referee_ok(problem, kicked)
+    assert verdict.feasible
+
+
+def test_a_stalled_search_starts_again_and_keeps_the_best(monkeypatch: pytest.MonkeyPatch) -> None:
+    """live 12 (seed 0), counted work (reproducible): the search from the best warm start stalls; the solve then
+    searches from other starts (and perturbations), within one budget of tries, and returns the best of all."""
+    from gcs.resolver import aco
+
+    problem = sc.scale_case("live", 12, 0)
+    problem = replace(problem, params=replace(problem.params, lns_tries=600))
+    calls: list[tuple[float, float, int]] = []  # (start objective, result objective, tries)
+    original = aco.improve
+
+    def improve(geom: Geometry, params: ResolverParams, choice: np.ndarray, *args: Any,
+                **kwargs: Any) -> tuple[np.ndarray, int]:
+        out, tries = original(geom, params, choice, *args, **kwargs)
+        objective = [float(delays(geom, simulate(geom, c[None]).final)[0] @ geom.weight) for c in (choice, out)]
+        calls.append((objective[0], objective[1], tries))
+        return out, tries
+
+    monkeypatch.setattr(aco, "improve", improve)
+    plan = ImprovedPlusACO().solve(problem, seed=0, work_evals=10**9)
+    assert len(calls) >= 2  # it started again
+    assert sum(c[2] for c in calls) <= 600  # one budget for the whole solve
+    assert calls[1][0] != calls[0][1]  # from another plan than where the first search ended
+    assert plan.feasible and plan.objective <= min(c[1] for c in calls) + 1e-6
