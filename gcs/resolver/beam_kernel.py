@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-CELL_RANGE = 1 << 18  # a state's cell indices wrap at this (as the numpy keys did)
+CELL_RANGE = 1 << 18  # a state's cell indices wrap at this (its key: 18 + 18 bits of cell, 12 of turn count)
 TURN_RANGE = 1 << 12
 _TIE_BITS = 25  # the rank key: distance in mm (saturated), then the tie (offset to be >= 0) in these bits
 _TIE_ZERO = 1 << 24

@@ -10,7 +10,7 @@ cell (half the UAV's shortest step) and heading.  It keeps the ``beam`` states n
 goal, a share of them (the greed), and a random draw of the rest (states equally near: by a
 tie rule, :func:`plan_many`).  The first manoeuvre that captures the goal ends the search (the UAV
 arrives, delay 0, and leaves the airspace).  Without an arrival, the state nearest the goal
-after the last step wins.  Several such searches run together in :func:`plan_many`;
+after the last step wins.  :func:`plan_many` runs several such searches (compiled: :mod:`gcs.resolver.beam_kernel`);
 :func:`plan_pair` plans two UAVs jointly.
 
 When one UAV finds no conflict-free route, the plan is repaired, not restarted
@@ -34,10 +34,6 @@ from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, Pr
 from gcs.resolver.separation import piece_min_distances, segment_min_distance
 from gcs.resolver.work import charge
 
-# a beam state's cell indices, turn count and search are packed into one int64 key (18 + 18 + 12 + 8 bits)
-_CELL_RANGE = 1 << 18
-_TURN_RANGE = 1 << 12
-_TRY_RANGE = 1 << 8  # so plan_many runs at most this many searches at once
 TIES = ("late", "early", "random")  # plan_many: how equally near states are ranked
 _CELL_SHARE = 0.5  # a beam cell is this share of the UAV's shortest step
 GREED = 0.75  # default share of a beam kept for the states nearest the goal (the rest: drawn at random)
@@ -54,21 +50,6 @@ class _Route:
     vel_mps: ComplexArray  # (steps,)
     t_end_s: FloatArray  # (steps,)
     delay_m: float
-
-
-@dataclass(frozen=True, eq=False)
-class _Layer:
-    """The beam after one step: each state's parent (in the previous layer), manoeuvre and segment."""
-
-    parent: IntArray
-    choice: IntArray
-    pos_m: ComplexArray
-    vel_mps: ComplexArray
-    t_end_s: FloatArray
-
-    @classmethod
-    def of(cls, row: IntArray, col: IntArray, pos: ComplexArray, vel: ComplexArray, t_end: FloatArray) -> _Layer:
-        return cls(row, col, pos[row], vel[row, col], t_end[row, col])
 
 
 def _obstacles(geom: Geometry,
@@ -108,12 +89,12 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
 def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], beam: int, rng: np.random.Generator,
               check: Callable[[], None] | None = None, ties: list[str] | None = None,
               greed: list[float] | None = None, max_delay: list[float] | None = None) -> list[_Route | None]:
-    """Independent beam searches, run together: for each ``t``, a conflict-free route for UAV ``uavs[t]`` among
-    the intruders and ``route_sets[t]``, or None.
+    """Independent beam searches, one after the other: for each ``t``, a conflict-free route for UAV ``uavs[t]``
+    among the intruders and ``route_sets[t]``, or None.
 
-    One search per entry, each with its own beam of ``beam`` states (see the module); they share
-    every array operation, so T searches cost little more than one (the step's fixed overhead
-    dominates).  After an arrival a route's segments have ``t_end`` 0 (gone from the airspace).
+    Each search (the compiled :func:`gcs.resolver.beam_kernel.search`, see the module) has its own beam of
+    ``beam`` states and its own seed, drawn from ``rng``, so its route does not depend on the other searches.
+    After an arrival a route's segments have ``t_end`` 0 (gone from the airspace).
 
     ``ties`` (one per search, default all "late"): how states equally near the goal (to the mm) are
     ranked; they are common, since the same turns in another order reach the same point.  "late"
@@ -121,13 +102,14 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
     "random" a random one.  The choice shapes the route a lot (and so its effect on the UAVs
     planned after it), so improved+ varies it between its warm starts and tries.  ``greed`` (one per
     search, in [0, 1], default :data:`GREED`): the share of the beam kept for the states nearest
-    the goal; the rest is a random draw of the others.
-    ``check`` (improved+'s deadline, :mod:`gcs.resolver.deadline`) is called before each step: it
+    the goal; the rest is a random draw of the others.  ``max_delay`` (one per search, default none):
+    states that cannot end within that distance of the goal are dropped.
+    ``check`` (improved+'s deadline, :mod:`gcs.resolver.deadline`) is called before each search: it
     may raise ``DeadlinePassedError``.
     """
     n_try = len(uavs)
-    if not 1 <= n_try <= _TRY_RANGE or len(route_sets) != n_try:
-        raise ValueError(f"plan_many: 1 to {_TRY_RANGE} searches, one route set each (got {n_try}, {len(route_sets)})")
+    if n_try < 1 or len(route_sets) != n_try:
+        raise ValueError(f"plan_many: at least one search, one route set each (got {n_try}, {len(route_sets)})")
     modes = ["late"] * n_try if ties is None else list(ties)
     if len(modes) != n_try or not set(modes) <= set(TIES):
         raise ValueError(f"plan_many: ties must be one of {', '.join(TIES)} per search (got {modes!r})")
@@ -136,22 +118,18 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
         raise ValueError(f"plan_many: greed must be a share in [0, 1] per search (got {shares!r})")
     turn_step = np.repeat(np.array([-1, 0, 1], dtype=np.int64), geom.k // 3)
     seeds = rng.integers(0, 1 << 62, n_try)
-    if check is not None:
-        check()
-    jobs = []
+    out: list[_Route | None] = []
     for t, (uav, routes) in enumerate(zip(uavs, route_sets, strict=True)):
+        if check is not None:
+            check()
         o_pos, o_vel, o_to, o_from = _obstacles(geom, routes)
         speed = geom.speed_mps[uav]
-        jobs.append((complex(geom.start_m[uav]), float(geom.heading0_rad[uav]), complex(geom.goal_m[uav]),
-                     np.ascontiguousarray(speed), geom.turn_rad, turn_step, geom.step_s, geom.separation_m,
-                     float(speed.min()) * geom.step_s * _CELL_SHARE, beam, int(beam * shares[t]),
-                     {"late": -1, "early": 1, "random": 0}[modes[t]], int(seeds[t]),
-                     np.inf if max_delay is None else max_delay[t], np.ascontiguousarray(o_pos),
-                     np.ascontiguousarray(o_vel),
-                     np.zeros(o_to.shape) if o_from is None else np.ascontiguousarray(o_from),
-                     np.ascontiguousarray(o_to)))
-    out: list[_Route | None] = []
-    for status, choice, pos, vel, t_end, delay, evals in (beam_kernel.search(*j) for j in jobs):
+        status, choice, pos, vel, t_end, delay, evals = beam_kernel.search(
+            complex(geom.start_m[uav]), float(geom.heading0_rad[uav]), complex(geom.goal_m[uav]), speed,
+            geom.turn_rad, turn_step, geom.step_s, geom.separation_m, float(speed.min()) * geom.step_s * _CELL_SHARE,
+            beam, int(beam * shares[t]), {"late": -1, "early": 1, "random": 0}[modes[t]], int(seeds[t]),
+            np.inf if max_delay is None else max_delay[t], o_pos, o_vel,
+            np.zeros(o_to.shape) if o_from is None else o_from, o_to)
         charge(evals)
         out.append(_Route(choice, pos, vel, t_end, delay) if status else None)
     return out
@@ -316,24 +294,6 @@ def _clear(geom: Geometry, pos: ComplexArray, vel: ComplexArray, t_end: FloatArr
     first = np.flatnonzero(np.concatenate([[True], b[1:] != b[:-1]]))
     ok[b[first]] = np.minimum.reduceat(d, first, axis=0) > geom.separation_m
     return ok
-
-
-def _backtrack(geom: Geometry, history: list[_Layer], end: int, delay: float, parent: int | None = None) -> _Route:
-    """The route ending at entry ``end`` of the last layer of ``history`` (each layer's ``parent`` indexes the
-    one before).  ``parent``: when given, the last layer is an arrival leg whose state is that entry of the
-    layer before (its own ``parent`` field is not used)."""
-    steps = geom.steps
-    choice = np.full(steps, geom.k // 2, dtype=np.int64)  # after arrival: never flown
-    pos = np.zeros(steps, dtype=complex)
-    vel = np.zeros(steps, dtype=complex)
-    t_end = np.zeros(steps)
-    idx = end
-    for k in range(len(history) - 1, -1, -1):
-        layer = history[k]
-        choice[k], pos[k], vel[k], t_end[k] = (layer.choice[idx], layer.pos_m[idx], layer.vel_mps[idx],
-                                               layer.t_end_s[idx])
-        idx = int(layer.parent[idx]) if parent is None or k < len(history) - 1 else parent
-    return _Route(choice, pos, vel, t_end, delay)
 
 
 def _prioritised(geom: Geometry, order: list[int], beam: int, rng: np.random.Generator,
