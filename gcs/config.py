@@ -235,7 +235,8 @@ def _check_view(v: ViewConfig, source: str) -> None:
 
 
 def _daemon_resolver() -> ResolverParams:
-    return ResolverParams(step_s=6.0, separation_m=120.0)
+    # one search thread live: the links, the simulator and the cycle share the machine's cores with the solve
+    return ResolverParams(step_s=6.0, separation_m=120.0, search_threads=1)
 
 
 @dataclass(frozen=True)

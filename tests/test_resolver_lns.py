@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from gcs.errors import ConfigError
 from gcs.resolver import (
     Hint,
     ImprovedPlusACO,
@@ -288,6 +289,33 @@ def test_searches_run_together_give_each_ones_own_route() -> None:
     assert any(r is not None for r in together)
 
 
+def test_workers_keep_the_jobs_order_and_run_them_on_their_threads() -> None:
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    def who(i: int) -> tuple[int, str]:
+        return i, threading.current_thread().name
+
+    with ThreadPoolExecutor(2, "t") as pool:
+        done = sequential.Workers(pool, 3).run(who, [(i,) for i in range(10)])
+    assert [i for i, _ in done] == list(range(10))
+    assert len({name for _, name in done}) >= 2  # the caller's thread and at least one of the pool's
+    assert sequential.Workers(None, 4).threads == 1  # no pool: the caller's thread only
+
+
+def test_the_plan_is_the_same_on_any_number_of_threads() -> None:
+    """The searches are seeded one by one, so sharing them out over threads changes nothing (a work budget, not a
+    deadline, bounds the solve, so both runs do the same work)."""
+    problem = sc.scale_case("circle", 24, 0)
+    plans = [ImprovedPlusACO().solve(replace(problem, params=replace(problem.params, search_threads=t)), seed=4,
+                                     work_evals=3_000_000) for t in (1, 2, 3)]
+    first = plans[0].to_dict(history=False)
+    assert all(p.to_dict(history=False) == first and p.work_evals == plans[0].work_evals for p in plans[1:])
+    assert plans[0].stop_reason == "budget"  # the LNS ran (its searches are the ones shared out)
+    with pytest.raises(ConfigError, match="search_threads"):
+        ResolverParams(search_threads=0)
+
+
 def test_tie_rules_shape_the_route_and_bad_ones_are_refused() -> None:
     problem = sc.scale_case("circle", 12, 0)
     geom = Geometry.from_problem(problem)
@@ -319,7 +347,7 @@ def test_a_try_never_frees_a_uav_twice() -> None:
     rng = np.random.default_rng(0)
     alone: list[sequential._Route | None] = [None] * geom.n
     for _ in range(300):
-        free = lns._pick(geom, routes, rng, 4, alone)
+        free = lns._pick(geom, lns._Fleet.of(geom, routes), rng, 4, alone)
         assert len(set(free)) == len(free) <= 4 and free
 
 

@@ -47,6 +47,8 @@ between bounded pieces of work, and a deadline that does not bind changes nothin
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -74,7 +76,7 @@ from gcs.resolver.separation import (
     piece_min_distances,
     segment_min_distance,
 )
-from gcs.resolver.sequential import hinted_choice, replan, sequential_plans
+from gcs.resolver.sequential import Workers, hinted_choice, replan, sequential_plans
 from gcs.resolver.work import WorkMeter
 
 _TAU_FLOOR = 1e-12  # keeps pheromone from underflowing to 0 over very long runs
@@ -82,6 +84,8 @@ _IMPROVEMENT = 1e-9  # relative improvement that counts (patience)
 _STALL_GAIN = 0.99  # in conflict, the shortfall must fall by 1 % to count as progress (stop when stalled)
 _RESTART_PATIENCE = 3  # a search from another start or a perturbation gets this share (1/x) of the patience
 _KICKS = 64  # at most this many perturbations of the best plan to search again from, once the search stalls
+_RESTART_BEAM = 2  # a search from another start or a perturbation re-plans with this many times lns_beam (wider
+# re-planning leaves the basins that stalled the narrower one; measured on the zero-reference live cases, issue 10)
 _WARM_SHARE = 0.3  # under a deadline, another warm-start order only while the warm start has used less than this
 _SCORE_ROWS = 64  # with a deadline, rows are scored this many at a time, the deadline checked in between
 _REDRAW_ROWS = 4  # with a deadline, a step's redraws are made for this many rows at a time
@@ -621,10 +625,10 @@ def _replan_one(geom: Geometry, params: ResolverParams, best: _Best, base: _Roll
 
 def _large_neighbourhood(geom: Geometry, params: ResolverParams, best: _Best, rng: np.random.Generator,
                          out_of_time: Callable[[], bool], check: Callable[[], None] | None,
-                         repair: bool) -> tuple[_Best, int]:
+                         repair: bool, workers: Workers | None = None) -> tuple[_Best, int]:
     """The large-neighbourhood search (:mod:`gcs.resolver.lns`) on the conflict-free ``best``, its result
     re-checked, and the tries it spent."""
-    choice, tries = improve(geom, params, best.choice, rng, out_of_time, check)
+    choice, tries = improve(geom, params, best.choice, rng, out_of_time, check, workers)
     if np.array_equal(choice, best.choice):
         return best, tries
     cand, _, _ = _best_of(geom, params, simulate(geom, choice[None]), repair)
@@ -647,13 +651,16 @@ def run_colony(problem: Problem, variant: Variant, *, seed: int, deadline_s: flo
     where the deadline is; the plan's ``work_evals`` is what the solve spent, its check included.
     """
     meter = WorkMeter(work_evals)
-    with meter.counting():
-        plan = _run_colony(problem, variant, seed, deadline_s, now_s, meter)
+    threads = problem.params.search_threads if variant.beam_search else 1
+    with ExitStack() as stack, meter.counting():
+        # improved+'s independent beam searches also run on these threads (the plan is the same on any count)
+        pool = stack.enter_context(ThreadPoolExecutor(threads - 1, "gcs-search")) if threads > 1 else None
+        plan = _run_colony(problem, variant, seed, deadline_s, now_s, meter, Workers(pool, threads))
     return replace(plan, work_evals=meter.evals)
 
 
 def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float | None,
-                now_s: Callable[[], float] | None, meter: WorkMeter) -> Plan:
+                now_s: Callable[[], float] | None, meter: WorkMeter, workers: Workers) -> Plan:
     params = problem.params
     geom = Geometry.from_problem(problem)
     rng = np.random.default_rng(seed)
@@ -705,8 +712,9 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
                 or out_of_time()):
             return plan
         lns_at[0] = min(lns_at[0], plan.objective)
-        budget = replace(params, lns_tries=lns_left[0], lns_patience=patience)
-        better, tries = _large_neighbourhood(geom, budget, plan, lns_rng, out_of_time, check, repair)
+        budget = replace(params, lns_tries=lns_left[0], lns_patience=patience,
+                         lns_beam=params.lns_beam * (_RESTART_BEAM if restart else 1))
+        better, tries = _large_neighbourhood(geom, budget, plan, lns_rng, out_of_time, check, repair, workers)
         lns_left[0] -= tries
         lns_at[0] = min(lns_at[0], better.objective)
         return better
@@ -727,7 +735,7 @@ def _run_colony(problem: Problem, variant: Variant, seed: int, deadline_s: float
                 if kicks > _KICKS:
                     break
                 try:
-                    start = kick(geom, params, best.choice, lns_rng, check)
+                    start = kick(geom, params, best.choice, lns_rng, check, workers)
                 except DeadlinePassedError:
                     break
             if start is None:

@@ -131,7 +131,7 @@ def _search_py(start_m: Any, heading0_rad: Any, goal_m: Any, speed_mps: Any, tur
     bits = 1
     while (1 << bits) < 2 * cap:
         bits += 1
-    table, owner = np.zeros(1 << bits, np.int64), np.empty(1 << bits, np.int64)
+    table, owner, stamp = np.zeros(1 << bits, np.int64), np.empty(1 << bits, np.int64), np.full(1 << bits, -1, np.int64)
     shift, mask = np.uint64(64 - bits), np.uint64((1 << bits) - 1)
     vel = np.zeros(k_count, np.complex128)
     t_end = np.zeros(k_count)
@@ -173,7 +173,7 @@ def _search_py(start_m: Any, heading0_rad: Any, goal_m: Any, speed_mps: Any, tur
             to_goal = goal_m - p
             dist = abs(to_goal)
             ahead = np.exp(1j * hdg[b])
-            onto = np.exp(1j * np.angle(to_goal))
+            onto = np.exp(1j * np.angle(to_goal)) if dist <= top else ahead  # (only a capture leg flies onto it)
             for c in range(k_count):
                 capture[c] = dist <= top and dist <= reach[c]
                 if capture[c]:  # the capture leg flies onto the goal and ends there
@@ -243,15 +243,14 @@ def _search_py(start_m: Any, heading0_rad: Any, goal_m: Any, speed_mps: Any, tur
                 np.zeros(steps), 0.0, evals
         # one state per cell and heading, the best ranked of each key (an open-addressing map; ranks:
         # nearest the goal first, to the mm, then by the tie rule, then the first made)
-        table[:] = 0
         n_uniq = 0
         for i in range(n_cand):
-            key = c_key[i] + 1
+            key = c_key[i]
             slot = (np.uint64(key) * _HASH_MUL) >> shift
-            while table[slot] != 0 and table[slot] != key:
+            while stamp[slot] == k and table[slot] != key:  # (a slot is in use in this step when stamped so)
                 slot = (slot + np.uint64(1)) & mask
-            if table[slot] == 0:
-                table[slot] = key
+            if stamp[slot] != k:
+                stamp[slot], table[slot] = k, key
                 owner[slot] = n_uniq
                 uniq[n_uniq] = i
                 n_uniq += 1

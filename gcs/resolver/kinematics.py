@@ -26,6 +26,7 @@ larger numpy operations than (..., 2) arrays.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -110,6 +111,27 @@ class Geometry:
         return replace(self, start_m=self.start_m[uavs], goal_m=self.goal_m[uavs], heading0_rad=self.heading0_rad[uavs],
                        weight=self.weight[uavs], speed_mps=table, top_speed_mps=self.top_speed_mps[uavs],
                        uniform_speed_mps=uniform, pair_a=pair_a, pair_b=pair_b)
+
+    @cached_property
+    def intruder_segments(self) -> tuple[ComplexArray, ComplexArray, FloatArray, FloatArray | None]:
+        """The intruders as straight segments, one row each: (m, steps) starts, velocities, ends and starts
+        (s into the step; None when every segment starts with its step, no intruder having legs).  An
+        intruder at constant velocity is one row; one with legs is one row per piece
+        (:class:`IntruderPieces`).  Built once per geometry: every beam search starts from it."""
+        k = np.arange(self.steps)[None, :]
+        pos = self.intruder_start_m[:, None] + self.intruder_velocity_mps[:, None] * (k * self.step_s)
+        vel = np.repeat(self.intruder_velocity_mps[:, None], self.steps, axis=1)
+        t_end = np.full(pos.shape, self.step_s)
+        pieces = self.intruder_pieces
+        if pieces is None:
+            return pos, vel, t_end, None
+        cv = pieces.constant
+        rows = pieces.pos_m.shape[1] * pieces.pos_m.shape[2]
+        def flat(a: np.ndarray) -> np.ndarray:  # (steps, p, J) -> (p J, steps)
+            return np.ascontiguousarray(a.reshape(self.steps, rows).T)
+        return (np.concatenate([pos[cv], flat(pieces.pos_m)]), np.concatenate([vel[cv], flat(pieces.vel_mps)]),
+                np.concatenate([t_end[cv], flat(pieces.t_to_s)]),
+                np.concatenate([np.zeros((cv.size, self.steps)), flat(pieces.t_from_s)]))
 
     @property
     def n(self) -> int:

@@ -7,7 +7,8 @@ the freed ones re-planned so far.  A try stops as soon as its partial objective 
 delays plus the re-planned ones') exceeds the current one, since delays only add.
 
 ``lns_batch`` tries run together: the r-th re-planning of every try is one
-:func:`~gcs.resolver.sequential.plan_many` call.  Of a batch, the best joint plan whose
+:func:`~gcs.resolver.sequential.plan_many` call, whose searches the threads share
+(:class:`~gcs.resolver.sequential.Workers`).  Of a batch, the best joint plan whose
 objective (sum w_i D_i, Eq. 7) is no worse than the current one is kept; equal plans are kept
 too, so the search drifts across plateaus.
 
@@ -33,13 +34,14 @@ inside a beam search (the batch is dropped).  The best plan so far is returned i
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from gcs.resolver.deadline import DeadlinePassedError
 from gcs.resolver.kinematics import Geometry
-from gcs.resolver.model import IntArray, ResolverParams
-from gcs.resolver.sequential import GREED, _conflicting, _Route, plan_many, routes_of
+from gcs.resolver.model import BoolArray, ComplexArray, FloatArray, IntArray, ResolverParams
+from gcs.resolver.sequential import GREED, Workers, _Route, losing, plan_many, routes_of
 
 _NEAR_SHARE = 0.6  # share of tries built around a delayed UAV
 _BLOCKER_SHARE = 0.5  # of those, the share that frees the UAVs in the way of its route alone
@@ -47,11 +49,13 @@ _TIE = 1e-9  # objectives this close (relative) are equal
 
 
 def improve(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.random.Generator,
-            out_of_time: Callable[[], bool], check: Callable[[], None] | None = None) -> tuple[IntArray, int]:
+            out_of_time: Callable[[], bool], check: Callable[[], None] | None = None,
+            workers: Workers | None = None) -> tuple[IntArray, int]:
     """A joint choice (steps, n) no worse than the conflict-free ``choice``, and the tries spent (see the module)."""
     routes = routes_of(geom, choice)
     n, w = geom.n, geom.weight
     current = _objective(routes, w)
+    fleet = _Fleet.of(geom, routes)
     stale = tries = 0
     alone: list[_Route | None] = [None] * n  # each UAV's route among the intruders alone, once it is delayed
     try:
@@ -59,13 +63,13 @@ def improve(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.ra
                and not out_of_time()):
             todo = [i for i, r in enumerate(routes) if r.delay_m > 0 and alone[i] is None]
             if todo:
-                for i, r in zip(todo, plan_many(geom, todo, [[] for _ in todo], params.lns_beam, rng, check),
-                                strict=True):
+                found = plan_many(geom, todo, [[] for _ in todo], params.lns_beam, rng, check, workers=workers)
+                for i, r in zip(todo, found, strict=True):
                     alone[i] = r
             batch = min(params.lns_batch, params.lns_tries - tries)
             tries += batch
-            best = _round(geom, params, routes, current, [_pick(geom, routes, rng, min(params.lns_free, n), alone)
-                                                          for _ in range(batch)], rng, check)
+            best = _round(geom, params, routes, current, [_pick(geom, fleet, rng, min(params.lns_free, n), alone)
+                                                          for _ in range(batch)], rng, check, workers=workers)
             if best is None:
                 stale += batch
                 continue
@@ -74,45 +78,34 @@ def improve(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.ra
                 stale += batch
                 continue
             stale = 0 if new < current - _TIE * max(1.0, current) else stale + batch
+            fleet = _Fleet.of(geom, trial)
             routes, current = trial, new
     except DeadlinePassedError:
         pass
-    out = np.empty_like(choice)
-    for i, r in enumerate(routes):
-        out[:, i] = r.choice
-    return out, tries
+    return _choice(routes, choice), tries
 
 
 def kick(geom: Geometry, params: ResolverParams, choice: IntArray, rng: np.random.Generator,
-         check: Callable[[], None] | None = None) -> IntArray | None:
+         check: Callable[[], None] | None = None, workers: Workers | None = None) -> IntArray | None:
     """A perturbed copy of the conflict-free ``choice``, to search again from (iterated local search): a third of
     the UAVs (at least 2), a delayed one and those nearest it, re-planned one at a time in a random order with
     random ties and no bound on their delay; conflict-free like every plan here, but usually worse.  None when
     some freed UAV finds no route."""
     routes = routes_of(geom, choice)
+    fleet = _Fleet.of(geom, routes)
     size = min(geom.n, max(2, geom.n // 3))
-    alone: list[_Route | None] = [None] * geom.n
-    free = _pick(geom, routes, rng, 1, alone)[:1]
-    pos = np.stack([r.pos_m for r in routes])
-    flying = np.stack([r.t_end_s > 0 for r in routes])
-    gap = np.where(flying & flying[free[0]], np.abs(pos - pos[free[0]]), np.inf).min(axis=1)
-    free += [int(j) for j in np.argsort(gap, kind="stable") if j != free[0]][:size - 1]
-    free = [int(j) for j in rng.permutation(free)]
-    found = _round(geom, params, routes, np.inf, [free], rng, check, ties=["random"])
-    if found is None:
-        return None
-    out = np.empty_like(choice)
-    for i, r in enumerate(found[0]):
-        out[:, i] = r.choice
-    return out
+    first = _pick(geom, fleet, rng, 1, [None] * geom.n)[0]
+    free = [int(j) for j in rng.permutation([first, *fleet.nearest(first)[:size - 1]])]
+    found = _round(geom, params, routes, np.inf, [free], rng, check, ties=["random"], workers=workers)
+    return None if found is None else _choice(found[0], choice)
 
 
 def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current: float, frees: list[list[int]],
            rng: np.random.Generator, check: Callable[[], None] | None,
-           ties: list[str] | None = None) -> tuple[list[_Route], float] | None:
-    """Tries ``frees`` on ``routes``, run together (:func:`~gcs.resolver.sequential.plan_many`: the r-th
-    freed UAV of every try is re-planned in one search): the best joint plan no worse than ``current``
-    and its objective, or None (the first such, on ties)."""
+           ties: list[str] | None = None, workers: Workers | None = None) -> tuple[list[_Route], float] | None:
+    """Tries ``frees`` on ``routes`` (the r-th freed UAV of every try is re-planned by one
+    :func:`~gcs.resolver.sequential.plan_many` call, a search per try): the best joint plan no worse than
+    ``current`` and its objective, or None (the first such, on ties)."""
     n, w = geom.n, geom.weight
     trials = [list(routes) for _ in frees]
     cost = [current - sum(float(w[i]) * routes[i].delay_m for i in free) for free in frees]
@@ -131,7 +124,7 @@ def _round(geom: Geometry, params: ResolverParams, routes: list[_Route], current
         found = plan_many(geom, [frees[t][r] for t in now], sets, params.lns_beam, rng, check,
                           [ties[t] for t in now], [greed[t] for t in now],
                           [(limit - cost[t]) / float(w[frees[t][r]]) if np.isfinite(limit) else np.inf
-                           for t in now])
+                           for t in now], workers)
         for t, route in zip(now, found, strict=True):
             i = frees[t][r]
             if route is not None:
@@ -149,24 +142,56 @@ def _objective(routes: list[_Route], weight: np.ndarray) -> float:
     return float(sum(float(wi) * r.delay_m for wi, r in zip(weight, routes, strict=True)))
 
 
-def _pick(geom: Geometry, routes: list[_Route], rng: np.random.Generator, most: int,
+def _choice(routes: list[_Route], like: IntArray) -> IntArray:
+    """The joint choice (steps, n) that flies ``routes``."""
+    out = np.empty_like(like)
+    for i, r in enumerate(routes):
+        out[:, i] = r.choice
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Fleet:
+    """A joint plan's routes as (n, steps) arrays, to choose whom to free: built once per plan, not per try."""
+
+    pos_m: ComplexArray  # segment starts
+    vel_mps: ComplexArray
+    t_end_s: FloatArray
+    flying: BoolArray
+    late_m: FloatArray  # (n,) weighted delays, w_i D_i
+    separation_m: float
+
+    @classmethod
+    def of(cls, geom: Geometry, routes: list[_Route]) -> _Fleet:
+        t_end = np.array([r.t_end_s for r in routes])
+        return cls(np.array([r.pos_m for r in routes]), np.array([r.vel_mps for r in routes]), t_end, t_end > 0,
+                   np.array([geom.weight[i] * r.delay_m for i, r in enumerate(routes)]), geom.separation_m)
+
+    def nearest(self, i: int) -> list[int]:
+        """The other UAVs, nearest to ``i`` first (their least distance to it at the start of a common step)."""
+        gap = np.where(self.flying & self.flying[i], np.abs(self.pos_m - self.pos_m[i]), np.inf).min(axis=1)
+        return [int(j) for j in np.argsort(gap, kind="stable") if j != i]
+
+    def blocking(self, route: _Route, i: int) -> list[int]:
+        """The UAVs other than ``i`` whose route loses separation with ``route`` in some step (exact), in order."""
+        hit = losing(route, self.pos_m, self.vel_mps, self.t_end_s, self.separation_m)
+        return [int(j) for j in np.flatnonzero(hit) if j != i]
+
+
+def _pick(geom: Geometry, fleet: _Fleet, rng: np.random.Generator, most: int,
           alone: list[_Route | None]) -> list[int]:
     """The UAVs to free in one try, in the order they are re-planned (see the module)."""
     n = geom.n
     k = int(rng.integers(1, most + 1))
-    late = np.array([geom.weight[i] * r.delay_m for i, r in enumerate(routes)])
+    late = fleet.late_m
     draw = rng.random()
     if late.sum() > 0.0 and draw < _NEAR_SHARE:
         i0 = int(rng.choice(n, p=late / late.sum()))
         own = alone[i0]
-        blockers = [] if own is None else _conflicting(geom, own, {j: r for j, r in enumerate(routes) if j != i0})
+        blockers = [] if own is None else fleet.blocking(own, i0)
         if blockers and draw < _NEAR_SHARE * _BLOCKER_SHARE:  # i0 first, on its own route if it can, then those in its way
             return [i0, *(int(j) for j in rng.permutation(blockers)[:max(k, 2) - 1])]
-        pos = np.stack([r.pos_m for r in routes])  # (n, steps) segment starts
-        flying = np.stack([r.t_end_s > 0 for r in routes])
-        both = flying & flying[i0]
-        gap = np.where(both, np.abs(pos - pos[i0]), np.inf).min(axis=1)
-        near = np.array([j for j in np.argsort(gap, kind="stable") if j != i0][:2 * k], dtype=np.int64)
+        near = np.array(fleet.nearest(i0)[:2 * k], dtype=np.int64)
         free = [i0, *(int(j) for j in rng.permutation(near)[:k - 1])]
     else:
         free = [int(j) for j in rng.permutation(n)[:k]]

@@ -66,8 +66,9 @@ class ResolverParams:
     lns_tries: int = 2000  # improved+: at most this many large-neighbourhood tries on a conflict-free plan (0 = none)
     lns_patience: int = 120  # improved+: end a large-neighbourhood search after this many tries without gain
     lns_free: int = 4  # improved+: at most this many UAVs freed per large-neighbourhood try
-    lns_beam: int = 60  # improved+: beam of the large-neighbourhood search's re-planning
-    lns_batch: int = 8  # improved+: large-neighbourhood tries run together (one search for all), the best kept
+    lns_beam: int = 80  # improved+: beam of the large-neighbourhood search's re-planning
+    lns_batch: int = 4  # improved+: large-neighbourhood tries run together (one search for all), the best kept
+    search_threads: int = 2  # improved+: threads that run independent beam searches (the plan does not depend on it)
 
     def __post_init__(self) -> None:
         checks: dict[str, tuple[bool, str]] = {
@@ -100,6 +101,7 @@ class ResolverParams:
             "lns_free": (self.lns_free >= 1, "must be >= 1"),
             "lns_beam": (self.lns_beam >= 1, "must be >= 1"),
             "lns_batch": (1 <= self.lns_batch <= 256, "must be in 1..256"),
+            "search_threads": (1 <= self.search_threads <= 64, "must be in 1..64"),
         }
         for f in fields(self):
             value = getattr(self, f.name)

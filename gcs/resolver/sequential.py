@@ -10,8 +10,9 @@ cell (half the UAV's shortest step) and heading.  It keeps the ``beam`` states n
 goal, a share of them (the greed), and a random draw of the rest (states equally near: by a
 tie rule, :func:`plan_many`).  The first manoeuvre that captures the goal ends the search (the UAV
 arrives, delay 0, and leaves the airspace).  Without an arrival, the state nearest the goal
-after the last step wins.  :func:`plan_many` runs several such searches (compiled: :mod:`gcs.resolver.beam_kernel`);
-:func:`plan_pair` plans two UAVs jointly.
+after the last step wins.  :func:`plan_many` runs several such searches (compiled:
+:mod:`gcs.resolver.beam_kernel`; on several threads: :class:`Workers`); :func:`plan_pair` plans two
+UAVs jointly.
 
 When one UAV finds no conflict-free route, the plan is repaired, not restarted
 (:func:`_prioritised`): the routes in its way are un-planned and queued again, and two UAVs
@@ -23,7 +24,9 @@ problem's hints (the plan in flight) instead.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -56,28 +59,18 @@ def _obstacles(geom: Geometry,
                routes: list[_Route]) -> tuple[ComplexArray, ComplexArray, FloatArray, FloatArray | None]:
     """(steps, m) segment starts, velocities, ends and starts (s into the step) of the intruders and the
     routes planned so far.  The starts are None when every segment starts with its step (no intruder
-    on a piecewise-linear path); otherwise each intruder contributes its pieces within the step."""
-    k = np.arange(geom.steps)[:, None]
-    q = geom.intruder_start_m.shape[0]
-    pieces = geom.intruder_pieces
-    pos = [geom.intruder_start_m[None, :] + geom.intruder_velocity_mps[None, :] * (k * geom.step_s)]
-    vel = [np.broadcast_to(geom.intruder_velocity_mps, (geom.steps, q))]
-    t_end = [np.full((geom.steps, q), geom.step_s)]
-    t_from: list[FloatArray] | None = None
-    if pieces is not None:  # the constant-velocity intruders as they are, those with legs by their pieces
-        cv = pieces.constant
-        pos, vel, t_end = [pos[0][:, cv], pieces.pos_m.reshape(geom.steps, -1)], \
-            [vel[0][:, cv], pieces.vel_mps.reshape(geom.steps, -1)], \
-            [t_end[0][:, cv], pieces.t_to_s.reshape(geom.steps, -1)]
-        t_from = [np.zeros((geom.steps, cv.size)), pieces.t_from_s.reshape(geom.steps, -1)]
-    for r in routes:
-        pos.append(r.pos_m[:, None])
-        vel.append(r.vel_mps[:, None])
-        t_end.append(r.t_end_s[:, None])
-        if t_from is not None:
-            t_from.append(np.zeros((geom.steps, 1)))
-    return (np.concatenate(pos, axis=1), np.concatenate(vel, axis=1), np.concatenate(t_end, axis=1),
-            None if t_from is None else np.concatenate(t_from, axis=1))
+    on a piecewise-linear path); otherwise each intruder contributes its pieces within the step
+    (:attr:`~gcs.resolver.kinematics.Geometry.intruder_segments`)."""
+    i_pos, i_vel, i_to, i_from = geom.intruder_segments
+    if routes:
+        r_pos = np.array([r.pos_m for r in routes])
+        r_vel = np.array([r.vel_mps for r in routes])
+        r_to = np.array([r.t_end_s for r in routes])
+        i_pos, i_vel, i_to = np.concatenate([i_pos, r_pos]), np.concatenate([i_vel, r_vel]), \
+            np.concatenate([i_to, r_to])
+        if i_from is not None:
+            i_from = np.concatenate([i_from, np.zeros(r_to.shape)])
+    return i_pos.T, i_vel.T, i_to.T, None if i_from is None else i_from.T
 
 
 def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.random.Generator,
@@ -88,13 +81,14 @@ def plan_one(geom: Geometry, uav: int, routes: list[_Route], beam: int, rng: np.
 
 def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], beam: int, rng: np.random.Generator,
               check: Callable[[], None] | None = None, ties: list[str] | None = None,
-              greed: list[float] | None = None, max_delay: list[float] | None = None) -> list[_Route | None]:
-    """Independent beam searches, one after the other: for each ``t``, a conflict-free route for UAV ``uavs[t]``
-    among the intruders and ``route_sets[t]``, or None.
+              greed: list[float] | None = None, max_delay: list[float] | None = None,
+              workers: Workers | None = None) -> list[_Route | None]:
+    """Independent beam searches: for each ``t``, a conflict-free route for UAV ``uavs[t]`` among the intruders
+    and ``route_sets[t]``, or None.
 
     Each search (the compiled :func:`gcs.resolver.beam_kernel.search`, see the module) has its own beam of
-    ``beam`` states and its own seed, drawn from ``rng``, so its route does not depend on the other searches.
-    After an arrival a route's segments have ``t_end`` 0 (gone from the airspace).
+    ``beam`` states and its own seed, drawn from ``rng``, so its route depends neither on the other searches
+    nor on which thread runs it.  After an arrival a route's segments have ``t_end`` 0 (gone from the airspace).
 
     ``ties`` (one per search, default all "late"): how states equally near the goal (to the mm) are
     ranked; they are common, since the same turns in another order reach the same point.  "late"
@@ -104,8 +98,9 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
     search, in [0, 1], default :data:`GREED`): the share of the beam kept for the states nearest
     the goal; the rest is a random draw of the others.  ``max_delay`` (one per search, default none):
     states that cannot end within that distance of the goal are dropped.
-    ``check`` (improved+'s deadline, :mod:`gcs.resolver.deadline`) is called before each search: it
-    may raise ``DeadlinePassedError``.
+    ``check`` (improved+'s deadline, :mod:`gcs.resolver.deadline`) is called before each search, or once
+    before all of them when ``workers`` share them out: it may raise ``DeadlinePassedError``.
+    ``workers`` (:class:`Workers`): run the searches on its threads too; the routes are the same.
     """
     n_try = len(uavs)
     if n_try < 1 or len(route_sets) != n_try:
@@ -118,21 +113,52 @@ def plan_many(geom: Geometry, uavs: list[int], route_sets: list[list[_Route]], b
         raise ValueError(f"plan_many: greed must be a share in [0, 1] per search (got {shares!r})")
     turn_step = np.repeat(np.array([-1, 0, 1], dtype=np.int64), geom.k // 3)
     seeds = rng.integers(0, 1 << 62, n_try)
-    out: list[_Route | None] = []
-    for t, (uav, routes) in enumerate(zip(uavs, route_sets, strict=True)):
+
+    def job(t: int) -> tuple[Any, ...]:
+        uav = uavs[t]
+        o_pos, o_vel, o_to, o_from = _obstacles(geom, route_sets[t])
+        speed = geom.speed_mps[uav]
+        return (complex(geom.start_m[uav]), float(geom.heading0_rad[uav]), complex(geom.goal_m[uav]), speed,
+                geom.turn_rad, turn_step, geom.step_s, geom.separation_m,
+                float(speed.min()) * geom.step_s * _CELL_SHARE, beam, int(beam * shares[t]),
+                {"late": -1, "early": 1, "random": 0}[modes[t]], int(seeds[t]),
+                np.inf if max_delay is None else max_delay[t], o_pos, o_vel,
+                np.zeros(o_to.shape) if o_from is None else o_from, o_to)
+
+    if workers is None or workers.threads < 2 or n_try < 2:
+        results = []
+        for t in range(n_try):
+            if check is not None:
+                check()
+            results.append(beam_kernel.search(*job(t)))
+    else:
         if check is not None:
             check()
-        o_pos, o_vel, o_to, o_from = _obstacles(geom, routes)
-        speed = geom.speed_mps[uav]
-        status, choice, pos, vel, t_end, delay, evals = beam_kernel.search(
-            complex(geom.start_m[uav]), float(geom.heading0_rad[uav]), complex(geom.goal_m[uav]), speed,
-            geom.turn_rad, turn_step, geom.step_s, geom.separation_m, float(speed.min()) * geom.step_s * _CELL_SHARE,
-            beam, int(beam * shares[t]), {"late": -1, "early": 1, "random": 0}[modes[t]], int(seeds[t]),
-            np.inf if max_delay is None else max_delay[t], o_pos, o_vel,
-            np.zeros(o_to.shape) if o_from is None else o_from, o_to)
+        results = workers.run(beam_kernel.search, [job(t) for t in range(n_try)])
+    out: list[_Route | None] = []
+    for status, choice, pos, vel, t_end, delay, evals in results:
         charge(evals)
         out.append(_Route(choice, pos, vel, t_end, delay) if status else None)
     return out
+
+
+class Workers:
+    """Threads for independent beam searches (the compiled search releases the GIL, so two run on two cores):
+    ``threads - 1`` of them in ``pool``, and the caller's own.  Results come back in the order of the jobs,
+    whichever thread ran each, so a plan does not depend on the thread count."""
+
+    def __init__(self, pool: Executor | None, threads: int) -> None:
+        self.pool, self.threads = pool, threads if pool is not None else 1
+
+    def run(self, fn: Callable[..., Any], jobs: list[tuple[Any, ...]]) -> list[Any]:
+        """``[fn(*j) for j in jobs]``, the jobs dealt round-robin to the threads."""
+        if self.pool is None or self.threads < 2 or len(jobs) < 2:
+            return [fn(*j) for j in jobs]
+        share = min(self.threads, len(jobs))
+        futures = [self.pool.submit(lambda part: [fn(*j) for j in part], jobs[s::share]) for s in range(1, share)]
+        mine = [fn(*j) for j in jobs[0::share]]
+        parts = [mine, *(f.result() for f in futures)]
+        return [parts[i % share][i // share] for i in range(len(jobs))]
 
 
 def plan_pair(geom: Geometry, a: int, b: int, routes: list[_Route], beam: int, rng: np.random.Generator,
@@ -369,12 +395,18 @@ def _conflicting(geom: Geometry, route: _Route, routes: dict[int, _Route]) -> li
     if not routes:
         return []
     keys = list(routes)
-    pos = np.stack([routes[u].pos_m for u in keys], axis=1)  # (steps, r)
-    vel = np.stack([routes[u].vel_mps for u in keys], axis=1)
-    t_end = np.minimum(np.stack([routes[u].t_end_s for u in keys], axis=1), route.t_end_s[:, None])
-    d = segment_min_distance(route.pos_m[:, None] - pos, route.vel_mps[:, None] - vel, t_end)
-    hit = np.asarray(((d <= geom.separation_m) & (t_end > 0)).any(axis=0), dtype=bool)
+    hit = losing(route, np.array([routes[u].pos_m for u in keys]), np.array([routes[u].vel_mps for u in keys]),
+                 np.array([routes[u].t_end_s for u in keys]), geom.separation_m)
     return [u for u, h in zip(keys, hit.tolist(), strict=True) if h]
+
+
+def losing(route: _Route, pos_m: ComplexArray, vel_mps: ComplexArray, t_end_s: FloatArray,
+           separation_m: float) -> BoolArray:
+    """(r,): whether each of r routes, given as (r, steps) segment starts, velocities and ends, loses separation
+    with ``route`` in some step (exact closest approach; a step in which either has gone does not count)."""
+    t_end = np.minimum(t_end_s, route.t_end_s[None, :])
+    d = segment_min_distance(route.pos_m[None, :] - pos_m, route.vel_mps[None, :] - vel_mps, t_end)
+    return np.asarray(((d <= separation_m) & (t_end > 0)).any(axis=1), dtype=bool)
 
 
 def sequential_plans(geom: Geometry, beam: int, rng: np.random.Generator, out_of_time: Callable[[], bool],
