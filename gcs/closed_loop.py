@@ -549,6 +549,32 @@ class ClosedLoop:
             return True
         return _min_distance(own, np.asarray(others, dtype=float)) > self.config.resolver.separation_m
 
+    def _homing(self, snap: TrackSnapshot, goals_m: Mapping[str, Vec2], start_s: float) -> dict[str, Intruder]:
+        """The vehicles being handed back, as a plan starting at ``start_s`` must expect them to fly.
+
+        Their release was judged on flying straight to their goals at cruise speed, then holding
+        there (:meth:`_straight_is_clear`), and that is what they do in their mission mode; at
+        their present velocity a plan made now would expect them to fly on, past the turn.
+        """
+        out: dict[str, Intruder] = {}
+        lead_s = start_s - snap.time_s
+        for t, c in self.commanded.items():
+            if c.phase != Phase.RELEASING or t not in snap.ids or t not in goals_m:
+                continue
+            p = snap.pos_m[snap.index(t)]
+            goal = goals_m[t]
+            arrive_s = self._time_to_goal(c, p, goal)
+            dx, dy = goal[0] - float(p[0]), goal[1] - float(p[1])
+            if arrive_s <= lead_s or arrive_s <= 0.0:
+                out[t] = Intruder(t, (float(goal[0]), float(goal[1])), (0.0, 0.0))
+                continue
+            vel = (dx / arrive_s, dy / arrive_s)
+            at = (float(p[0]) + vel[0] * lead_s, float(p[1]) + vel[1] * lead_s)
+            left_s = arrive_s - lead_s
+            legs = ((left_s, (0.0, 0.0)),) if left_s < self.config.resolver.horizon_s else ()
+            out[t] = Intruder(t, at, vel, legs)
+        return out
+
     def _time_to_goal(self, c: _Commanded, pos_m: np.ndarray, goal: Vec2) -> float:
         """Seconds for ``c`` to fly straight to ``goal`` at its cruise speed (capped at its limit)."""
         v = self.registry.get(c.track_id)
@@ -672,8 +698,10 @@ class ClosedLoop:
                 caps[t] = v.limits.max_speed_mps
         start_s = time_s + self.res.lead_s
         self.plans_made += 1
+        homing = self._homing(snap, goals_m, start_s)
         ev = self.planner.plan_cluster(time_s, members, trigger, snap, goals_m, start_s=start_s,
-                                       plannable=plannable, max_speed_mps=caps, hints=self._hints(members, start_s))
+                                       plannable=plannable, max_speed_mps=caps, hints=self._hints(members, start_s),
+                                       traffic=homing)
         if ev is None:
             return ()
         plan_id = f"{'+'.join(ev.cluster)}@{time_s:.3f}"
@@ -715,7 +743,7 @@ class ClosedLoop:
         plan = _Plan(ev, "active", time_s, start_s, ev.step_s, steps,
                      {u.id: np.asarray(u.path_m, dtype=float) for u in ev.plan.uavs}, bridge, setpoints, arrive,
                      intruders, steady=suspects,
-                     intruder_paths={x.id: x for x in ev.models if x.id in ev.intents})
+                     intruder_paths={x.id: x for x in ev.models if x.id in ev.intents or x.id in homing})
         for old in self.active_plans():
             if set(old.members) & (set(ev.cluster) | suspects):
                 old.status = "superseded"

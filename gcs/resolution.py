@@ -254,23 +254,26 @@ class ResolutionHandler:
                      snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *, start_s: float | None = None,
                      plannable: Callable[[str], bool] | None = None,
                      max_speed_mps: Mapping[str, float] | None = None,
-                     hints: Sequence[Hint] = ()) -> PlanEvent | None:
+                     hints: Sequence[Hint] = (), traffic: Mapping[str, Intruder] | None = None) -> PlanEvent | None:
         """Plan the fleet vehicles ``members`` (the closed loop's entry point).
 
         ``start_s``: step 0 starts then (every track extrapolated to it); ``plannable``:
         which fleet vehicles may be planned (others are kept clear of, as traffic);
         ``max_speed_mps``: per-vehicle speed limits; ``hints``: routes to start the search
-        from (the plans in flight, shifted to ``start_s``), used for the members planned.
+        from (the plans in flight, shifted to ``start_s``), used for the members planned;
+        ``traffic``: how the caller knows some tracks will fly, from ``start_s`` (fleet vehicles
+        being handed back, straight to their goals), in place of their constant velocity.
         """
         snap = snapshot if start_s is None else shifted(snapshot, start_s - snapshot.time_s)
         ok = plannable or (lambda t: True)
         return self._plan(time_s, tuple(m for m in members if ok(m)), trigger, snap, goals_m,
-                          plannable=ok, max_speed_mps=max_speed_mps or {}, hints=tuple(hints))
+                          plannable=ok, max_speed_mps=max_speed_mps or {}, hints=tuple(hints), traffic=traffic or {})
 
     def _plan(self, time_s: float, ours: tuple[str, ...], trigger: tuple[tuple[str, str], ...],
               snapshot: TrackSnapshot, goals_m: Mapping[str, Vec2], *,
               plannable: Callable[[str], bool] = lambda t: True,
-              max_speed_mps: Mapping[str, float] | None = None, hints: tuple[Hint, ...] = ()) -> PlanEvent | None:
+              max_speed_mps: Mapping[str, float] | None = None, hints: tuple[Hint, ...] = (),
+              traffic: Mapping[str, Intruder] | None = None) -> PlanEvent | None:
         params = self.config.resolver
         cluster = ours
         caps = max_speed_mps or {}
@@ -285,7 +288,8 @@ class ResolutionHandler:
             intents = {t: r for t, r in self.intents.live(snapshot.time_s).items()
                        if t in snapshot.ids and t not in self.fleet}
             others = sorted(set(self._within_reach(cluster, snapshot, intents)) | set(holding))
-            models = tuple(self._intruder(t, snapshot, intents.get(t)) for t in others)
+            known = traffic or {}
+            models = tuple(known[t] if t in known else self._intruder(t, snapshot, intents.get(t)) for t in others)
             problem = Problem(uavs=tuple(self._uav(t, snapshot, g, caps.get(t)) for t, g in goals.items()
                                          if g is not None),
                               intruders=models, params=params, hints=tuple(h for h in hints if h.id in cluster))

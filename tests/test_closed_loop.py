@@ -64,6 +64,20 @@ def conflict(t: float) -> ActiveConflict:
 GOALS = {"sys:1": (150.0, 0.0), "sys:2": (-150.0, 0.0)}
 
 
+def spy_problems(loop: ClosedLoop) -> list[Any]:
+    """The problems the loop's resolver is given from now on (the real resolver solves them)."""
+    problems: list[Any] = []
+    resolver = loop.planner.resolver
+
+    class Spy:
+        def solve(self, problem: Any, **kw: Any) -> Any:
+            problems.append(problem)
+            return resolver.solve(problem, **kw)
+
+    loop.planner.resolver = Spy()  # type: ignore[assignment]
+    return problems
+
+
 @pytest.fixture
 def world() -> tuple[ClosedLoop, VehicleRegistry]:
     reg = VehicleRegistry()
@@ -237,15 +251,7 @@ def test_a_replan_starts_from_the_plan_in_flight(world: tuple[ClosedLoop, Vehicl
     """The pilot takes sys:2: sys:1 is replanned, and the resolver is handed sys:1's plan in flight (from the
     step nearest the new plan's start) as the route to start from."""
     loop, reg = world
-    problems = []
-    resolver = loop.planner.resolver
-
-    class Spy:  # the real resolver, with each problem it is given kept
-        def solve(self, problem: Any, **kw: Any) -> Any:
-            problems.append(problem)
-            return resolver.solve(problem, **kw)
-
-    loop.planner.resolver = Spy()
+    problems = spy_problems(loop)
     c = conflict(T0)
     events, _ = loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
     first = next(e for e in events if e.to_dict()["event"] == "plan")
@@ -274,3 +280,39 @@ def test_a_replan_starts_from_the_plan_in_flight(world: tuple[ClosedLoop, Vehicl
     assert k == 1
     assert hints[0].speed_mps == tuple(float(v) for v in old.speed_mps[k:last])
     assert hints[0].heading_rad == pytest.approx([np.deg2rad(h) for h in old.heading_deg[k:last]])
+
+
+def test_a_vehicle_being_handed_back_is_planned_around_on_its_way_to_its_goal(
+        world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    """sys:1 is handed back while it hovers, its goal 120 m east.  A plan made before the hand-back is confirmed
+    must expect it to fly straight there and hold (what its release was judged on, and what its mission mode
+    does), not to hover on at its present velocity."""
+    loop, reg = world
+    problems = spy_problems(loop)
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    t = T0 + 20.0
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, t, "GUIDED"))
+    pos = {"sys:1": (-60.0, 0.0), "sys:2": (0.0, -60.0)}
+    still = {"sys:1": (0.0, 0.0), "sys:2": (0.0, 0.0)}
+    snap = snapshot(t, pos, still)
+    for plan in loop.plans.values():
+        plan.paths = {m: np.tile(snap.pos_m[snap.index(m)], (plan.steps + 1, 1)) for m in plan.members}
+    goals = {"sys:1": (60.0, 0.0), "sys:2": (0.0, 60.0)}
+    events, _ = loop.on_cycle(t, [], [], snap, goals)
+    assert [e.to_dict()["vehicle"] for e in events if e.to_dict()["event"] == "release"] == ["sys:1"]
+    problems.clear()
+    events = []  # sys:2 replanned (as a conformance replan would) while sys:1's hand-back is in flight
+    loop._plan(t + 1, ("sys:1", "sys:2"), (("sys:1", "sys:2"),), "conformance", snapshot(t + 1, pos, still), goals,
+               events)
+    plans = [e.to_dict() for e in events if e.to_dict()["event"] == "plan"]
+    assert plans and plans[-1]["cluster"] == ["sys:2"] and plans[-1]["intruders"] == ["sys:1"]
+    x = next(x for x in problems[-1].intruders if x.id == "sys:1")
+    vx, vy = x.velocity_mps
+    assert vx > 1.0 and vy == pytest.approx(0.0, abs=1e-9)  # on its way east, not hovering on
+    assert x.start_m == pytest.approx((-60.0 + vx * 2.0, 0.0))  # where it is at the plan's start (lead 2 s)
+    t_hold, v_hold = x.legs[-1]
+    assert v_hold == (0.0, 0.0) and x.position_at(t_hold + 10.0) == pytest.approx((60.0, 0.0))
+    watched = loop.plans[plans[-1]["plan_id"]].intruder_paths["sys:1"]
+    assert watched == x  # and its deviation is judged along that path

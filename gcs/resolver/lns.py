@@ -17,8 +17,9 @@ Which UAVs are freed, per try (seeded):
 * with probability 0.6, when some UAV is delayed: a delayed UAV (drawn in proportion to its
   weighted delay) and then, half of the time, the UAVs that its route alone (among the
   intruders only, planned once per UAV) conflicts with, re-planned after it so that they make
-  way; otherwise those that come nearest to it at a common step (drawn among its ``2 k``
-  nearest), in a random order;
+  way (at most ``k - 1`` of them; in fleets of at most 16, a quarter of the time all of them,
+  so that a UAV blocked by several can have its whole way cleared at once); otherwise those
+  that come nearest to it at a common step (drawn among its ``2 k`` nearest), in a random order;
 * otherwise ``k`` UAVs drawn uniformly.
 
 ``k`` is drawn uniformly from ``1..lns_free``.  Every route is conflict-free against the fixed
@@ -45,6 +46,8 @@ from gcs.resolver.sequential import GREED, Workers, _Route, losing, plan_many, r
 
 _NEAR_SHARE = 0.6  # share of tries built around a delayed UAV
 _BLOCKER_SHARE = 0.5  # of those, the share that frees the UAVs in the way of its route alone
+_MAKE_WAY_SHARE = 0.25  # of those, the share that frees all of them (small fleets only)
+_MAKE_WAY_MAX_N = 16
 _TIE = 1e-9  # objectives this close (relative) are equal
 
 
@@ -189,6 +192,8 @@ def _pick(geom: Geometry, fleet: _Fleet, rng: np.random.Generator, most: int,
         i0 = int(rng.choice(n, p=late / late.sum()))
         own = alone[i0]
         blockers = [] if own is None else fleet.blocking(own, i0)
+        if blockers and draw < _NEAR_SHARE * _BLOCKER_SHARE * _MAKE_WAY_SHARE and n <= _MAKE_WAY_MAX_N:
+            return [i0, *(int(j) for j in rng.permutation(blockers))]  # make way: every UAV in its way, whatever k
         if blockers and draw < _NEAR_SHARE * _BLOCKER_SHARE:  # i0 first, on its own route if it can, then those in its way
             return [i0, *(int(j) for j in rng.permutation(blockers)[:max(k, 2) - 1])]
         near = np.array(fleet.nearest(i0)[:2 * k], dtype=np.int64)
