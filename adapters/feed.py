@@ -179,7 +179,7 @@ def health_sample(view: CycleView, *, cycle_s: float | None, links: Mapping[str,
                   station: Mapping[str, Any], fleet_sysids: Iterable[int]) -> dict[str, Any]:
     """The ``health`` object of a cycle (``docs/schema/events.schema.json``, ``$defs/health``)."""
     return {"event": "health", "time": round(view.time_s, 3), "cycle_s": cycle_s,
-            "tracks": len(view.snapshot.ids), "conflicts": len(view.active),
+            "tracks": len(view.snapshot.ids), "conflicts": len(view.conflicts),
             "counters": dict(view.counters), "links": dict(links), "dropped": dropped,
             "station": dict(station), "vehicles": vehicle_states(view, fleet_sysids)}
 

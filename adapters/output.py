@@ -111,6 +111,9 @@ def _describe(ev: dict[str, Any]) -> str:
         return f"{when}  RELEASE   {ev['vehicle']:>12} -> {ev['mode']} ({ev['reason']})"
     if kind == "alarm":
         return f"{when}  !! ALARM  {ev['vehicle'] or '':>12} {ev['reason']}: {ev['detail']}"
+    if kind == "conflicts_more":  # the human lines' own summary of a cycle's conflict lines (not an event)
+        return (f"{when}  ... {ev['more']} more conflict lines this cycle (of {ev['new']} new, "
+                f"{ev['confirmed']} confirmed, {ev['cleared']} cleared; all in --json)")
     if kind in ("track_new", "track_lost"):
         return f"{when}  {kind.replace('_', ' '):<9} {ev['track']}"
     return f"{when}  {kind} " + json.dumps({k: v for k, v in ev.items() if k not in ('event', 'time')})
@@ -119,11 +122,13 @@ def _describe(ev: dict[str, Any]) -> str:
 class HumanSink(Consumer):
     """Event lines as they happen; on a terminal, also a live table redrawn once a second.
 
-    ``quiet_tracks`` hides track appear/lose lines (a busy airspace has hundreds).
+    ``quiet_tracks`` hides track appear/lose lines (a busy airspace has hundreds).  A cycle
+    prints at most ``max_conflict_lines`` conflict lines, the soonest first, and counts the rest.
     """
 
     def __init__(self, out: TextIO | None = None, live_table: bool | None = None,
-                 quiet_tracks: bool = False, redraw_s: float = 1.0) -> None:
+                 quiet_tracks: bool = False, redraw_s: float = 1.0, max_conflict_lines: int = 40) -> None:
+        self.max_conflict_lines = max_conflict_lines
         self.out = out or sys.stdout
         self.live = self.out.isatty() if live_table is None else live_table
         self.quiet_tracks = quiet_tracks
@@ -140,8 +145,7 @@ class HumanSink(Consumer):
             self._summary(summary)
 
     def _lines(self, view: CycleView, events: list[Any]) -> None:
-        lines = [_describe(d) for d in (ev.to_dict() for ev in events)
-                 if not (self.quiet_tracks and d["event"].startswith("track_"))]
+        lines = [_describe(d) for d in self._shown(events)]
         if not self.live:
             for line in lines:
                 self.out.write(line + "\n")
@@ -156,13 +160,33 @@ class HumanSink(Consumer):
                            + "\n".join(self._recent) + "\n")
             self.out.flush()
 
+    def _shown(self, events: list[Any]) -> list[dict[str, Any]]:
+        """The events' lines to print, in order; past ``max_conflict_lines`` conflict lines in a cycle,
+        only the most urgent (soonest entry) of them, then one line that counts the rest (``--json``
+        has them all)."""
+        dicts = [d for d in (ev.to_dict() for ev in events)
+                 if not (self.quiet_tracks and d["event"].startswith("track_"))]
+        pairs = [d for d in dicts if d["event"] in ("conflict", "conflict_cleared")]
+        if len(pairs) <= self.max_conflict_lines:
+            return dicts
+        shown = sorted((d for d in pairs if d["event"] == "conflict"),
+                       key=lambda d: (d["t_in_s"], d["d_cpa_m"], d["a"], d["b"]))[:self.max_conflict_lines]
+        kinds = {"new": 0, "confirmed": 0, "cleared": 0}
+        for d in pairs:
+            kinds["cleared" if d["event"] == "conflict_cleared" else "confirmed" if d["confirmed"] else "new"] += 1
+        more = {"event": "conflicts_more", "time": pairs[0]["time"], "more": len(pairs) - len(shown), **kinds}
+        at = dicts.index(pairs[0])  # where the cycle's conflict lines began
+        others = [d for d in dicts if d["event"] not in ("conflict", "conflict_cleared")]
+        return [*others[:at], *shown, more, *others[at:]]
+
     def table(self, view: CycleView, max_rows: int = 25) -> str:
         snap = view.snapshot
-        rows = [f"gcs  {_fmt_time(view.time_s)}  tracks {len(snap.ids)}  conflicts {len(view.active)} "
-                f"(confirmed {sum(c.confirmed for c in view.active)})", "",
+        table = view.conflicts
+        rows = [f"gcs  {_fmt_time(view.time_s)}  tracks {len(snap.ids)}  conflicts {len(table)} "
+                f"(confirmed {table.confirmed_count})", "",
                 f"{'track':<14}{'callsign':<10}{'east km':>9}{'north km':>10}{'alt m':>8}"
                 f"{'gs m/s':>8}{'crs deg':>8}{'vs m/s':>7}{'age s':>6}"]
-        in_conflict = {x for c in view.active for x in (c.a, c.b)}
+        in_conflict = set(table.lo) | set(table.hi)
         order = sorted(range(len(snap.ids)), key=lambda k: (snap.ids[k] not in in_conflict, snap.ids[k]))
         for k in order[:max_rows]:
             tid = snap.ids[k]
@@ -175,11 +199,14 @@ class HumanSink(Consumer):
                         f"{crs:8.0f}{snap.vs_mps[k]:7.1f}{snap.age_s[k]:6.1f}")
         if len(order) > max_rows:
             rows.append(f"  ... {len(order) - max_rows} more")
-        rows += ["", f"{'conflict':<30}{'state':<11}{'t_in s':>8}{'t_out s':>8}{'t_cpa s':>8}{'d_cpa m':>9}"]
-        for c in view.active:
+        rows += ["", f"{'conflict (soonest first)':<30}{'state':<11}{'t_in s':>8}{'t_out s':>8}{'t_cpa s':>8}"
+                 f"{'d_cpa m':>9}"]
+        for c in table.most_urgent(max_rows):
             p = c.last
             rows.append(f"{c.a + ' / ' + c.b:<30}{'CONFIRMED' if c.confirmed else 'new':<11}"
                         f"{p.t_in_s:8.1f}{p.t_out_s:8.1f}{p.t_cpa_s:8.1f}{p.d_cpa_m:9.1f}")
+        if len(table) > max_rows:
+            rows.append(f"  ... {len(table) - max_rows} more")
         frame = view.origin
         if frame is not None:
             rows.append(f"\norigin {frame.lat_deg:.6f}, {frame.lon_deg:.6f}, {frame.alt_m:.1f} m")

@@ -201,7 +201,7 @@ class Pipeline:
         self._shared_unplayed()
         summary = SummaryEvent(self.stats.last_s, self.stats.records, self._ended_reports + self.monitor.reports,
                                self._ended_cycles + self.monitor.cycles, len(self.monitor.store),
-                               len(self.monitor.lifecycle.active), tuple(self.counters.as_dict().items()))
+                               len(self.monitor.lifecycle), tuple(self.counters.as_dict().items()))
         self._publish(self.monitor.view(self._last, events=(summary,), time_s=summary.time_s))
         out = summary.to_dict()
         del out["event"]

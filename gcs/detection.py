@@ -23,27 +23,14 @@ Geometry (linear extrapolation, Eq. 2-5).  For a pair (i, j) with
 This per-pair math lives in :func:`pair_intervals`, shared by :func:`detect` and by
 the brute-force reference :func:`detect_all_pairs`.
 
-The screen (Eq. 1 and altitude layering).  A pair whose speeds are bounded by
-``s_i, s_j`` (horizontal) and ``w_i, w_j`` (vertical) can only conflict within
-``T_A`` if ``|dp| < D_hor + T_A (s_i + s_j)`` and ``|dz| < D_ver + T_A (w_i + w_j)``.
-With ``s <= v_mh`` this is Eq. 1, ``R_TA = 2 T_A v_mh + D_hor``; :func:`detect` tests
-each candidate pair against the bound of its own speeds, which is never looser.
-
-Candidates come from a uniform grid hash: "slow" tracks (horizontal speed
-``<= v_mh`` and ``|vs| <= v_mv``) are binned into cells ``R_TA / 2`` wide and
-``D_ver + 2 T_A v_mv`` high (the altitude layers), sorted by cell, and only pairs
-within two cells horizontally and one layer vertically (each unordered pair once,
-through a half neighbourhood) are screened.  "Fast" tracks break the Eq. 1
-assumption, so each of them is screened against every track whose east coordinate
-is within its reach ``D_hor + T_A (s_fast + max s)`` (a vectorised sweep over the
-tracks sorted by east).
-
-The screen bounds carry a small slack for rounding, so the screen never drops a
-pair that :func:`pair_intervals` would report: :func:`detect` returns exactly the
-pairs and intervals of :func:`detect_all_pairs` for any finite input.  The cost is
-about ``N`` times the neighbourhood occupancy plus, per fast track, the tracks in
-its x-window (at most ``N``): not ``N^2`` while fast tracks are few.  See
-docs/detection.md.
+The screen (issue 11): each track's path over the look-ahead lies in an axis-aligned box, and
+two tracks can only conflict if their boxes, grown by half the zone, overlap.  The boxes are
+binned on a grid and the overlapping pairs get the interval math of :func:`pair_intervals`
+in compiled code (:mod:`gcs.detect_kernel`).  The screen assumes no speed bound, so Eq. 1's
+``R_TA`` (:attr:`DetectionParams.screen_radius_m`) is no longer what limits it; the bounds
+still size the sector split's margins.  Rounding slack keeps the screen from dropping a pair
+that :func:`pair_intervals` would report: :func:`detect` returns exactly the pairs and
+intervals of :func:`detect_all_pairs` for any finite input.  See docs/detection.md.
 """
 
 from __future__ import annotations
@@ -55,14 +42,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs.config import DetectionConfig
+from gcs.detect_kernel import detect_pairs
 
 _EPS_SPEED2_M2PS2 = 1e-18  # |dv|² below this is zero relative horizontal velocity
 _EPS_VSPEED_MPS = 1e-9  # |dvz| below this is zero relative vertical velocity
 _SLACK_REL = 1e-9  # screen bounds grow by this fraction ...
 _SLACK_M = 1e-3  # ... plus this, so that rounding never drops a real conflict
 _CHUNK_PAIRS = 1 << 16  # pairs handled at once: bounds memory on clustered input
-_MAX_KEY = 1 << 62
-_SUBDIV = 2  # grid cells are R_TA / _SUBDIV wide; the neighbourhood spans +-_SUBDIV cells
+_CELLS_PER_TRACK = 4  # the grid has at most this many cells per track
 
 IntArray = np.ndarray
 FloatArray = np.ndarray
@@ -302,80 +289,32 @@ def detect_all_pairs(pos_m: ArrayLike, vel_mps: ArrayLike, alt_m: ArrayLike, vs_
     return _assemble(parts, tr.n, tr.n * (tr.n - 1) // 2)
 
 
-class _Screen:
-    """The per-pair speed bound of the module docstring, on one set of columns."""
+def _grid(tr: _Tracks, params: DetectionParams) -> tuple[FloatArray, FloatArray, IntArray]:
+    """The grid of the compiled search: origin, cell size and cells per axis (east, north, altitude).
 
-    def __init__(self, tr: _Tracks, params: DetectionParams) -> None:
-        grow = 1.0 + _SLACK_REL
-        self.tr = tr
-        self.speed = tr.speed_mps() * (params.lookahead_s * grow)
-        self.vspeed = np.abs(tr.vz) * (params.lookahead_s * grow)
-        self.d_hor = params.horizontal_separation_m * grow + _SLACK_M
-        self.d_ver = params.vertical_separation_m * grow + _SLACK_M
-        r_max = self.d_hor + 2.0 * float(self.speed.max(initial=0.0))
-        self.r_max2 = r_max * r_max
-
-    def passes(self, a: IntArray, b: IntArray) -> tuple[IntArray, IntArray]:
-        """The pairs (a, b) that pass: first against the largest radius of any pair
-        (R_TA for slow tracks), then against their own horizontal and vertical bounds."""
-        tr = self.tr
-        dx = tr.x[b]
-        dx -= tr.x[a]
-        dy = tr.y[b]
-        dy -= tr.y[a]
-        dx *= dx
-        dy *= dy
-        dx += dy
-        near = np.flatnonzero(dx < self.r_max2)
-        a, b, d2 = a[near], b[near], dx[near]
-        r = self.speed[a] + self.speed[b]
-        r += self.d_hor
-        ok = d2 < r * r
-        ok &= np.abs(tr.z[b] - tr.z[a]) < self.vspeed[a] + self.vspeed[b] + self.d_ver
-        return a[ok], b[ok]
-
-
-def _cell_index(coord: FloatArray, size: float, pad: int) -> IntArray:
-    """Integer cell index of each value, >= pad; gaps wider than the number of
-    values are compacted (by rank), which keeps neighbours neighbours."""
-    cell = np.floor(coord / size)
-    lo, hi = (float(cell.min()), float(cell.max())) if cell.size else (0.0, 0.0)
-    if hi - lo <= cell.size:
-        return (cell - lo).astype(np.int64) + pad
-    return np.unique(cell, return_inverse=True)[1].reshape(-1).astype(np.int64) + pad
-
-
-def _grid_pairs(tr: _Tracks, params: DetectionParams) -> tuple[Iterator[tuple[IntArray, IntArray]], IntArray]:
-    """Candidate pairs of the grid hash, in sorted positions, and the sorting permutation.
-
-    Cells are keyed (layer, column, row) with the row fastest, so the rows -k..+k of
-    one neighbouring column are one contiguous range of the sorted tracks: the half
-    neighbourhood of a track is its own column from the next track on, the k
-    columns to its right in its layer, and the 2k+1 columns of the layer above.
+    Cells are about a typical swept box (the median extent); the grid spans the boxes' corners
+    from the 1st to the 99th percentile, so that a few far or very fast tracks do not coarsen it
+    for all (a box beyond it is clamped to its border cells, which keeps every overlap); and it
+    has at most ``_CELLS_PER_TRACK`` cells per track.
     """
-    k = _SUBDIV
-    grow = 1.0 + 2.0 * _SLACK_REL
-    cell_xy = (params.screen_radius_m * grow + 2.0 * _SLACK_M) / k
-    cell_z = params.layer_height_m * grow + 2.0 * _SLACK_M
-    iz, ix, iy = (_cell_index(c, size, pad) for c, size, pad in
-                  ((tr.z, cell_z, 1), (tr.x, cell_xy, k), (tr.y, cell_xy, k)))
-    nx, ny = int(ix.max(initial=0)) + k + 1, int(iy.max(initial=0)) + k + 1
-    if (int(iz.max(initial=0)) + 2) * nx * ny >= _MAX_KEY:
-        raise ValueError(f"detect: too many tracks for the grid hash ({tr.n})")
-    key = (iz * nx + ix) * ny + iy
-    order = np.argsort(key, kind="stable")
-    sk = key[order]
-    new_cell = np.r_[sk.size > 0, sk[1:] != sk[:-1]][: sk.size]
-    ukey = sk[new_cell]
-    cell_of = np.cumsum(new_cell) - 1
-    columns = [(0, ox) for ox in range(k + 1)] + [(1, ox) for ox in range(-k, k + 1)]
-    base = np.array([(oz * nx + ox) * ny for oz, ox in columns], dtype=np.int64)
-    lo = np.searchsorted(sk, ukey[:, None] + (base - k)[None, :], side="left")[cell_of]
-    hi = np.searchsorted(sk, ukey[:, None] + (base + k)[None, :], side="right")[cell_of]
-    pos = np.arange(sk.size, dtype=np.int64)
-    lo[:, 0] = pos + 1  # own column: only the tracks after this one
-    owner = np.repeat(pos, base.size)
-    return _expand(owner, lo.reshape(-1), (hi - lo).reshape(-1)), order
+    t_a = params.lookahead_s
+    d = (params.horizontal_separation_m, params.horizontal_separation_m, params.vertical_separation_m)
+    lo, hi, ext = [], [], []
+    for p, v, dd in zip((tr.x, tr.y, tr.z), (tr.vx, tr.vy, tr.vz), d, strict=True):
+        q = p + v * t_a
+        lo.append(np.quantile(np.minimum(p, q), 0.01) - dd)
+        hi.append(np.quantile(np.maximum(p, q), 0.99) + dd)
+        ext.append(float(np.median(np.abs(v))) * t_a + dd)
+    size = np.array([max(ext[0], ext[1]), max(ext[0], ext[1]), ext[2]])
+    span = np.array(hi) - np.array(lo)
+    limit = max(_CELLS_PER_TRACK * tr.n, 4096)
+    dims = np.ones(3)
+    for _ in range(64):  # coarsen until the grid is small enough
+        dims = np.floor(span / size) + 1.0
+        if float(np.prod(dims)) <= limit:
+            break
+        size *= max(float(np.prod(dims) / limit) ** (1.0 / 3.0), 1.1)
+    return np.array(lo, dtype=np.float64), size, dims.astype(np.int64)
 
 
 def detect(pos_m: ArrayLike, vel_mps: ArrayLike, alt_m: ArrayLike, vs_mps: ArrayLike,
@@ -388,36 +327,11 @@ def detect(pos_m: ArrayLike, vel_mps: ArrayLike, alt_m: ArrayLike, vs_mps: Array
     mismatched shapes or non-finite values.
     """
     tr = _tracks(pos_m, vel_mps, alt_m, vs_mps)
-    fast = (tr.speed_mps() > params.max_horizontal_speed_mps) | (np.abs(tr.vz) > params.max_vertical_speed_mps)
-    slow_idx = np.flatnonzero(~fast)
-    parts: list[tuple[IntArray, IntArray, PairIntervals]] = []
-    candidates = 0
-
-    def keep(i: IntArray, j: IntArray) -> None:
-        nonlocal candidates
-        candidates += int(i.size)
-        if i.size:
-            parts.append(_evaluate(np.minimum(i, j), np.maximum(i, j), tr, params))
-
-    slow = tr.take(slow_idx)
-    chunks, order = _grid_pairs(slow, params)
-    sorted_slow = slow.take(order)
-    screen = _Screen(sorted_slow, params)
-    orig = slow_idx[order]
-    for a, b in chunks:
-        a, b = screen.passes(a, b)
-        keep(orig[a], orig[b])
-
-    fast_idx = np.flatnonzero(fast)
-    if fast_idx.size:  # each fast track against every track within its reach in x
-        full = _Screen(tr, params)
-        by_x = np.argsort(tr.x, kind="stable")
-        x_sorted = tr.x[by_x]
-        reach = full.d_hor + full.speed[fast_idx] + float(full.speed.max()) + _SLACK_M
-        lo = np.searchsorted(x_sorted, tr.x[fast_idx] - reach, side="left")
-        hi = np.searchsorted(x_sorted, tr.x[fast_idx] + reach, side="right")
-        for f, at in _expand(fast_idx, lo, hi - lo):
-            j = by_x[at]
-            ok = ~fast[j] | (j > f)  # fast-fast pairs once, fast-slow pairs from the fast side
-            keep(*full.passes(f[ok], j[ok]))
-    return _assemble(parts, tr.n, candidates)
+    if tr.n < 2:
+        return _assemble([], tr.n, 0)
+    origin, size, dims = _grid(tr, params)
+    ij, cols, candidates = detect_pairs(tr.x, tr.y, tr.vx, tr.vy, tr.z, tr.vz, params.lookahead_s,
+                                        params.horizontal_separation_m, params.vertical_separation_m,
+                                        _EPS_SPEED2_M2PS2, _EPS_VSPEED_MPS, _SLACK_REL, _SLACK_M, origin, size, dims)
+    return Conflicts(i=_frozen(ij[0]), j=_frozen(ij[1]), t_in_s=_frozen(cols[0]), t_out_s=_frozen(cols[1]),
+                     t_cpa_s=_frozen(cols[2]), d_cpa_m=_frozen(cols[3]), candidates=int(candidates))

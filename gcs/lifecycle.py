@@ -1,20 +1,41 @@
 """The conflict lifecycle: new, updated, confirmed, cleared.
 
 A pair detected in a cycle is *new* the first time; it is *confirmed* once detected in
-``confirm_cycles`` consecutive cycles (the moment resolution starts, next issue); it is
-re-reported when its prediction changes materially (entry time or CPA distance); and it
-is *cleared* at the first cycle it is no longer detected, or when one of its tracks is
-dropped.  Pure and deterministic: it sees only what each cycle hands it.
+``confirm_cycles`` consecutive cycles (the moment resolution starts); it is re-reported when
+its prediction changes materially (entry time or CPA distance); and it is *cleared* at the
+first cycle it is no longer detected, or when one of its tracks is dropped.  Pure and
+deterministic: it sees only what each cycle hands it.
+
+At airspace scale (issue 11) a cycle holds hundreds of thousands of conflicts, nearly all of
+them unchanged since the last, so the state lives in columns (:class:`ConflictTable`, one
+row per pair, sorted by an integer pair key) and a cycle is a vectorised join of the pairs
+detected against the previous table on those keys.  Only the changes become Python objects:
+the events (new, confirmed, materially updated, cleared) and the newly confirmed pairs.
+The cost grows with the changes in Python and with the conflicts only in numpy.
+
+Pair keys: each track id gets a serial number the first time the lifecycle sees it (never
+reused); a pair's key is ``lo << 32 | hi`` of its two serials.  Events and materialised
+conflicts name the pair ``(a, b)`` with ``a < b`` as strings, and come in that order (clears
+first, then the rest), as before.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
+from typing import overload
+
+import numpy as np
 
 from gcs.events import ConflictCleared, ConflictEvent
 
 PairKey = tuple[str, str]
+IntArray = np.ndarray
+FloatArray = np.ndarray
+BoolArray = np.ndarray
+
+_SHIFT = np.int64(32)
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,7 +50,7 @@ class Prediction:
 
 @dataclass(slots=True)
 class ActiveConflict:
-    """A pair currently in predicted conflict, as the lifecycle tracks it."""
+    """A pair currently in predicted conflict: one row of a :class:`ConflictTable`, as an object."""
 
     a: str
     b: str
@@ -44,6 +65,90 @@ class ActiveConflict:
     @property
     def key(self) -> PairKey:
         return (self.a, self.b)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class ConflictTable(Sequence[ActiveConflict]):
+    """The active conflicts after one cycle, as read-only columns sorted by pair key.
+
+    ``lo``/``hi`` are the pair's two track names (object arrays, in serial order, not
+    string order); the rest are per pair.  As a sequence it gives :class:`ActiveConflict`
+    objects sorted by ``(a, b)``, built on first use (a consumer that only counts, or looks
+    at the most urgent few, never pays for them all).
+    """
+
+    time_s: float
+    key: IntArray
+    lo: np.ndarray
+    hi: np.ndarray
+    first_seen_s: FloatArray
+    cycles: IntArray
+    confirmed: BoolArray
+    t_in_s: FloatArray
+    t_out_s: FloatArray
+    t_cpa_s: FloatArray
+    d_cpa_m: FloatArray
+    reported_entry_s: FloatArray
+    reported_d_cpa_m: FloatArray
+
+    @classmethod
+    def empty(cls, time_s: float = float("nan")) -> ConflictTable:
+        f, i = np.empty(0), np.empty(0, dtype=np.int64)
+        o = np.empty(0, dtype=object)
+        return cls(time_s, i, o, o, f, i, np.empty(0, dtype=bool), f, f, f, f, f, f)
+
+    def __len__(self) -> int:
+        return int(self.key.shape[0])
+
+    @property
+    def confirmed_count(self) -> int:
+        return int(np.count_nonzero(self.confirmed))
+
+    def row(self, k: int) -> ActiveConflict:
+        a, b = str(self.lo[k]), str(self.hi[k])
+        if b < a:
+            a, b = b, a
+        return ActiveConflict(a, b, float(self.first_seen_s[k]), int(self.cycles[k]), bool(self.confirmed[k]),
+                              Prediction(float(self.t_in_s[k]), float(self.t_out_s[k]), float(self.t_cpa_s[k]),
+                                         float(self.d_cpa_m[k])),
+                              self.time_s, float(self.reported_entry_s[k]), float(self.reported_d_cpa_m[k]))
+
+    @cached_property
+    def _objects(self) -> tuple[ActiveConflict, ...]:
+        return tuple(sorted((self.row(k) for k in range(len(self))), key=lambda c: (c.a, c.b)))
+
+    @overload
+    def __getitem__(self, index: int) -> ActiveConflict: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> Sequence[ActiveConflict]: ...
+
+    def __getitem__(self, index: int | slice) -> ActiveConflict | Sequence[ActiveConflict]:
+        return self._objects[index]
+
+    def __iter__(self) -> Iterator[ActiveConflict]:
+        return iter(self._objects)
+
+    def as_tuple(self) -> tuple[ActiveConflict, ...]:
+        return self._objects
+
+    def most_urgent(self, count: int) -> list[ActiveConflict]:
+        """The ``count`` pairs that enter their conflict soonest (then nearest CPA, then by name)."""
+        if not len(self):
+            return []
+        k = min(count, len(self))
+        order = np.lexsort((self.d_cpa_m, self.t_in_s))
+        if k < len(self):  # the k soonest, plus every pair tied with the last of them
+            cut = self.t_in_s[order[k - 1]]
+            order = order[self.t_in_s[order] <= cut]
+        rows = [self.row(int(r)) for r in order]
+        rows.sort(key=lambda c: (c.last.t_in_s, c.last.d_cpa_m, c.a, c.b))
+        return rows[:k]
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,53 +166,112 @@ class ConflictLifecycle:
         self._confirm = confirm_cycles
         self._dt = update_time_change_s
         self._dd = update_distance_change_m
-        self._active: dict[PairKey, ActiveConflict] = {}
+        self._serial: dict[str, int] = {}
+        self._next = 0  # serials are never reused: a key always means the same pair
+        self._names = np.empty(1024, dtype=object)
+        self.table = ConflictTable.empty()
 
     @property
     def active(self) -> Mapping[PairKey, ActiveConflict]:
-        return self._active
+        """The active conflicts by ``(a, b)`` (built on demand: for tests and small consumers)."""
+        return {c.key: c for c in self.table}
 
-    def _event(self, time_s: float, c: ActiveConflict) -> ConflictEvent:
-        p = c.last
-        c.reported_entry_s = time_s + p.t_in_s
-        c.reported_d_cpa_m = p.d_cpa_m
-        return ConflictEvent(time_s, c.a, c.b, p.t_in_s, p.t_out_s, p.t_cpa_s, p.d_cpa_m, c.confirmed)
+    def __len__(self) -> int:
+        return len(self.table)
 
-    def _changed(self, time_s: float, c: ActiveConflict, p: Prediction) -> bool:
-        entry_s = time_s + p.t_in_s
-        inside_both = p.t_in_s == 0.0 and c.reported_entry_s <= time_s
-        moved = not inside_both and abs(entry_s - c.reported_entry_s) > self._dt
-        # Past the CPA (t_cpa = 0, diverging) d_cpa is just the current distance, which grows every
-        # cycle: that is not news.  A CPA still ahead that moves is.
-        return moved or (p.t_cpa_s > 0.0 and abs(p.d_cpa_m - c.reported_d_cpa_m) > self._dd)
+    def serials(self, ids: Sequence[str]) -> IntArray:
+        """Each id's serial number, new ones numbered in order."""
+        known = self._serial
+        out = np.empty(len(ids), dtype=np.int64)
+        for k, t in enumerate(ids):
+            s = known.get(t)
+            if s is None:
+                s = known[t] = self._next
+                self._next += 1
+                if s >= self._names.shape[0]:
+                    grown = np.empty(2 * self._names.shape[0], dtype=object)
+                    grown[:s] = self._names[:s]
+                    self._names = grown
+                self._names[s] = t
+            out[k] = s
+        return out
+
+    def forget(self, ids: Iterable[str]) -> None:
+        """Tracks gone for good (dropped): a track seen again later is numbered afresh."""
+        for t in ids:
+            s = self._serial.pop(t, None)
+            if s is not None:
+                self._names[s] = None
 
     def update(self, time_s: float, detected: Mapping[PairKey, Prediction],
                lost_tracks: Iterable[str] = ()) -> LifecycleUpdate:
-        """Advance one cycle with the pairs detected in it (keys sorted ``a < b``)."""
-        events: list[ConflictEvent | ConflictCleared] = []
-        confirmed: list[ActiveConflict] = []
+        """Advance one cycle with the pairs detected in it (keys sorted ``a < b``): the mapping form."""
+        keys = list(detected)
+        ser = self.serials([x for k in keys for x in k]).reshape(-1, 2) if keys else np.empty((0, 2), np.int64)
+        preds = list(detected.values())
+        cols = np.array([(p.t_in_s, p.t_out_s, p.t_cpa_s, p.d_cpa_m) for p in preds]).reshape(-1, 4)
+        return self.update_columns(time_s, ser[:, 0], ser[:, 1], cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3],
+                                   lost_tracks)
+
+    def update_columns(self, time_s: float, si: IntArray, sj: IntArray, t_in_s: FloatArray, t_out_s: FloatArray,
+                       t_cpa_s: FloatArray, d_cpa_m: FloatArray, lost_tracks: Iterable[str] = ()) -> LifecycleUpdate:
+        """Advance one cycle with the pairs detected in it, as columns: serials ``si``, ``sj`` (see
+        :meth:`serials`) and their predictions; each pair at most once."""
+        old = self.table
+        lo, hi = np.minimum(si, sj), np.maximum(si, sj)
+        key = (lo << _SHIFT) | hi
+        order = np.argsort(key, kind="stable")
+        key, lo, hi = key[order], lo[order], hi[order]
+        t_in, t_out, t_cpa, d_cpa = (np.asarray(c, dtype=np.float64)[order] for c in (t_in_s, t_out_s, t_cpa_s,
+                                                                                     d_cpa_m))
+        # the join: where each detected pair was in the last table
+        at = np.searchsorted(old.key, key)
+        at_c = np.minimum(at, max(len(old) - 1, 0))
+        seen = (at < len(old)) & (old.key[at_c] == key) if len(old) else np.zeros(len(key), dtype=bool)
+        prev = at_c[seen]
+        kept = np.zeros(len(old), dtype=bool)
+        kept[prev] = True
+        n = len(key)
+        first_seen = np.full(n, time_s)
+        cycles = np.ones(n, dtype=np.int64)
+        confirmed = np.full(n, self._confirm <= 1)
+        rep_entry = np.zeros(n)
+        rep_d = np.zeros(n)
+        first_seen[seen] = old.first_seen_s[prev]
+        cycles[seen] = old.cycles[prev] + 1
+        was = old.confirmed[prev]
+        confirmed[seen] = was | (cycles[seen] >= self._confirm)
+        rep_entry[seen] = old.reported_entry_s[prev]
+        rep_d[seen] = old.reported_d_cpa_m[prev]
+        # what is news: new pairs, pairs confirmed now, material changes (see _changed)
+        newly = np.zeros(n, dtype=bool)
+        newly[seen] = ~was & confirmed[seen]
+        new_now = ~seen & confirmed
+        entry = time_s + t_in
+        inside_both = (t_in == 0.0) & (rep_entry <= time_s)
+        moved = ~inside_both & (np.abs(entry - rep_entry) > self._dt)
+        changed = seen & ~newly & (moved | ((t_cpa > 0.0) & (np.abs(d_cpa - rep_d) > self._dd)))
+        report = ~seen | newly | changed
+        rep_entry[report] = entry[report]
+        rep_d[report] = d_cpa[report]
+        names = self._names
+        self.table = ConflictTable(time_s, _frozen(key), _frozen(names[lo]), _frozen(names[hi]), _frozen(first_seen),
+                                   _frozen(cycles), _frozen(confirmed), _frozen(t_in), _frozen(t_out),
+                                   _frozen(t_cpa), _frozen(d_cpa), _frozen(rep_entry), _frozen(rep_d))
+        table = self.table
+        # only the changes become objects, in (a, b) order: the clears, then the rest
         lost = set(lost_tracks)
-        for key in sorted(self._active):
-            if key not in detected:
-                del self._active[key]
-                reason = "track_lost" if (key[0] in lost or key[1] in lost) else "resolved"
-                events.append(ConflictCleared(time_s, key[0], key[1], reason))
-        for key in sorted(detected):
-            p = detected[key]
-            c = self._active.get(key)
-            if c is None:
-                c = ActiveConflict(key[0], key[1], time_s, 1, self._confirm <= 1, p, time_s, 0.0, 0.0)
-                self._active[key] = c
-                events.append(self._event(time_s, c))
-                if c.confirmed:
-                    confirmed.append(c)
-                continue
-            c.cycles += 1
-            c.last, c.last_time_s = p, time_s
-            if not c.confirmed and c.cycles >= self._confirm:
-                c.confirmed = True
-                confirmed.append(c)
-                events.append(self._event(time_s, c))
-            elif self._changed(time_s, c, p):
-                events.append(self._event(time_s, c))
-        return LifecycleUpdate(tuple(events), tuple(confirmed))
+        clears: list[ConflictCleared] = []
+        for r in np.flatnonzero(~kept):
+            a, b = str(old.lo[r]), str(old.hi[r])
+            a, b = (a, b) if a < b else (b, a)
+            clears.append(ConflictCleared(time_s, a, b, "track_lost" if (a in lost or b in lost) else "resolved"))
+        clears.sort(key=lambda e: (e.a, e.b))
+        news: list[tuple[PairKey, ConflictEvent, ActiveConflict | None]] = []
+        for r in np.flatnonzero(report):
+            c = table.row(int(r))
+            p = c.last
+            ev = ConflictEvent(time_s, c.a, c.b, p.t_in_s, p.t_out_s, p.t_cpa_s, p.d_cpa_m, c.confirmed)
+            news.append((c.key, ev, c if (newly[r] or new_now[r]) else None))
+        news.sort(key=lambda x: x[0])
+        return LifecycleUpdate((*clears, *(e for _, e, _ in news)), tuple(c for _, _, c in news if c is not None))

@@ -10,7 +10,6 @@ the monitor: :meth:`Monitor.view` turns a cycle into a read-only
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
@@ -25,7 +24,7 @@ from gcs.counters import Counters
 from gcs.detection import Conflicts, DetectionParams, detect
 from gcs.events import Event, TrackEvent
 from gcs.intents import IntentBook, IntentUser
-from gcs.lifecycle import ActiveConflict, ConflictLifecycle, PairKey, Prediction
+from gcs.lifecycle import ActiveConflict, ConflictLifecycle, ConflictTable
 from gcs.model import (
     AckReport,
     HeartbeatReport,
@@ -76,7 +75,7 @@ class CycleResult:
     events: tuple[Event, ...]
     snapshot: TrackSnapshot
     conflicts: Conflicts
-    active: tuple[ActiveConflict, ...]
+    active: ConflictTable
     orders: Orders | None = None
     goals_m: Mapping[str, tuple[float, float]] | None = None
 
@@ -171,14 +170,12 @@ class Monitor:
             found = _select(found, ~(foreign[found.i] & foreign[found.j]))
         if split is not None:  # only the pairs this daemon reports go on (gcs/sectors.py)
             found = _select(found, split.reported(snap, found.i, found.j))
-        detected: dict[PairKey, Prediction] = {}
-        for k in range(len(found)):
-            a, b = ids[int(found.i[k])], ids[int(found.j[k])]
-            key = (a, b) if a < b else (b, a)
-            detected[key] = Prediction(float(found.t_in_s[k]), float(found.t_out_s[k]),
-                                       float(found.t_cpa_s[k]), float(found.d_cpa_m[k]))
-        upd = self.lifecycle.update(now_s, detected, snap.dropped)
-        active = tuple(self.lifecycle.active[k] for k in sorted(self.lifecycle.active))
+        lc = self.lifecycle
+        lc.forget(snap.dropped)
+        serial = lc.serials(ids)
+        upd = lc.update_columns(now_s, serial[found.i], serial[found.j], found.t_in_s, found.t_out_s, found.t_cpa_s,
+                                found.d_cpa_m, snap.dropped)
+        active = lc.table
         if split is not None:
             split.cleared(upd.events)
         events.extend(upd.events)
@@ -211,16 +208,15 @@ class Monitor:
         and ``time_s`` replace the cycle's own (the run's last view: the summary alone, at
         the time of the last packet).
         """
-        active: tuple[ActiveConflict, ...] = ()
+        active = ConflictTable.empty()
         own: tuple[Event, ...] = ()
         if result is None:
             snap = empty_snapshot(math.nan if time_s is None else time_s)
-        else:
-            # The lifecycle updates its ActiveConflicts in place: the view keeps copies.
-            snap, active, own = result.snapshot, tuple(copy.copy(c) for c in result.active), result.events
+        else:  # each cycle's table is its own (read-only columns): the view holds it as it is
+            snap, active, own = result.snapshot, result.active, result.events
         return CycleView(time_s=snap.time_s if time_s is None else time_s,
                          events=own if events is None else tuple(events),
-                         snapshot=snap, active=active, tracks=TrackInfos(snap, self.store.info),
+                         snapshot=snap, conflicts=active, tracks=TrackInfos(snap, self.store.info),
                          origin=self.store.frame, counters=MappingProxyType(self.counters.as_dict()),
                          cycles=self.cycles, reports=self.reports,
                          orders=None if result is None else result.orders,

@@ -41,7 +41,7 @@ class Scheduler:
             t = self._next_k * self.cycle_s
             if t > now_s or (t == now_s and not inclusive):
                 break
-            if len(self.monitor.store) == 0 and not self.monitor.lifecycle.active:
+            if len(self.monitor.store) == 0 and not len(self.monitor.lifecycle):
                 # Nothing to watch: jump over the idle stretch instead of spinning through it.
                 self._next_k = max(self._next_k, self._first_not_due(now_s, inclusive))
                 break

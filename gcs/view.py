@@ -12,13 +12,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from types import MappingProxyType
 
 import numpy as np
 
 from gcs.events import Event, SummaryEvent
 from gcs.geodesy import LocalFrame
-from gcs.lifecycle import ActiveConflict
+from gcs.lifecycle import ActiveConflict, ConflictTable
 from gcs.orders import OrderKind, Orders
 from gcs.tracks import TrackInfo, TrackSnapshot
 from gcs.vehicles import Vehicle
@@ -84,7 +85,9 @@ class CycleView:
 
     ``time_s`` the cycle time (UNIX s, the log clock in replay); ``events`` what the cycle
     emitted, in order; ``snapshot`` the tracks extrapolated to ``time_s`` (read-only arrays,
-    station ENU); ``active`` copies of the pairs in predicted conflict, sorted by pair;
+    station ENU); ``conflicts`` the pairs in predicted conflict as columns (the cycle's own
+    table: later cycles make new ones), and ``active`` the same as objects, sorted by pair
+    (built when first asked for: a consumer of a busy airspace counts and ranks the columns);
     ``tracks`` the metadata (callsign, source, ...) of the snapshot's tracks; ``origin``
     the station frame (None until it is known); ``counters`` the input problem counts so
     far; ``cycles`` and ``reports`` the monitor's totals after this cycle.
@@ -93,7 +96,7 @@ class CycleView:
     time_s: float
     events: tuple[Event, ...]
     snapshot: TrackSnapshot
-    active: tuple[ActiveConflict, ...]
+    conflicts: ConflictTable
     tracks: Mapping[str, TrackInfo]
     origin: LocalFrame | None
     counters: Mapping[str, int]
@@ -102,6 +105,10 @@ class CycleView:
     orders: Orders | None = None  # the closed loop's orders for the uplink (None: gcs is not commanding)
     goals_m: Mapping[str, tuple[float, float]] = field(default_factory=dict)  # fleet goals, station east/north
     vehicles: Mapping[str, Vehicle] = field(default_factory=dict)  # the registry, as of this cycle
+
+    @cached_property
+    def active(self) -> tuple[ActiveConflict, ...]:
+        return self.conflicts.as_tuple()
 
     @property
     def commanded(self) -> frozenset[str]:

@@ -340,6 +340,29 @@ def with_airliners(rng: np.random.Generator, n: int) -> Tracks:
     return pos, vel, alt, vs
 
 
+def very_fast(rng: np.random.Generator, n: int) -> Tracks:
+    """A few tracks so fast (1-3 km/s) that their swept boxes cover far more grid cells than any other's: the
+    compiled search tests them against every track instead of binning them (``detect_kernel.BIG_CELLS``)."""
+    pos, vel, alt, vs = random_tracks(rng, n, 20_000.0, 30.0, alt_span_m=300.0, max_vs_mps=3.0)
+    k = 12
+    heading = rng.uniform(0, 2 * np.pi, k)
+    speed = rng.uniform(1000.0, 3000.0, k)
+    vel[:k] = np.column_stack((speed * np.cos(heading), speed * np.sin(heading)))
+    pos[:k] -= vel[:k] * 20.0  # crossing the crowd 20 s from now
+    return pos, vel, alt, vs
+
+
+def test_very_fast_tracks_take_the_unbinned_path() -> None:
+    from gcs.detect_kernel import BIG_CELLS
+    from gcs.detection import _grid, _tracks
+
+    tr = _tracks(*very_fast(np.random.default_rng(3), 1500))
+    _, size, _ = _grid(tr, P)
+    cell_xy = size[0]
+    span_cells = (np.abs(tr.vx) * P.lookahead_s / cell_xy + 1) * (np.abs(tr.vy) * P.lookahead_s / cell_xy + 1)
+    assert (span_cells[:12] > BIG_CELLS).sum() >= 6 and (span_cells[12:] < BIG_CELLS / 8).all()
+
+
 def edge_of_screen(rng: np.random.Generator, pairs: int) -> Tracks:
     """Pairs at the limits of the screen, closing at the speed bounds: horizontally
     head-on from just inside R_TA (half along the grid axes, the worst case of the
@@ -372,6 +395,7 @@ SCENARIOS = {
     "clustered": lambda rng: clustered(rng, 3000),
     "airliners": lambda rng: with_airliners(rng, 3000),
     "all-fast": lambda rng: random_tracks(rng, 800, 20_000.0, 200.0, max_vs_mps=30.0),
+    "very-fast": lambda rng: very_fast(rng, 1500),
     "huge-span": lambda rng: (lambda t: (t[0] * 1e5, t[1], t[2], t[3]))(clustered(rng, 1500)),
     "integer-grid": lambda rng: (np.round(rng.uniform(0, 3000, (2000, 2)) / 50) * 50,
                                  np.round(rng.uniform(-30, 30, (2000, 2))),

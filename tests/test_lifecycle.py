@@ -78,3 +78,88 @@ def test_lost_track_clears_with_reason() -> None:
 def test_rejects_bad_confirm_cycles() -> None:
     with pytest.raises(ValueError, match="confirm_cycles"):
         ConflictLifecycle(0, 1.0, 1.0)
+
+
+# ---------------------------------------------------------------- the columns against the per-pair reference
+
+class Reference:
+    """The lifecycle as it was written before its state moved into columns (issue 11): one object per pair,
+    a sorted walk per cycle.  The columnar lifecycle must give exactly its events and confirmations."""
+
+    def __init__(self, confirm: int, dt: float, dd: float) -> None:
+        self.confirm, self.dt, self.dd = confirm, dt, dd
+        self.active: dict[tuple[str, str], list[float]] = {}  # first_seen, cycles, confirmed, entry, d
+
+    def update(self, t: float, detected: dict[tuple[str, str], Prediction], lost: set[str]) -> list[object]:
+        events: list[object] = []
+        confirmed: list[tuple[str, str]] = []
+        for key in sorted(self.active):
+            if key not in detected:
+                del self.active[key]
+                events.append(ConflictCleared(t, *key, "track_lost" if lost & set(key) else "resolved"))
+        for key in sorted(detected):
+            p = detected[key]
+            c = self.active.get(key)
+            if c is None:
+                c = self.active[key] = [t, 1, self.confirm <= 1, t + p.t_in_s, p.d_cpa_m]
+                events.append(ConflictEvent(t, *key, p.t_in_s, p.t_out_s, p.t_cpa_s, p.d_cpa_m, bool(c[2])))
+                if c[2]:
+                    confirmed.append(key)
+                continue
+            c[1] += 1
+            inside_both = p.t_in_s == 0.0 and c[3] <= t
+            moved = not inside_both and abs(t + p.t_in_s - c[3]) > self.dt
+            changed = moved or (p.t_cpa_s > 0.0 and abs(p.d_cpa_m - c[4]) > self.dd)
+            if not c[2] and c[1] >= self.confirm:
+                c[2] = True
+                confirmed.append(key)
+            elif not changed:
+                continue
+            c[3], c[4] = t + p.t_in_s, p.d_cpa_m
+            events.append(ConflictEvent(t, *key, p.t_in_s, p.t_out_s, p.t_cpa_s, p.d_cpa_m, bool(c[2])))
+        events.append(("confirmed", confirmed))
+        return events
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_columns_give_the_reference_events_cycle_by_cycle(seed: int) -> None:
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    ids = [f"t{k:02d}" for k in rng.permutation(14)] + ["sys:1", "sys:10", "sys:2"]  # serials not in name order
+    pairs = [(a, b) for k, a in enumerate(ids) for b in ids[k + 1:]]
+    confirm = int(rng.integers(1, 4))
+    lc, ref = ConflictLifecycle(confirm, 2.0, 10.0), Reference(confirm, 2.0, 10.0)
+    t = 1000.0
+    for _ in range(40):
+        t += 1.0
+        chosen = rng.random(len(pairs)) < rng.uniform(0.05, 0.4)
+        lost = {x for x in ids if rng.random() < 0.05}  # dropped this cycle (as the monitor does: forgotten
+        lc.forget(lost)  # first, not detected in it; they may come back later, as new tracks)
+        detected = {}
+        for (a, b), take in zip(pairs, chosen, strict=True):
+            if take and a not in lost and b not in lost:
+                t_in = float(rng.choice([0.0, rng.uniform(0, 60), round(rng.uniform(0, 60))]))
+                detected[(a, b) if a < b else (b, a)] = Prediction(t_in, t_in + 20.0, float(rng.choice(
+                    [0.0, rng.uniform(0, 80)])), float(rng.choice([5.0, rng.uniform(0, 100)])))
+        up = lc.update(t, detected, lost)
+        want = ref.update(t, detected, lost)
+        assert list(up.events) == want[:-1]
+        assert [c.key for c in up.newly_confirmed] == want[-1][1]
+        assert set(lc.active) == set(detected)
+        assert all(c.cycles == ref.active[k][1] and c.confirmed == ref.active[k][2]
+                   and c.first_seen_s == ref.active[k][0] for k, c in lc.active.items())
+
+
+def test_most_urgent_ranks_by_entry_then_cpa_and_a_table_is_its_cycles() -> None:
+    lc = ConflictLifecycle(1, 2.0, 10.0)
+    lc.update(0.0, {("a", "b"): pred(30.0), ("a", "c"): pred(5.0, 50.0), ("b", "c"): pred(5.0, 20.0),
+                    ("c", "d"): pred(0.0)})
+    first = lc.table
+    assert [c.key for c in first.most_urgent(3)] == [("c", "d"), ("b", "c"), ("a", "c")]
+    assert len(first) == 4 and first.confirmed_count == 4 and first.most_urgent(0) == []
+    lc.update(1.0, {("a", "b"): pred(29.0)})
+    assert len(first) == 4 and [c.key for c in first] == [("a", "b"), ("a", "c"), ("b", "c"), ("c", "d")]
+    assert [c.key for c in lc.table] == [("a", "b")] and lc.table[0].cycles == 2
+    with pytest.raises(ValueError, match="read-only"):
+        first.t_in_s[0] = 1.0

@@ -1,0 +1,211 @@
+"""Airspace scale (issue 11): busy traffic replayed whole, and detection of 100,000 sparse tracks, before and after.
+
+    python bench/bench_airspace.py [--tracks 5000,10000,30000] [--duration-s 30] [--before REV] [--write]
+
+Busy traffic is ``sitl_fixtures.airspace`` (straight-line ADS-B tracks over a 40 km square, 500 m /
+120 s zone, one report a second per track).  Each log is recorded once, then replayed as
+``gcs replay LOG --json`` does (into /dev/null), in a fresh process per code version: the code of
+``--before`` (a git worktree of that commit, default the commit before issue 11's work) and this
+checkout's.  Each process reports its CPU time (user + system, from the replay's start, after the
+compiled code is loaded), the share spent in detection and in the rest of ``Monitor.cycle`` (the
+lifecycle and the per-conflict work), its peak RSS, and the events written.  A second of log is a
+1 Hz cycle, so "CPU per second of log" is also the CPU of one live cycle with its second of input.
+
+The 100,000-track case is :func:`gcs.detection.detect` alone on uniform traffic over a 100 km
+square (0-30 m/s, altitude 0-1500 m, +-5 m/s vertically) with a 500 m / 100 m / 120 s zone:
+median of 3 calls after a warm-up, CPU time.
+``--write`` replaces the ``## Airspace scale`` section of docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from benchdoc import emit, load, machine
+
+ROOT = Path(__file__).resolve().parent.parent
+SECTION = "## Airspace scale"
+BEFORE = "e310177"  # main before issue 11's work
+
+
+def _warm() -> None:
+    """Load the compiled code (numba) before anything is timed."""
+    from gcs.resolver import beam_kernel
+    beam_kernel.ready()
+    try:
+        from gcs import detect_kernel  # type: ignore[attr-defined]
+    except ImportError:  # the code before issue 11 has none
+        return
+    detect_kernel.ready()
+
+
+def measure_replay(tlog: str, toml: str) -> dict[str, Any]:
+    """In this process: one whole replay, its CPU split (see the module)."""
+    import gcs.monitor as monitor_mod
+    from adapters.output import JsonLinesSink
+    from adapters.runner import replay
+    from gcs.config import load_config
+    from gcs.counters import Counters
+
+    _warm()
+    spent = {"detect": 0.0, "cycle": 0.0}
+    detect, cycle = monitor_mod.detect, monitor_mod.Monitor.cycle
+
+    def timed_detect(*a: Any, **k: Any) -> Any:
+        c0 = time.process_time()
+        try:
+            return detect(*a, **k)
+        finally:
+            spent["detect"] += time.process_time() - c0
+
+    def timed_cycle(self: Any, now_s: float) -> Any:
+        c0 = time.process_time()
+        try:
+            return cycle(self, now_s)
+        finally:
+            spent["cycle"] += time.process_time() - c0
+
+    monitor_mod.detect = timed_detect  # type: ignore[assignment]
+    monitor_mod.Monitor.cycle = timed_cycle  # type: ignore[method-assign]
+    with open(os.devnull, "w") as sink:
+        counting = _Counting(sink)
+        c0, w0 = time.process_time(), time.perf_counter()
+        summary = replay(Path(tlog), load_config(toml), Counters(), [JsonLinesSink(counting)])  # type: ignore[arg-type]
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    return {"cpu_s": cpu, "wall_s": wall, "detect_s": spent["detect"], "cycle_s": spent["cycle"],
+            "records": summary["records"], "cycles": summary["cycles"], "events": counting.lines,
+            "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+class _Counting:
+    """A text sink that counts lines and writes them on."""
+
+    def __init__(self, out: Any) -> None:
+        self.out, self.lines = out, 0
+
+    def write(self, s: str) -> int:
+        self.lines += s.count("\n")
+        return int(self.out.write(s))
+
+    def flush(self) -> None:
+        self.out.flush()
+
+
+def measure_detect(n: int) -> dict[str, Any]:
+    import numpy as np
+
+    from gcs.detection import DetectionParams, detect
+
+    _warm()
+    rng = np.random.default_rng(5)
+    pos = rng.uniform(-50_000, 50_000, (n, 2))
+    heading = rng.uniform(0, 2 * np.pi, n)  # counter-clockwise from east
+    speed = rng.uniform(0, 30.0, n)
+    vel = np.column_stack((speed * np.cos(heading), speed * np.sin(heading)))
+    alt, vs = rng.uniform(0, 1500.0, n), rng.uniform(-5.0, 5.0, n)
+    params = DetectionParams(500.0, 100.0, 120.0, 30.0, 5.0)
+    detect(pos, vel, alt, vs, params)
+    cpu = []
+    for _ in range(3):
+        c0 = time.process_time()
+        found = detect(pos, vel, alt, vs, params)
+        cpu.append(time.process_time() - c0)
+    return {"cpu_s": sorted(cpu)[1], "conflicts": len(found), "candidates": found.candidates,
+            "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def _run(code: Path, *argv: str) -> dict[str, Any]:
+    env = dict(os.environ, PYTHONPATH=f"{code}:{ROOT / 'bench'}")
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_airspace.py"), *argv], cwd=code, env=env,
+                         capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise SystemExit(f"{argv} under {code} failed:\n{out.stderr[-3000:]}")
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tracks", default="5000,10000,30000")
+    ap.add_argument("--duration-s", type=float, default=30.0)
+    ap.add_argument("--sparse", type=int, default=100_000)
+    ap.add_argument("--before", default=BEFORE)
+    ap.add_argument("--write", action="store_true")
+    ap.add_argument("--measure-replay", nargs=2, metavar=("TLOG", "TOML"), help=argparse.SUPPRESS)
+    ap.add_argument("--measure-detect", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.measure_replay:
+        print(json.dumps(measure_replay(*args.measure_replay)))
+        return
+    if args.measure_detect:
+        print(json.dumps(measure_detect(args.measure_detect)))
+        return
+    sys.path.insert(0, str(ROOT))
+    from sitl_fixtures.airspace import busy_airspace, config_toml
+    from sitl_fixtures.record import record_tlog
+
+    before_load = load()
+    rows, det_rows = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        old = work / "before"
+        subprocess.run(["git", "worktree", "add", "-q", "--detach", str(old), args.before], cwd=ROOT, check=True)
+        try:
+            toml = work / "busy.toml"
+            toml.write_text(config_toml())
+            for n in (int(x) for x in args.tracks.split(",")):
+                tlog = work / f"busy{n}.tlog"
+                record_tlog(busy_airspace(n, seed=1, duration_s=args.duration_s), tlog)
+                res = {name: _run(code, "--measure-replay", str(tlog), str(toml))
+                       for name, code in (("before", old), ("after", ROOT))}
+                tlog.unlink()
+                for name, r in res.items():
+                    log_s = max(r["cycles"], 1)
+                    rest = r["cycle_s"] - r["detect_s"]
+                    rows.append(f"| {n:,} | {name} | {r['records']:,} | {r['events']:,} | {r['cpu_s']:.1f} | "
+                                f"{r['cpu_s'] / log_s:.3f} | {r['detect_s'] / log_s:.3f} | {rest / log_s:.3f} | "
+                                f"{rest / max(r['detect_s'], 1e-9):.2f} | {r['records'] / r['cpu_s'] / 1e3:.0f} | "
+                                f"{r['rss_mib']:.0f} |")
+                    print(rows[-1], flush=True)
+            for name, code in (("before", old), ("after", ROOT)):
+                r = _run(code, "--measure-detect", str(args.sparse))
+                det_rows.append(f"| {args.sparse:,} | {name} | {r['candidates']:,} | {r['conflicts']:,} | "
+                                f"{r['cpu_s']:.3f} | {r['rss_mib']:.0f} |")
+                print(det_rows[-1], flush=True)
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=ROOT, check=False)
+    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
+    dirty = subprocess.run(["git", "status", "--porcelain", "gcs", "adapters"], cwd=ROOT, capture_output=True,
+                           text=True).stdout.strip()
+    text = "\n".join([
+        SECTION, "",
+        f"`python bench/bench_airspace.py --tracks {args.tracks} --duration-s {args.duration_s:g} --before "
+        f"{args.before}`, {datetime.date.today().isoformat()}, {machine('numpy', 'pymavlink')}. *before* is commit "
+        f"{args.before}, *after* {rev.strip()}{' with uncommitted changes' if dirty else ''}, each in its own process "
+        f"on the same logs. Load average {before_load} before, {load()} after.", "",
+        "Busy traffic (`sitl_fixtures/airspace.py`, seed 1: straight-line ADS-B tracks over a 40 km square, 500 m / "
+        f"120 s zone, one report a second per track), {args.duration_s:g} s of log, replayed whole as "
+        "`gcs replay LOG --json > /dev/null` runs it. CPU per second of log = CPU of one 1 Hz cycle with its "
+        "second of input; *rest / detection* is the per-cycle work after detection (lifecycle, events) over "
+        "detection's.", "",
+        "| tracks | code | records | events | CPU s | CPU per s of log | detection per s | rest of the cycle per s | "
+        "rest / detection | k records/s (CPU) | peak RSS MiB |",
+        "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, "",
+        f"Detection alone, {args.sparse:,} tracks uniform over a 100 km square (0-30 m/s, altitude 0-1500 m, "
+        "+-5 m/s vertically), 500 m / 100 m / 120 s zone, median of 3 calls (CPU):", "",
+        "| tracks | code | candidates | conflicts | `detect` CPU s | peak RSS MiB |",
+        "| ---: | --- | ---: | ---: | ---: | ---: |", *det_rows, ""])
+    emit(SECTION, text, args.write)
+
+
+if __name__ == "__main__":
+    main()
