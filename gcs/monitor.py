@@ -19,6 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
+from gcs import detect_kernel
 from gcs.config import Config
 from gcs.counters import Counters
 from gcs.detection import Conflicts, DetectionParams, detect
@@ -87,6 +88,7 @@ class Monitor:
         self.config = config
         self.counters = counters
         self.params = DetectionParams.from_config(det)
+        detect_kernel.ready()  # detection's pair search is compiled: built or loaded now, before the first cycle
         self.store = TrackStore(config.station, det.track_timeout_s, counters, config.input,
                                 max_tracks=config.input.max_tracks)
         self.lifecycle = ConflictLifecycle(det.confirm_cycles, det.update_time_change_s,

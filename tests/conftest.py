@@ -9,11 +9,14 @@ import pytest
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
-    """Build improved+'s compiled beam search once, before any test (on a fresh clone numba compiles it, ~15 s,
-    and caches it on disk): so that no test's deadline, and no daemon a test starts, pays for it."""
+    """Build the compiled code once, before any test: improved+'s beam search and detection's pair search (on a
+    fresh clone numba compiles them, ~15 s and ~5 s, and caches them on disk), so that no test's deadline, and no
+    daemon a test starts, pays for it."""
+    from gcs import detect_kernel
     from gcs.resolver import beam_kernel
 
     beam_kernel.ready()
+    detect_kernel.ready()
 
 
 @pytest.fixture
