@@ -77,12 +77,28 @@ def measure_replay(tlog: str, toml: str) -> dict[str, Any]:
 
     monitor_mod.detect = timed_detect  # type: ignore[assignment]
     monitor_mod.Monitor.cycle = timed_cycle  # type: ignore[method-assign]
+    active: list[int] = []
+
+    class Active:  # the conflicts held per cycle (len only: the view's objects are never built)
+        def on_cycle(self, view: Any) -> None:
+            active.append(len(getattr(view, "conflicts", None) or view.active))
+
+        def start(self) -> None: ...
+
+        def stop(self) -> None: ...
+
+        def __enter__(self) -> Any:
+            return self
+
+        def __exit__(self, *exc: Any) -> None: ...
+
     with open(os.devnull, "w") as sink:
         counting = _Counting(sink)
         c0, w0 = time.process_time(), time.perf_counter()
-        summary = replay(Path(tlog), load_config(toml), Counters(), [JsonLinesSink(counting)])  # type: ignore[arg-type]
+        summary = replay(Path(tlog), load_config(toml), Counters(), [JsonLinesSink(counting), Active()])  # type: ignore[arg-type, list-item]
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     return {"cpu_s": cpu, "wall_s": wall, "detect_s": spent["detect"], "cycle_s": spent["cycle"],
+            "active": sum(active[-10:]) / max(len(active[-10:]), 1),
             "records": summary["records"], "cycles": summary["cycles"], "events": counting.lines,
             "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
@@ -171,7 +187,8 @@ def main() -> None:
                 for name, r in res.items():
                     log_s = max(r["cycles"], 1)
                     rest = r["cycle_s"] - r["detect_s"]
-                    rows.append(f"| {n:,} | {name} | {r['records']:,} | {r['events']:,} | {r['cpu_s']:.1f} | "
+                    rows.append(f"| {n:,} | {name} | {r['active']:,.0f} | {r['records']:,} | {r['events']:,} | "
+                                f"{r['cpu_s']:.1f} | "
                                 f"{r['cpu_s'] / log_s:.3f} | {r['detect_s'] / log_s:.3f} | {rest / log_s:.3f} | "
                                 f"{rest / max(r['detect_s'], 1e-9):.2f} | {r['records'] / r['cpu_s'] / 1e3:.0f} | "
                                 f"{r['rss_mib']:.0f} |")
@@ -197,9 +214,9 @@ def main() -> None:
         "`gcs replay LOG --json > /dev/null` runs it. CPU per second of log = CPU of one 1 Hz cycle with its "
         "second of input; *rest / detection* is the per-cycle work after detection (lifecycle, events) over "
         "detection's.", "",
-        "| tracks | code | records | events | CPU s | CPU per s of log | detection per s | rest of the cycle per s | "
-        "rest / detection | k records/s (CPU) | peak RSS MiB |",
-        "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, "",
+        "| tracks | code | conflicts held (last 10 cycles) | records | events | CPU s | CPU per s of log | "
+        "detection per s | rest of the cycle per s | rest / detection | k records/s (CPU) | peak RSS MiB |",
+        "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, "",
         f"Detection alone, {args.sparse:,} tracks uniform over a 100 km square (0-30 m/s, altitude 0-1500 m, "
         "+-5 m/s vertically), 500 m / 100 m / 120 s zone, median of 3 calls (CPU):", "",
         "| tracks | code | candidates | conflicts | `detect` CPU s | peak RSS MiB |",

@@ -196,10 +196,60 @@ def _course_deg(east: float, north: float) -> float:
     return math.degrees(math.atan2(east, north)) % 360.0
 
 
-def _straight(pos_m: np.ndarray, goal: Vec2, arrive_s: float, ts: np.ndarray) -> np.ndarray:
-    """Positions at ``ts`` (s from now) flying straight from ``pos_m`` to ``goal`` in ``arrive_s``, then holding."""
-    f = np.minimum(ts / arrive_s, 1.0) if arrive_s > 0 else np.ones_like(ts)
-    return np.column_stack((pos_m[0] + (goal[0] - pos_m[0]) * f, pos_m[1] + (goal[1] - pos_m[1]) * f))
+_TURN_SAMPLE_S = 0.25  # the turn onto the line to the goal is followed through points this far apart
+
+
+@dataclass(frozen=True)
+class _Homing:
+    """How a vehicle handed back flies to its goal in its mission mode, as gcs expects it.
+
+    From its present velocity it turns onto the line to its goal at its acceleration limit
+    (constant acceleration towards the cruise velocity along that line), then flies straight
+    to the goal at cruise speed, then holds there.  ``t_s`` (from now, 0 first) and ``pos_m``
+    are breakpoints: straight between them after the turn; during the turn they are points
+    of its parabola :data:`_TURN_SAMPLE_S` apart, whose chords stay within ``chord_m`` of it.
+    """
+
+    t_s: np.ndarray
+    pos_m: np.ndarray
+    chord_m: float
+
+    @classmethod
+    def of(cls, pos_m: np.ndarray, vel_mps: np.ndarray, goal: Vec2, cruise_mps: float,
+           accel_mps2: float) -> _Homing:
+        p0 = np.asarray(pos_m, dtype=float)
+        v0 = np.asarray(vel_mps, dtype=float)
+        d = np.asarray(goal, dtype=float) - p0
+        dist = float(np.hypot(*d))
+        v1 = d * (cruise_mps / dist) if dist > 1e-9 else np.zeros(2)
+        dv = v1 - v0
+        turn_s = float(np.hypot(*dv)) / accel_mps2
+        n = math.ceil(turn_s / _TURN_SAMPLE_S)  # 0: already at the cruise velocity along the line
+        ts = [turn_s * k / n for k in range(n + 1)] if n else [0.0]
+        a = dv / turn_s if turn_s > 0 else np.zeros(2)
+        pts = [p0 + v0 * t + 0.5 * a * t * t for t in ts]
+        rest = np.asarray(goal, dtype=float) - pts[-1]
+        left_m = float(np.hypot(*rest))
+        if left_m > 1e-9 and cruise_mps > 0:
+            ts.append(ts[-1] + left_m / cruise_mps)
+            pts.append(np.asarray(goal, dtype=float))
+        h = turn_s / n if n else 0.0
+        return cls(np.array(ts), np.array(pts), accel_mps2 * h * h / 8.0)
+
+    def at(self, ts: np.ndarray) -> np.ndarray:
+        """Positions (len(ts), 2) at ``ts`` s from now (holding at the last breakpoint after it)."""
+        return np.column_stack((np.interp(ts, self.t_s, self.pos_m[:, 0]), np.interp(ts, self.t_s, self.pos_m[:, 1])))
+
+    def intruder(self, track_id: str, lead_s: float, horizon_s: float) -> Intruder:
+        """The same path as the planner's traffic, from ``lead_s`` s from now (the plan's t0)."""
+        t, p = self.t_s, self.pos_m
+        vel = [tuple((p[k + 1] - p[k]) / (t[k + 1] - t[k])) for k in range(len(t) - 1)] + [(0.0, 0.0)]
+        k0 = int(np.searchsorted(t, lead_s, side="right")) - 1  # the piece flown at the plan's t0
+        at = self.at(np.array([lead_s]))[0]
+        legs = tuple((float(t[k] - lead_s), (float(vel[k][0]), float(vel[k][1]))) for k in range(k0 + 1, len(t))
+                     if t[k] - lead_s < horizon_s)
+        first = vel[min(k0, len(vel) - 1)]
+        return Intruder(track_id, (float(at[0]), float(at[1])), (float(first[0]), float(first[1])), legs)
 
 
 def _min_distance(own: np.ndarray, others: np.ndarray) -> float:
@@ -498,16 +548,14 @@ class ClosedLoop:
         if goal is None or c.track_id not in snap.ids:
             return False
         k = snap.index(c.track_id)
-        p = snap.pos_m[k]
         horizon = self.config.detection.lookahead_s
         # Vehicles being handed back (this cycle or before) fly straight to their goals too: each is judged
         # against the others' straight paths, not the plans they are leaving, so two released together
         # cannot each count on the other to stay on its plan.
-        going = {m: o for m, o in self.commanded.items() if o.phase == Phase.RELEASING and m != c.track_id
-                 and m in snap.ids and m in goals_m}
-        arrive_s = {m: self._time_to_goal(o, snap.pos_m[snap.index(m)], goals_m[m]) for m, o in going.items()}
-        arrive = self._time_to_goal(c, p, goal)
-        breaks = {0.0, horizon, min(arrive, horizon), *(min(a, horizon) for a in arrive_s.values())}
+        going = {m: self._homing_path(o, snap, goals_m[m]) for m, o in self.commanded.items()
+                 if o.phase == Phase.RELEASING and m != c.track_id and m in snap.ids and m in goals_m}
+        own_path = self._homing_path(c, snap, goal)
+        breaks = {0.0, horizon, *(float(t) for h in (own_path, *going.values()) for t in h.t_s if t < horizon)}
         plans = self.active_plans()
         for pl in plans:
             for j in range(pl.steps + 1):
@@ -525,7 +573,8 @@ class ClosedLoop:
                                            (float(snap.vel_mps[i, 0]), float(snap.vel_mps[i, 1])), time_s, r, horizon)
         breaks.update(lt for x in along.values() for lt, _ in x.legs)
         ts = np.array(sorted(breaks))
-        own = _straight(p, goal, arrive, ts)
+        own = own_path.at(ts)
+        chord_m = own_path.chord_m + max((h.chord_m for h in going.values()), default=0.0)
         planned = {m: pl for pl in plans for m in pl.members if m in self.commanded
                    and self.commanded[m].phase != Phase.RELEASING and m != c.track_id}
         d_ver = self.config.detection.vertical_separation_m
@@ -537,7 +586,7 @@ class ClosedLoop:
                 continue
             other_plan = planned.get(t)
             if t in going:
-                others.append(_straight(snap.pos_m[j], goals_m[t], arrive_s[t], ts))
+                others.append(going[t].at(ts))
             elif other_plan is not None:
                 others.append(np.array([other_plan.expected_m(t, time_s + s) for s in ts]))
             elif t in along:
@@ -547,42 +596,35 @@ class ClosedLoop:
                                                snap.pos_m[j, 1] + snap.vel_mps[j, 1] * ts)))
         if not others:
             return True
-        return _min_distance(own, np.asarray(others, dtype=float)) > self.config.resolver.separation_m
+        # the turns are followed through their chords: what the chords may miss is added to the separation
+        return _min_distance(own, np.asarray(others, dtype=float)) > self.config.resolver.separation_m + chord_m
 
     def _homing(self, snap: TrackSnapshot, goals_m: Mapping[str, Vec2], start_s: float) -> dict[str, Intruder]:
         """The vehicles being handed back, as a plan starting at ``start_s`` must expect them to fly.
 
-        Their release was judged on flying straight to their goals at cruise speed, then holding
-        there (:meth:`_straight_is_clear`), and that is what they do in their mission mode; at
-        their present velocity a plan made now would expect them to fly on, past the turn.
+        Their release was judged on the path of :class:`_Homing` (the turn onto the line to
+        their goal, that line at cruise speed, then holding), and that is what their mission mode
+        flies; at their present velocity a plan made now would expect them to fly on, past the turn.
         """
-        out: dict[str, Intruder] = {}
         lead_s = start_s - snap.time_s
-        for t, c in self.commanded.items():
-            if c.phase != Phase.RELEASING or t not in snap.ids or t not in goals_m:
-                continue
-            p = snap.pos_m[snap.index(t)]
-            goal = goals_m[t]
-            arrive_s = self._time_to_goal(c, p, goal)
-            dx, dy = goal[0] - float(p[0]), goal[1] - float(p[1])
-            if arrive_s <= lead_s or arrive_s <= 0.0:
-                out[t] = Intruder(t, (float(goal[0]), float(goal[1])), (0.0, 0.0))
-                continue
-            vel = (dx / arrive_s, dy / arrive_s)
-            at = (float(p[0]) + vel[0] * lead_s, float(p[1]) + vel[1] * lead_s)
-            left_s = arrive_s - lead_s
-            legs = ((left_s, (0.0, 0.0)),) if left_s < self.config.resolver.horizon_s else ()
-            out[t] = Intruder(t, at, vel, legs)
-        return out
+        horizon_s = self.config.resolver.horizon_s
+        return {t: self._homing_path(c, snap, goals_m[t]).intruder(t, lead_s, horizon_s)
+                for t, c in self.commanded.items()
+                if c.phase == Phase.RELEASING and t in snap.ids and t in goals_m}
 
-    def _time_to_goal(self, c: _Commanded, pos_m: np.ndarray, goal: Vec2) -> float:
-        """Seconds for ``c`` to fly straight to ``goal`` at its cruise speed (capped at its limit)."""
+    def _homing_path(self, c: _Commanded, snap: TrackSnapshot, goal: Vec2) -> _Homing:
+        """The path ``c`` flies to ``goal`` once handed back, from where the snapshot has it."""
+        k = snap.index(c.track_id)
+        v = self.registry.get(c.track_id)
+        accel = v.limits.max_accel_mps2 if v is not None and v.limits.max_accel_mps2 else _DEFAULT_ACCEL_MPS2
+        return _Homing.of(snap.pos_m[k], snap.vel_mps[k], goal, self._cruise_mps(c), accel)
+
+    def _cruise_mps(self, c: _Commanded) -> float:
+        """The speed ``c`` flies its mission at (capped at its limit)."""
         v = self.registry.get(c.track_id)
         cap = v.limits.max_speed_mps if v is not None else None
         speed = c.cruise_mps if c.cruise_mps >= _STILL_MPS else float(np.median(self.config.resolver.speeds_mps))
-        if cap is not None:
-            speed = min(speed, cap)
-        return math.hypot(goal[0] - float(pos_m[0]), goal[1] - float(pos_m[1])) / speed
+        return speed if cap is None else min(speed, cap)
 
     # ------------------------------------------------------------------ decisions
 

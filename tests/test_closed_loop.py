@@ -311,8 +311,30 @@ def test_a_vehicle_being_handed_back_is_planned_around_on_its_way_to_its_goal(
     x = next(x for x in problems[-1].intruders if x.id == "sys:1")
     vx, vy = x.velocity_mps
     assert vx > 1.0 and vy == pytest.approx(0.0, abs=1e-9)  # on its way east, not hovering on
-    assert x.start_m == pytest.approx((-60.0 + vx * 2.0, 0.0))  # where it is at the plan's start (lead 2 s)
+    # where it is at the plan's start (lead 2 s): accelerated from rest at 2.5 m/s² (WPNAV_ACCEL's default) to vx
+    assert vx / 2.5 <= 2.0 and x.start_m == pytest.approx((-60.0 + 0.5 * vx * vx / 2.5 + vx * (2.0 - vx / 2.5), 0.0))
     t_hold, v_hold = x.legs[-1]
     assert v_hold == (0.0, 0.0) and x.position_at(t_hold + 10.0) == pytest.approx((60.0, 0.0))
     watched = loop.plans[plans[-1]["plan_id"]].intruder_paths["sys:1"]
     assert watched == x  # and its deviation is judged along that path
+
+
+def test_the_release_check_follows_the_turn_onto_the_line_to_the_goal(world: tuple[ClosedLoop, VehicleRegistry]) -> None:
+    """sys:1 may be handed back towards its goal 300 m east while sys:2 hovers on its plan 45 m north of that line.
+    Already flying east, it is clear (45 m > 36 m).  Flying north at 7.5 m/s it is not: turning east at its
+    acceleration limit (2.5 m/s²) it first runs on about 14 m north, within 32 m of sys:2.  (The live test of a
+    link that drops and returns lost separation, 27 m against 30 m, to two copters handed back at once that
+    were each judged on an instant turn.)"""
+    loop, reg = world
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    t = T0 + 20.0
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, t, "GUIDED"))
+    goals = {"sys:1": (300.0, 0.0), "sys:2": (10.0, -300.0)}
+    pos = {"sys:1": (0.0, 0.0), "sys:2": (10.0, 45.0)}
+    for vel, clear in (((5.0, 0.0), True), ((0.0, 7.5), False)):
+        snap = snapshot(t, pos, {"sys:1": vel, "sys:2": (0.0, 0.0)})
+        for plan in loop.plans.values():
+            plan.paths = {m: np.tile(snap.pos_m[snap.index(m)], (plan.steps + 1, 1)) for m in plan.members}
+        assert loop._straight_is_clear(loop.commanded["sys:1"], t, snap, goals) is clear, vel
