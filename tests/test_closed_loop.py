@@ -64,6 +64,16 @@ def conflict(t: float) -> ActiveConflict:
 GOALS = {"sys:1": (150.0, 0.0), "sys:2": (-150.0, 0.0)}
 
 
+def taken_over(loop: ClosedLoop, reg: VehicleRegistry) -> float:
+    """Both taken over for the head-on conflict at T0; 20 s later, both heard in GUIDED.  Returns that time."""
+    c = conflict(T0)
+    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
+    t = T0 + 20.0
+    for s in (1, 2):
+        reg.ingest(heartbeat(s, t, "GUIDED"))
+    return t
+
+
 def spy_problems(loop: ClosedLoop) -> list[Any]:
     """The problems the loop's resolver is given from now on (the real resolver solves them)."""
     problems: list[Any] = []
@@ -213,11 +223,7 @@ def test_two_released_together_are_each_judged_against_the_others_straight_path(
     # Hovering on their plans they are 85 m apart, and each one's straight line to its goal passes 60 m from
     # where the other hovers; but flown together the two straight lines meet at the origin at t + 12 s.
     loop, reg = world
-    c = conflict(T0)
-    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
-    t = T0 + 20.0
-    for s in (1, 2):
-        reg.ingest(heartbeat(s, t, "GUIDED"))
+    t = taken_over(loop, reg)
     snap = snapshot(t, {"sys:1": (-60.0, 0.0), "sys:2": (0.0, -60.0)}, {"sys:1": (0.0, 0.0), "sys:2": (0.0, 0.0)})
     for plan in loop.plans.values():
         plan.paths = {m: np.tile(snap.pos_m[snap.index(m)], (plan.steps + 1, 1)) for m in plan.members}
@@ -289,11 +295,7 @@ def test_a_vehicle_being_handed_back_is_planned_around_on_its_way_to_its_goal(
     does), not to hover on at its present velocity."""
     loop, reg = world
     problems = spy_problems(loop)
-    c = conflict(T0)
-    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
-    t = T0 + 20.0
-    for s in (1, 2):
-        reg.ingest(heartbeat(s, t, "GUIDED"))
+    t = taken_over(loop, reg)
     pos = {"sys:1": (-60.0, 0.0), "sys:2": (0.0, -60.0)}
     still = {"sys:1": (0.0, 0.0), "sys:2": (0.0, 0.0)}
     snap = snapshot(t, pos, still)
@@ -326,11 +328,7 @@ def test_the_release_check_follows_the_turn_onto_the_line_to_the_goal(world: tup
     link that drops and returns lost separation, 27 m against 30 m, to two copters handed back at once that
     were each judged on an instant turn.)"""
     loop, reg = world
-    c = conflict(T0)
-    loop.on_cycle(T0, [c], [c], head_on(T0), GOALS)
-    t = T0 + 20.0
-    for s in (1, 2):
-        reg.ingest(heartbeat(s, t, "GUIDED"))
+    t = taken_over(loop, reg)
     goals = {"sys:1": (300.0, 0.0), "sys:2": (10.0, -300.0)}
     pos = {"sys:1": (0.0, 0.0), "sys:2": (10.0, 45.0)}
     for vel, clear in (((5.0, 0.0), True), ((0.0, 7.5), False)):
