@@ -168,7 +168,7 @@ class ConflictLifecycle:
         self._dd = update_distance_change_m
         self._serial: dict[str, int] = {}
         self._next = 0  # serials are never reused: a key always means the same pair
-        self._names = np.empty(1024, dtype=object)
+        self._forgotten = 0  # since the serial map was last rebuilt
         self.table = ConflictTable.empty()
 
     @property
@@ -188,40 +188,42 @@ class ConflictLifecycle:
             if s is None:
                 s = known[t] = self._next
                 self._next += 1
-                if s >= self._names.shape[0]:
-                    grown = np.empty(2 * self._names.shape[0], dtype=object)
-                    grown[:s] = self._names[:s]
-                    self._names = grown
-                self._names[s] = t
             out[k] = s
         return out
 
     def forget(self, ids: Iterable[str]) -> None:
         """Tracks gone for good (dropped): a track seen again later is numbered afresh."""
         for t in ids:
-            s = self._serial.pop(t, None)
-            if s is not None:
-                self._names[s] = None
+            if self._serial.pop(t, None) is not None:
+                self._forgotten += 1
+        if self._forgotten > len(self._serial):  # most went (a flood): a dict never shrinks on deletion, rebuild it
+            self._serial, self._forgotten = dict(self._serial), 0
 
     def update(self, time_s: float, detected: Mapping[PairKey, Prediction],
                lost_tracks: Iterable[str] = ()) -> LifecycleUpdate:
         """Advance one cycle with the pairs detected in it (keys sorted ``a < b``): the mapping form."""
         keys = list(detected)
-        ser = self.serials([x for k in keys for x in k]).reshape(-1, 2) if keys else np.empty((0, 2), np.int64)
+        names = np.empty((len(keys), 2), dtype=object)
+        names[:] = keys if keys else np.empty((0, 2), dtype=object)
+        ser = self.serials([x for k in keys for x in k]).reshape(-1, 2)
         preds = list(detected.values())
         cols = np.array([(p.t_in_s, p.t_out_s, p.t_cpa_s, p.d_cpa_m) for p in preds]).reshape(-1, 4)
-        return self.update_columns(time_s, ser[:, 0], ser[:, 1], cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3],
-                                   lost_tracks)
+        return self.update_columns(time_s, ser[:, 0], ser[:, 1], names[:, 0], names[:, 1], cols[:, 0], cols[:, 1],
+                                   cols[:, 2], cols[:, 3], lost_tracks)
 
-    def update_columns(self, time_s: float, si: IntArray, sj: IntArray, t_in_s: FloatArray, t_out_s: FloatArray,
-                       t_cpa_s: FloatArray, d_cpa_m: FloatArray, lost_tracks: Iterable[str] = ()) -> LifecycleUpdate:
-        """Advance one cycle with the pairs detected in it, as columns: serials ``si``, ``sj`` (see
-        :meth:`serials`) and their predictions; each pair at most once."""
+    def update_columns(self, time_s: float, si: IntArray, sj: IntArray, ni: np.ndarray, nj: np.ndarray,
+                       t_in_s: FloatArray, t_out_s: FloatArray, t_cpa_s: FloatArray, d_cpa_m: FloatArray,
+                       lost_tracks: Iterable[str] = ()) -> LifecycleUpdate:
+        """Advance one cycle with the pairs detected in it, as columns: the serials ``si``, ``sj`` of
+        their tracks (see :meth:`serials`), their names ``ni``, ``nj`` (object arrays) and their
+        predictions; each pair at most once."""
         old = self.table
-        lo, hi = np.minimum(si, sj), np.maximum(si, sj)
+        swap = si > sj
+        lo, hi = np.where(swap, sj, si), np.where(swap, si, sj)
+        n_lo, n_hi = np.where(swap, nj, ni), np.where(swap, ni, nj)
         key = (lo << _SHIFT) | hi
         order = np.argsort(key, kind="stable")
-        key, lo, hi = key[order], lo[order], hi[order]
+        key, n_lo, n_hi = key[order], n_lo[order], n_hi[order]
         t_in, t_out, t_cpa, d_cpa = (np.asarray(c, dtype=np.float64)[order] for c in (t_in_s, t_out_s, t_cpa_s,
                                                                                      d_cpa_m))
         # the join: where each detected pair was in the last table
@@ -254,8 +256,7 @@ class ConflictLifecycle:
         report = ~seen | newly | changed
         rep_entry[report] = entry[report]
         rep_d[report] = d_cpa[report]
-        names = self._names
-        self.table = ConflictTable(time_s, _frozen(key), _frozen(names[lo]), _frozen(names[hi]), _frozen(first_seen),
+        self.table = ConflictTable(time_s, _frozen(key), _frozen(n_lo), _frozen(n_hi), _frozen(first_seen),
                                    _frozen(cycles), _frozen(confirmed), _frozen(t_in), _frozen(t_out),
                                    _frozen(t_cpa), _frozen(d_cpa), _frozen(rep_entry), _frozen(rep_d))
         table = self.table

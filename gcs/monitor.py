@@ -175,8 +175,10 @@ class Monitor:
         lc = self.lifecycle
         lc.forget(snap.dropped)
         serial = lc.serials(ids)
-        upd = lc.update_columns(now_s, serial[found.i], serial[found.j], found.t_in_s, found.t_out_s, found.t_cpa_s,
-                                found.d_cpa_m, snap.dropped)
+        names = np.empty(len(ids), dtype=object)
+        names[:] = ids
+        upd = lc.update_columns(now_s, serial[found.i], serial[found.j], names[found.i], names[found.j],
+                                found.t_in_s, found.t_out_s, found.t_cpa_s, found.d_cpa_m, snap.dropped)
         active = lc.table
         if split is not None:
             split.cleared(upd.events)
