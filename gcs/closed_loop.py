@@ -197,6 +197,7 @@ def _course_deg(east: float, north: float) -> float:
 
 
 _TURN_SAMPLE_S = 0.25  # the turn onto the line to the goal is followed through points this far apart
+_PLAN_TURN_PIECES = 2  # ... and, as the planner's traffic, in this many straight pieces
 
 
 @dataclass(frozen=True)
@@ -216,7 +217,7 @@ class _Homing:
 
     @classmethod
     def of(cls, pos_m: np.ndarray, vel_mps: np.ndarray, goal: Vec2, cruise_mps: float,
-           accel_mps2: float) -> _Homing:
+           accel_mps2: float, turn_pieces: int | None = None) -> _Homing:
         p0 = np.asarray(pos_m, dtype=float)
         v0 = np.asarray(vel_mps, dtype=float)
         d = np.asarray(goal, dtype=float) - p0
@@ -225,6 +226,8 @@ class _Homing:
         dv = v1 - v0
         turn_s = float(np.hypot(*dv)) / accel_mps2
         n = math.ceil(turn_s / _TURN_SAMPLE_S)  # 0: already at the cruise velocity along the line
+        if turn_pieces is not None:
+            n = min(n, turn_pieces)
         ts = [turn_s * k / n for k in range(n + 1)] if n else [0.0]
         a = dv / turn_s if turn_s > 0 else np.zeros(2)
         pts = [p0 + v0 * t + 0.5 * a * t * t for t in ts]
@@ -608,16 +611,20 @@ class ClosedLoop:
         """
         lead_s = start_s - snap.time_s
         horizon_s = self.config.resolver.horizon_s
-        return {t: self._homing_path(c, snap, goals_m[t]).intruder(t, lead_s, horizon_s)
+        # For the planner the turn is two straight pieces (each a leg the resolver measures exactly; a chord
+        # misses the parabola by at most a (turn / 2)² / 8, about 1 m, well within the plan's margin over
+        # the alert zone), not the release check's fine sampling: every leg costs the search work.
+        return {t: self._homing_path(c, snap, goals_m[t], _PLAN_TURN_PIECES).intruder(t, lead_s, horizon_s)
                 for t, c in self.commanded.items()
                 if c.phase == Phase.RELEASING and t in snap.ids and t in goals_m}
 
-    def _homing_path(self, c: _Commanded, snap: TrackSnapshot, goal: Vec2) -> _Homing:
+    def _homing_path(self, c: _Commanded, snap: TrackSnapshot, goal: Vec2,
+                     turn_pieces: int | None = None) -> _Homing:
         """The path ``c`` flies to ``goal`` once handed back, from where the snapshot has it."""
         k = snap.index(c.track_id)
         v = self.registry.get(c.track_id)
         accel = v.limits.max_accel_mps2 if v is not None and v.limits.max_accel_mps2 else _DEFAULT_ACCEL_MPS2
-        return _Homing.of(snap.pos_m[k], snap.vel_mps[k], goal, self._cruise_mps(c), accel)
+        return _Homing.of(snap.pos_m[k], snap.vel_mps[k], goal, self._cruise_mps(c), accel, turn_pieces)
 
     def _cruise_mps(self, c: _Commanded) -> float:
         """The speed ``c`` flies its mission at (capped at its limit)."""
