@@ -95,7 +95,7 @@ def measure_replay(tlog: str, toml: str) -> dict[str, Any]:
     with open(os.devnull, "w") as sink:
         counting = _Counting(sink)
         c0, w0 = time.process_time(), time.perf_counter()
-        summary = replay(Path(tlog), load_config(toml), Counters(), [JsonLinesSink(counting), Active()])  # type: ignore[arg-type, list-item]
+        summary = replay(Path(tlog), load_config(Path(toml).read_text()), Counters(), [JsonLinesSink(counting), Active()])  # type: ignore[arg-type, list-item]
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     return {"cpu_s": cpu, "wall_s": wall, "detect_s": spent["detect"], "cycle_s": spent["cycle"],
             "active": sum(active[-10:]) / max(len(active[-10:]), 1),
@@ -177,7 +177,9 @@ def main() -> None:
         subprocess.run(["git", "worktree", "add", "-q", "--detach", str(old), args.before], cwd=ROOT, check=True)
         try:
             toml = work / "busy.toml"
-            toml.write_text(config_toml())
+            text = config_toml()
+            assert "[input]" not in text
+            toml.write_text(text + "\n[input]\nmax_tracks = 100000  # the default holds 10,000\n")
             for n in (int(x) for x in args.tracks.split(",")):
                 tlog = work / f"busy{n}.tlog"
                 record_tlog(busy_airspace(n, seed=1, duration_s=args.duration_s), tlog)
@@ -210,7 +212,8 @@ def main() -> None:
         f"{args.before}, *after* {rev.strip()}{' with uncommitted changes' if dirty else ''}, each in its own process "
         f"on the same logs. Load average {before_load} before, {load()} after.", "",
         "Busy traffic (`sitl_fixtures/airspace.py`, seed 1: straight-line ADS-B tracks over a 40 km square, 500 m / "
-        f"120 s zone, one report a second per track), {args.duration_s:g} s of log, replayed whole as "
+        f"120 s zone, one report a second per track; `input.max_tracks` 100,000), {args.duration_s:g} s of log, "
+        "replayed whole as "
         "`gcs replay LOG --json > /dev/null` runs it. CPU per second of log = CPU of one 1 Hz cycle with its "
         "second of input; *rest / detection* is the per-cycle work after detection (lifecycle, events) over "
         "detection's.", "",
