@@ -546,7 +546,7 @@ class ClosedLoop:
 
     def _straight_is_clear(self, c: _Commanded, time_s: float, snap: TrackSnapshot,
                            goals_m: Mapping[str, Vec2]) -> bool:
-        """Would flying straight to its goal from here keep ``c`` clear of everything within the look-ahead?"""
+        """Would flying home to its goal from here (:class:`_Homing`) keep ``c`` clear of everything within the look-ahead?"""
         goal = goals_m.get(c.track_id)
         if goal is None or c.track_id not in snap.ids:
             return False

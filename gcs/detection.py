@@ -218,12 +218,6 @@ class _Tracks:
     def n(self) -> int:
         return int(self.x.shape[0])
 
-    def take(self, idx: IntArray) -> _Tracks:
-        return _Tracks(*(np.ascontiguousarray(col[idx]) for col in vars(self).values()))
-
-    def speed_mps(self) -> FloatArray:
-        return np.hypot(self.vx, self.vy)
-
 
 def _tracks(pos_m: ArrayLike, vel_mps: ArrayLike, alt_m: ArrayLike, vs_mps: ArrayLike) -> _Tracks:
     arrays = {name: np.asarray(value, dtype=np.float64) for name, value in

@@ -28,6 +28,7 @@ from typing import overload
 
 import numpy as np
 
+from gcs.detection import _frozen
 from gcs.events import ConflictCleared, ConflictEvent
 
 PairKey = tuple[str, str]
@@ -65,11 +66,6 @@ class ActiveConflict:
     @property
     def key(self) -> PairKey:
         return (self.a, self.b)
-
-
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True, eq=False)
