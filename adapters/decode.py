@@ -30,9 +30,13 @@ the problem and its source, and :meth:`Translator.translate` returns ``None``.
 
 from __future__ import annotations
 
+import functools
 import math
+import re
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
 
 from adapters.mav import mavlink
 from adapters.modes import mode_name
@@ -46,6 +50,7 @@ from gcs.model import (
     LandedReport,
     MissionCurrentReport,
     ParamReport,
+    PositionBatch,
     PositionReport,
     Report,
     Source,
@@ -54,6 +59,9 @@ from gcs.model import (
     vehicle_track_id,
 )
 from gcs.vehicles import autopilot_family, is_vehicle_heartbeat
+
+if TYPE_CHECKING:
+    from adapters.tlog import RecordBlock
 
 _INT32_MAX = 2**31 - 1
 _DEG_E7 = 1e-7
@@ -75,6 +83,41 @@ _TARGET_NO_ALT = mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
 _MSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
 _UNKNOWN_ALT_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                                  mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
+
+
+_GPI = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+_ADSB = mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE
+_MAX_CACHED = 100_000  # entries of each array-decode cache (ids, callsign texts) before it starts again
+_STRUCT_CODES = {"b": "i1", "B": "u1", "h": "i2", "H": "u2", "i": "i4", "I": "u4", "q": "i8", "Q": "u8", "f": "f4",
+                 "d": "f8", "c": "S1", "s": "S"}
+
+
+@functools.cache
+def wire_dtype(msgid: int) -> np.dtype:
+    """The numpy structured dtype of a message's full wire payload (little-endian, wire order), from
+    pymavlink's own unpacker format and field names."""
+    mtype = mavlink.mavlink_map[msgid]
+    items = re.findall(r"(\d*)([a-zA-Z?])", mtype.unpacker.format[1:])
+    fields: list[Any] = []
+    for name, (count, code) in zip(mtype.ordered_fieldnames, items, strict=True):
+        n = int(count or 1)
+        if code == "s":
+            fields.append((name, f"S{n}"))
+        else:
+            fields.append((name, "<" + _STRUCT_CODES[code], (n,)) if n > 1 else (name, "<" + _STRUCT_CODES[code]))
+    dt = np.dtype(fields)
+    if dt.itemsize != mtype.unpacker.size:
+        raise RuntimeError(f"message id {msgid}: structured dtype of {dt.itemsize} bytes, the wire has "
+                           f"{mtype.unpacker.size}")
+    return dt
+
+
+@functools.cache
+def _course_table() -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of every course ADSB_VEHICLE can carry (heading in cdeg, 0..35999), by ``math``
+    exactly as the per-message path computes them."""
+    rad = [math.radians(h * 0.01) for h in range(36000)]
+    return np.array([math.cos(r) for r in rad]), np.array([math.sin(r) for r in rad])
 
 
 def _unknown_msgid(msg: Any) -> tuple[int, int]:
@@ -110,6 +153,10 @@ class Translator:
         self._cfg = input_cfg
         self._max_speed2 = input_cfg.max_speed_mps ** 2
         self._counters = counters
+        # the array decode's caches: track ids by system and ICAO address, callsign texts by raw bytes
+        self._vehicle_ids: dict[int, str] = {}
+        self._adsb_ids: dict[int, str] = {}
+        self._callsign_text: dict[bytes, str] = {}
         self._handlers: dict[int, Callable[[Any, float], Report | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
@@ -146,6 +193,122 @@ class Translator:
         else:
             self._counters.count("ignored:" + mtype)
         return None
+
+    # -- a block of hot records at once (replay's array decode) ----------------------------
+
+    HOT_IDS: frozenset[int] = frozenset({_GPI, _ADSB})
+
+    def translate_block(self, block: RecordBlock) -> tuple[PositionBatch, np.ndarray]:
+        """The position reports of a block of GLOBAL_POSITION_INT / ADSB_VEHICLE records, as columns.
+
+        Returns the batch of the rows that translate cleanly (the same values :meth:`translate`
+        gives, and the same silent ``adsb_field_not_valid`` counts) and, ascending, the block rows
+        that do not (bad input: each must go through :meth:`translate` itself, in its place, which
+        counts and names its problem).  The batch's rows are the block's other rows, in order.
+        """
+        n = len(block)
+        t_s = block.time_us / 1e6
+        lat_e7 = np.zeros(n, dtype=np.int64)
+        lon_e7 = np.zeros(n, dtype=np.int64)
+        alt = np.full(n, np.nan)
+        vn, ve, vu = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+        bad = np.zeros(n, dtype=bool)
+        not_valid = np.zeros(n, dtype=np.int64)  # fields with a value not flagged valid (ADS-B; silent)
+        ids: list[str] = [""] * n
+        sources: list[Source] = [Source.GLOBAL_POSITION] * n
+        kinds: list[AltitudeKind] = [AltitudeKind.MSL] * n
+        callsigns: list[str | None] = [None] * n
+        gpi = np.flatnonzero(block.msgid == _GPI)
+        if len(gpi):
+            m = block.payload[gpi, :wire_dtype(_GPI).itemsize].copy().view(wire_dtype(_GPI))[:, 0]
+            lat_e7[gpi], lon_e7[gpi] = m["lat"], m["lon"]
+            alt[gpi] = m["alt"] * _MM
+            vn[gpi], ve[gpi] = m["vx"] * _CM, m["vy"] * _CM
+            vu[gpi] = -(m["vz"].astype(np.float64)) * _CM  # NED: vz is positive down
+            vid = self._vehicle_ids
+            for k, sysid in zip(gpi.tolist(), block.sysid[gpi].tolist(), strict=True):
+                tid = vid.get(sysid)
+                if tid is None:
+                    tid = vid[sysid] = vehicle_track_id(sysid)
+                ids[k] = tid
+        adsb = np.flatnonzero(block.msgid == _ADSB)
+        if len(adsb):
+            self._adsb_block(block, adsb, lat_e7, lon_e7, alt, vn, ve, vu, bad, ids, sources, kinds, callsigns,
+                             not_valid)
+        lat, lon = lat_e7 * _DEG_E7, lon_e7 * _DEG_E7
+        cfg = self._cfg
+        with np.errstate(invalid="ignore"):
+            ok = ((lat >= -90.0) & (lat <= 90.0) & (lon >= -180.0) & (lon <= 180.0) & ((lat_e7 != 0) | (lon_e7 != 0))
+                  & (np.isnan(alt) | ((alt >= cfg.min_alt_m) & (alt <= cfg.max_alt_m)))
+                  & (np.isnan(vn) | (vn * vn + ve * ve <= self._max_speed2))
+                  & (np.isnan(vu) | ((vu >= -cfg.max_vertical_speed_mps) & (vu <= cfg.max_vertical_speed_mps))))
+        bad |= ~ok
+        keep = np.flatnonzero(~bad)
+        nv = int(not_valid[keep].sum())
+        if nv:  # as translate counts them, for the rows it takes (a rejected report counts none)
+            self._counters.count("adsb_field_not_valid", nv)
+        if len(keep) < n:
+            kl = keep.tolist()
+            ids, sources, kinds = [ids[k] for k in kl], [sources[k] for k in kl], [kinds[k] for k in kl]
+            callsigns = [callsigns[k] for k in kl]
+        batch = PositionBatch(ids, t_s[keep], lat[keep], lon[keep], alt[keep], vn[keep], ve[keep], vu[keep], sources,
+                              kinds, callsigns)
+        return batch, np.flatnonzero(bad)
+
+    def _adsb_block(self, block: RecordBlock, rows: np.ndarray, lat_e7: np.ndarray, lon_e7: np.ndarray,
+                    alt: np.ndarray, vn: np.ndarray, ve: np.ndarray, vu: np.ndarray, bad: np.ndarray,
+                    ids: list[str], sources: list[Source], kinds: list[AltitudeKind],
+                    callsigns: list[str | None], not_valid_out: np.ndarray) -> None:
+        """ADSB_VEHICLE rows of ``block`` into the columns (see :meth:`_adsb`, whose rules these are)."""
+        dt = wire_dtype(_ADSB)
+        m = block.payload[rows, :dt.itemsize].copy().view(dt)[:, 0]
+        icao, flags = m["ICAO_address"].astype(np.int64), m["flags"].astype(np.int64)
+        lat_e7[rows], lon_e7[rows] = m["lat"], m["lon"]
+        wrong = (icao <= 0) | (icao > 0xFFFFFF) | (flags & _F_COORDS == 0)
+        has_alt = flags & _F_ALT != 0
+        alt_type = m["altitude_type"].astype(np.int64)
+        qnh, geo = mavlink.ADSB_ALTITUDE_TYPE_PRESSURE_QNH, mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC
+        wrong |= has_alt & (alt_type != qnh) & (alt_type != geo)
+        altitude = m["altitude"]
+        alt[rows] = np.where(has_alt, altitude * _MM, np.nan)
+        not_valid = (~has_alt & (altitude != 0)).astype(np.int64)
+        heading, hor = m["heading"].astype(np.int64), m["hor_velocity"]
+        moving = (flags & _F_HEADING != 0) & (flags & _F_VELOCITY != 0)
+        wrong |= moving & (heading >= 36000)  # course_deg = heading * 0.01 must lie in [0, 360)
+        cos_t, sin_t = _course_table()
+        h = np.where(moving & (heading < 36000), heading, 0)
+        speed = hor * _CM
+        vn[rows] = np.where(moving, speed * cos_t[h], np.nan)
+        ve[rows] = np.where(moving, speed * sin_t[h], np.nan)
+        not_valid += ~moving & (heading != 0)
+        not_valid += ~moving & (hor != 0)
+        vert = flags & _F_VERT != 0
+        ver = m["ver_velocity"]
+        vu[rows] = np.where(vert, ver * _CM, np.nan)
+        not_valid += ~vert & (ver != 0)
+        bad[rows] = wrong
+        aid, text_of = self._adsb_ids, self._callsign_text
+        geo_kind = _ALT_KINDS
+        for k, ic, fl, at, raw, nv in zip(rows.tolist(), icao.tolist(), flags.tolist(), alt_type.tolist(),
+                                          m["callsign"].tolist(), not_valid.tolist(), strict=True):
+            tid = aid.get(ic)
+            if tid is None:
+                tid = aid[ic] = adsb_track_id(ic)
+            ids[k] = tid
+            sources[k] = Source.ADSB
+            if fl & _F_ALT:
+                kinds[k] = geo_kind.get(at, AltitudeKind.MSL)
+            text = text_of.get(raw)
+            if text is None:
+                text = text_of[raw] = raw.split(b"\x00", 1)[0].decode("ascii", errors="replace").strip("\x00 ")
+            if fl & _F_CALLSIGN:
+                callsigns[k] = text or None
+            elif text:
+                nv += 1
+            not_valid_out[k] = nv
+        for cache in (aid, text_of):
+            if len(cache) > _MAX_CACHED:  # a log of endless distinct garbage must not grow them for ever
+                cache.clear()
 
     # -- GLOBAL_POSITION_INT ----------------------------------------------------------------
 

@@ -105,8 +105,8 @@ class CycleTracks:
         t = round(self.time_s, 3)
         if self.infos is None:  # the snapshot's own frozen last reports and callsigns
             cs = snap.callsigns
-            meta = [(r.source.value, cs.get(tid), r.alt_kind.value) for tid, r in zip(snap.ids, snap.last_reports,
-                                                                                      strict=True)]
+            meta = [(src.value, cs.get(tid), kind.value) for tid, src, kind in zip(snap.ids, snap.sources,
+                                                                                   snap.alt_kinds, strict=True)]
         else:
             meta = [(i.source.value, i.callsign, i.alt_kind.value) for i in self.infos]
         cols = zip(snap.ids, meta, np.round(lat, 8).tolist(), np.round(lon, 8).tolist(),
@@ -145,7 +145,7 @@ def cycle_tracks(view: CycleView) -> tuple[CycleTracks, Sequence[Source]]:
     track's source, in snapshot order.  O(1) in the number of tracks for a store's snapshot."""
     snap = view.snapshot
     infos: list[TrackInfo] | None = None
-    if len(snap.last_reports) == len(snap.ids):  # a store's snapshot: its frozen reports, read later
+    if len(snap.sources) == len(snap.ids):  # a store's snapshot: its frozen sources, read later
         sources: Sequence[Source] = snap.sources
     else:  # one built by hand: the view's (frozen) TrackInfos
         infos = list(map(view.tracks.__getitem__, snap.ids))

@@ -21,6 +21,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol, Self, runtime_checkable
 
+import numpy as np
+
 from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
 from adapters.links import GCS_COMPID, GCS_SYSID, LinkSet, tlog_time
@@ -28,7 +30,7 @@ from adapters.output import Consumer, EventConsumer
 from adapters.recording import Recorder, TlogWriter, reopen_record
 from adapters.shared_record import SharedBatch, SharedReader, SharedWriter, sidecar_path
 from adapters.signing import load_signing_key
-from adapters.tlog import TlogReader
+from adapters.tlog import PacketDecoder, RecordBlock, TlogReader
 from adapters.uplink import ArduPilotUplink
 from gcs.clock import ManualClock
 from gcs.closed_loop import ClosedLoop
@@ -101,6 +103,7 @@ class Pipeline:
                  handler: ConfirmedConflictHandler | None = None,
                  solve_clock: Callable[[], float] | None = None, *,
                  recorder: Callable[[float, bytes], None] | None = None,
+                 raw_recorder: Callable[[bytes], None] | None = None,
                  shared_record: Callable[[SharedBatch], None] | None = None,
                  shared_input: Callable[[], SharedBatch | None] | None = None) -> None:
         self.config = config
@@ -113,6 +116,7 @@ class Pipeline:
         self._drains: list[Callable[[float], Sequence[Report]]] = [
             c.drain for c in self.consumers if isinstance(c, SharedSource)]
         self.recorder = recorder
+        self.raw_recorder = raw_recorder  # the same records, as the bytes of a block of them
         self.shared_record = shared_record
         self._shared_input = shared_input
         self._shared_next: SharedBatch | None = None  # read from shared_input, not yet ingested
@@ -193,6 +197,51 @@ class Pipeline:
                     self.monitor.ingest(report)
         if now_s is not None:
             self._advance(now_s)
+
+    @property
+    def takes_blocks(self) -> bool:
+        """Can :meth:`step_block` take the source's records?  Not with shared input to interleave."""
+        return not self._drains and self._shared_input is None
+
+    def step_block(self, block: RecordBlock, decoder: PacketDecoder) -> None:
+        """:meth:`step` of every record of ``block`` (hot records on the reader's fast path, none of
+        gcs's own: times never go back), in bulk: the block is cut at the cycles due among its
+        records, and each piece is recorded, translated and ingested as columns.  The same
+        cycles, reports and counters as one :meth:`step` per record; ``decoder`` decodes the rows
+        that are bad input, which :meth:`Translator.translate` judges one by one, in their place."""
+        t = block.time_us / 1e6
+        n, i = len(block), 0
+        while i < n:
+            self._advance(float(t[i]))  # the cycles due strictly before the piece's first record
+            nxt = self.scheduler.next_cycle_s
+            j = n if nxt is None else max(i + 1, int(np.searchsorted(t, nxt, side="right")))
+            self._take(block.rows(i, j), float(t[j - 1]), decoder)
+            i = j
+
+    def _take(self, block: RecordBlock, last_s: float, decoder: PacketDecoder) -> None:
+        """Record, translate and ingest ``block``, whose records no cycle separates."""
+        self.stats.records += len(block)
+        last = self.stats.last_s
+        self.stats.last_s = last_s if last is None or last_s > last else last
+        if self.raw_recorder is not None:
+            self.raw_recorder(block.raw)
+        elif self.recorder is not None:
+            for k in range(len(block)):
+                self.recorder(int(block.time_us[k]) / 1e6, block.packet(k))
+        self.taken += len(block)
+        batch, slow = self.translator.translate_block(block)
+        start = 0  # batch rows ingested so far
+        for done, k in enumerate(slow.tolist()):  # bad input: judged in place, as one step would
+            upto = k - done  # the batch rows before block row k
+            if upto > start:
+                self.monitor.ingest_batch(batch.rows(start, upto))
+                start = upto
+            rec = block.record(k, decoder)
+            report = self.translator.translate(rec.msg, rec.time_s)
+            if report is not None:
+                self.monitor.ingest(report)
+        if start < len(batch):
+            self.monitor.ingest_batch(batch.rows(start, len(batch)))
 
     def finish(self, end_s: float | None = None) -> dict[str, Any]:
         """The source has ended: end the segment (:meth:`end_segment`), then publish the
@@ -303,8 +352,13 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
            speed: float | None = None, record: str | Path | None = None,
            handler: ConfirmedConflictHandler | None = None,
            stop: threading.Event | None = None, reopen: threading.Event | None = None,
-           shared: str | Path | None = None) -> dict[str, Any]:
+           shared: str | Path | None = None, array_decode: bool = True) -> dict[str, Any]:
     """Replay a tlog; ``speed`` None = as fast as possible, else x``speed`` real time.
+
+    As fast as possible, the hot records (GLOBAL_POSITION_INT, ADSB_VEHICLE) are framed,
+    checked, decoded and ingested in blocks (:meth:`TlogReader.blocks`,
+    :meth:`Pipeline.step_block`): the same events, counters and record as one record at a time,
+    which ``array_decode=False`` asks for (and paced replay, and shared input, always use).
 
     ``shared``: the shared input recorded beside the log (``X.tlog.shared.jsonl``,
     :mod:`adapters.shared_record`) to play back, each batch before the cycle it was taken before
@@ -328,11 +382,31 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
         sidecar = _shared_writer(stack, record, consumers, counters, playback=source is not None)
         pipe = stack.enter_context(Pipeline(config, counters, consumers, handler,
                                             recorder=None if writer is None else writer.write,
+                                            raw_recorder=None if writer is None else writer.write_raw,
                                             shared_record=None if sidecar is None else sidecar.write_batch,
                                             shared_input=None if source is None else source.next_batch))
-        for rec in reader:
+        # As fast as possible, the hot records come in blocks (the array decode: adapters/tlog_kernel.py)
+        blocks = array_decode and speed is None and pipe.takes_blocks
+        decoder = PacketDecoder()
+        records = reader.blocks(Translator.HOT_IDS, (GCS_SYSID, GCS_COMPID)) if blocks else reader
+        for rec in records:
             if stop is not None and stop.is_set():
                 break
+            if isinstance(rec, RecordBlock):
+                if reopen is not None and reopen.is_set():
+                    reopen.clear()
+                    reopen_record(writer)
+                if rec.segment != segment:
+                    _log.info("log %s: its clock starts again at %.6f (segment %d, after %.6f): ending the segment, "
+                              "replaying the next on its own clock", path, rec.time_us[0] / 1e6, rec.segment,
+                              clock.now_s())
+                    pipe.new_segment(clock.now_s())
+                    segment, clock = rec.segment, ManualClock(float("-inf"))
+                clock.set(int(rec.time_us[-1]) / 1e6)
+                pipe.step_block(rec, decoder)
+                if writer is not None:
+                    writer.tick()
+                continue
             if reopen is not None and reopen.is_set():
                 reopen.clear()
                 reopen_record(writer)

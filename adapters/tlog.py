@@ -271,6 +271,92 @@ class TlogRecord:
     segment: int = 0  # 0 at the start; +1 at each confirmed backward gap (the log clock restarts there)
 
 
+@dataclass(frozen=True, eq=False)
+class RecordBlock:
+    """A run of consecutive records of hot messages, framed and CRC-checked, not yet decoded.
+
+    Row k: ``time_us[k]`` (UNIX µs, never below the row before: the fast path), ``msgid``,
+    ``sysid``, ``compid``, its packet at ``raw[start[k]:start[k] + length[k]]`` and its
+    payload, zero-padded to the full wire length, in ``payload[k]``.  ``raw`` is the block's
+    bytes exactly as in the log (timestamps and packets), for re-recording.
+    """
+
+    raw: bytes
+    time_us: np.ndarray
+    msgid: np.ndarray
+    sysid: np.ndarray
+    compid: np.ndarray
+    start: np.ndarray  # offset of each packet in raw (after its timestamp)
+    length: np.ndarray  # each whole packet's length
+    payload: np.ndarray  # (rows, tlog_kernel.PAYLOAD_COLUMNS) uint8
+    segment: int
+    end: int  # reader's: the buffer position after the block
+    lo_us: int  # reader's: the latest time after the block
+
+    def __len__(self) -> int:
+        return int(self.time_us.shape[0])
+
+    def packet(self, k: int) -> bytes:
+        s = int(self.start[k])
+        return self.raw[s:s + int(self.length[k])]
+
+    def record(self, k: int, decoder: PacketDecoder | None = None) -> TlogRecord:
+        """Row k as the per-record reader yields it (decoded by ``decoder``, if given)."""
+        packet = self.packet(k)
+        msgid = int(self.msgid[k])
+        msg = None if decoder is None else decoder.decode(packet, msgid)
+        return TlogRecord(int(self.time_us[k]) / 1e6, msgid, int(self.sysid[k]), int(self.compid[k]), packet, msg,
+                          self.segment)
+
+    def rows(self, k0: int, k1: int) -> RecordBlock:
+        """Rows ``k0:k1`` as a block (``raw`` cut to them)."""
+        if k0 == 0 and k1 == len(self):
+            return self
+        b0 = int(self.start[k0]) - 8
+        b1 = int(self.start[k1 - 1] + self.length[k1 - 1]) if k1 > k0 else b0
+        return RecordBlock(self.raw[b0:b1], self.time_us[k0:k1], self.msgid[k0:k1], self.sysid[k0:k1],
+                           self.compid[k0:k1], self.start[k0:k1] - b0, self.length[k0:k1], self.payload[k0:k1],
+                           self.segment, self.end, self.lo_us)
+
+
+class _HotIds:
+    """What :func:`adapters.tlog_kernel.scan` needs: the hot ids' CRC_EXTRA and payload sizes."""
+
+    def __init__(self, hot_ids: Collection[int], exclude: tuple[int, int]) -> None:
+        from adapters import tlog_kernel  # numba: loaded only by a reader that walks blocks
+
+        self.ids = frozenset(hot_ids)
+        top = max(self.ids, default=0) + 1
+        self.extra = np.full(top, -1, dtype=np.int64)
+        self.size = np.zeros(top, dtype=np.int64)
+        for msgid in self.ids:
+            t = mavlink.mavlink_map[msgid]
+            if t.unpacker.size > tlog_kernel.PAYLOAD_COLUMNS:
+                raise ValueError(f"message id {msgid}: a payload of {t.unpacker.size} bytes is too long for a block")
+            self.extra[msgid], self.size[msgid] = t.crc_extra, t.unpacker.size
+        self.crc = _crc_table()
+        self.exclude = exclude
+        self._scan = tlog_kernel.scan
+        tlog_kernel.ready()
+
+    def scan(self, arr: np.ndarray, buf: bytes, pos: int, stop_at: int, end: int, lo_us: int, prev_us: int,
+             segment: int) -> RecordBlock | None:
+        m, nxt, lo, _, cols, payload = self._scan(arr, pos, stop_at, end, lo_us, lo_us + _STEP_US, prev_us, _STEP_US,
+                                                  self.crc, self.extra, self.size, self.exclude[0], self.exclude[1],
+                                                  64)
+        if not m:
+            return None
+        start = cols[0] - pos + 8
+        return RecordBlock(buf[pos:nxt], cols[1], cols[2], cols[3], cols[4], start, cols[5] + 12, payload, segment,
+                           nxt, int(lo))
+
+
+def _crc_table() -> np.ndarray:
+    from adapters.framing import _tables
+
+    return _tables().crc
+
+
 # Building a record on the reader's fast path: the slots set through their descriptors, without the
 # frozen dataclass's generated __init__ (one object.__setattr__ call per field), which costs twice as
 # much.  The same object (tested equal to the constructor's).
@@ -404,6 +490,19 @@ class TlogReader:
     def __iter__(self) -> Iterator[TlogRecord]:
         if self._fh is None:
             raise RuntimeError("TlogReader iterated before start()")
+        return self._walk(None)  # type: ignore[return-value]
+
+    def blocks(self, hot_ids: Collection[int], exclude: tuple[int, int] = (-1, -1)) -> Iterator[TlogRecord | RecordBlock]:
+        """The records as :meth:`__iter__` gives them, except that runs of records of the ``hot_ids``
+        on the fast path (see :mod:`adapters.tlog_kernel`; not from the ``exclude`` (system,
+        component)) come framed and CRC-checked at once, as :class:`RecordBlock`\\ s, undecoded.
+        Every other record, and every problem, goes the per-record way, so the records, their
+        order and the counters are those of :meth:`__iter__`."""
+        if self._fh is None:
+            raise RuntimeError("TlogReader iterated before start()")
+        return self._walk(_HotIds(hot_ids, exclude))
+
+    def _walk(self, hot: _HotIds | None) -> Iterator[TlogRecord | RecordBlock]:
         want = self._want
         decode = self._decoder.decode
         status_of = packet_status
@@ -424,7 +523,20 @@ class TlogReader:
             prev_us = -1 if prev_us is None else prev_us
             # Records that are whole in the buffer, with their followers: no refill needed.
             stop_at = end if self._eof else end - _LOOKAHEAD
+            arr = None if hot is None else np.frombuffer(buf, dtype=np.uint8)
             while pos <= stop_at and pos < end:
+                # A run of hot records on the fast path, framed in compiled code (a cheap look at the first one's
+                # id first: a log of other messages pays a few comparisons a record for this).
+                if (hot is not None and arr is not None and lo_us >= 0 and end - pos >= 18 and buf[pos + 8] == _V2
+                        and buf[pos + 15] | buf[pos + 16] << 8 | buf[pos + 17] << 16 in hot.ids):
+                    block = hot.scan(arr, buf, pos, stop_at, end, lo_us, prev_us, segment)
+                    if block is not None:
+                        pos = block.end
+                        lo_us, prev_us = block.lo_us, int(block.time_us[-1])
+                        hi_us = lo_us + step_us
+                        self.records += len(block)
+                        yield block
+                        continue
                 if end - pos >= 9:
                     ts_us = unpack_ts(buf, pos)[0]
                     status, length, msgid, sysid, compid = status_of(buf, pos + 8)

@@ -198,8 +198,31 @@ def _grow(cols: np.ndarray, ij: np.ndarray, n: int) -> tuple[np.ndarray, np.ndar
     return c2, i2
 
 
+@nb.njit(cache=True, nogil=True)
+def component_roots(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The connected components of ``n`` nodes joined by the edges ``a[k]``-``b[k]``: each node's root
+    (the least node of its component), by union-find with path halving."""
+    parent = np.arange(n)
+    for k in range(a.shape[0]):
+        x, y = a[k], b[k]
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        while parent[y] != y:
+            parent[y] = parent[parent[y]]
+            y = parent[y]
+        if x < y:
+            parent[y] = x
+        elif y < x:
+            parent[x] = y
+    for x in range(n):  # parents are never above their children: one pass in order flattens it
+        parent[x] = parent[parent[x]]
+    return parent
+
+
 def ready() -> None:
-    """Build (or load) the compiled search before anything is timed."""
+    """Build (or load) the compiled code before anything is timed."""
     e = np.zeros(0)
+    component_roots(1, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
     detect_pairs(e, e, e, e, e, e, 1.0, 1.0, 1.0, 1e-18, 1e-9, 1e-9, 1e-3, np.zeros(3), np.ones(3),
                  np.ones(3, dtype=np.int64))

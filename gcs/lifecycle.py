@@ -28,6 +28,7 @@ from typing import overload
 
 import numpy as np
 
+from gcs import detect_kernel
 from gcs.detection import _frozen
 from gcs.events import ConflictCleared, ConflictEvent
 
@@ -37,6 +38,7 @@ FloatArray = np.ndarray
 BoolArray = np.ndarray
 
 _SHIFT = np.int64(32)
+_LOW = np.int64((1 << 32) - 1)
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,6 +107,30 @@ class ConflictTable(Sequence[ActiveConflict]):
     def confirmed_count(self) -> int:
         return int(np.count_nonzero(self.confirmed))
 
+    def take(self, rows: IntArray) -> ConflictTable:
+        """The table of ``rows`` (ascending), its columns copied and read-only."""
+        return ConflictTable(self.time_s, *(_frozen(getattr(self, f)[rows]) for f in _COLUMNS))
+
+    def around(self, serials: Iterable[int]) -> ConflictTable:
+        """The pairs of the confirmed clusters that hold any of the tracks numbered ``serials``, and
+        every other pair of a track in those clusters: all that a resolver looking at those tracks
+        reads (:func:`gcs.resolution.clusters` of it gives exactly their clusters).  Array work: the
+        rest of the airspace costs nothing in Python."""
+        seeds = np.fromiter(serials, dtype=np.int64)
+        if not len(self) or not len(seeds):
+            return ConflictTable.empty(self.time_s)
+        lo, hi = self.key >> _SHIFT, self.key & _LOW
+        nodes, inv = np.unique(np.concatenate((lo, hi)), return_inverse=True)
+        at = np.searchsorted(nodes, seeds)
+        at = at[(at < len(nodes)) & (nodes[np.minimum(at, len(nodes) - 1)] == seeds)]
+        if not len(at):
+            return ConflictTable.empty(self.time_s)
+        a, b = inv[: len(lo)], inv[len(lo):]
+        roots = detect_kernel.component_roots(len(nodes), a[self.confirmed], b[self.confirmed])
+        inside = np.isin(roots, roots[at])
+        inside[at] = True  # a seed with no confirmed pair still brings its own pairs
+        return self.take(np.flatnonzero(inside[a] | inside[b]))
+
     def row(self, k: int) -> ActiveConflict:
         a, b = str(self.lo[k]), str(self.hi[k])
         if b < a:
@@ -147,6 +173,9 @@ class ConflictTable(Sequence[ActiveConflict]):
         return rows[:k]
 
 
+_COLUMNS = tuple(f for f in ConflictTable.__dataclass_fields__ if f != "time_s")
+
+
 @dataclass(frozen=True, slots=True)
 class LifecycleUpdate:
     """What one cycle changed."""
@@ -186,6 +215,10 @@ class ConflictLifecycle:
                 self._next += 1
             out[k] = s
         return out
+
+    def known_serials(self, ids: Iterable[str]) -> list[int]:
+        """The serials of those of ``ids`` the lifecycle has numbered (others have no pair yet)."""
+        return [s for t in ids if (s := self._serial.get(t)) is not None]
 
     def forget(self, ids: Iterable[str]) -> None:
         """Tracks gone for good (dropped): a track seen again later is numbered afresh."""

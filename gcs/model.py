@@ -12,8 +12,11 @@ target keeps its ICAO id whoever saw it, so two stations' reports of it are one 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+
+import numpy as np
 
 
 class Source(StrEnum):
@@ -63,6 +66,50 @@ class PositionReport:
     source: Source
     alt_kind: AltitudeKind = AltitudeKind.MSL
     callsign: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class PositionBatch:
+    """Position reports as columns, in arrival order: row k is one :class:`PositionReport`.
+
+    What replay's array decode yields (``adapters.decode.Translator.translate_block``) for a run of
+    records between two cycles.  Unknown values (``None`` in a report) are NaN here: the rows come
+    from integer wire fields, which are never non-finite, so NaN means "not known" and nothing else.
+    """
+
+    track_ids: Sequence[str]
+    time_s: np.ndarray
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    alt_m: np.ndarray
+    vel_north_mps: np.ndarray
+    vel_east_mps: np.ndarray
+    vel_up_mps: np.ndarray
+    sources: Sequence[Source]
+    alt_kinds: Sequence[AltitudeKind]
+    callsigns: Sequence[str | None]
+
+    def __len__(self) -> int:
+        return len(self.track_ids)
+
+    def rows(self, k0: int, k1: int) -> PositionBatch:
+        """Rows ``k0:k1`` as a batch."""
+        if k0 == 0 and k1 == len(self):
+            return self
+        cut = slice(k0, k1)
+        return PositionBatch(self.track_ids[cut], self.time_s[cut], self.lat_deg[cut], self.lon_deg[cut],
+                             self.alt_m[cut], self.vel_north_mps[cut], self.vel_east_mps[cut], self.vel_up_mps[cut],
+                             self.sources[cut], self.alt_kinds[cut], self.callsigns[cut])
+
+    def report(self, k: int) -> PositionReport:
+        """Row k as a report."""
+        def known(a: np.ndarray) -> float | None:
+            v = float(a[k])
+            return None if v != v else v
+
+        return PositionReport(self.track_ids[k], float(self.time_s[k]), float(self.lat_deg[k]), float(self.lon_deg[k]),
+                              known(self.alt_m), known(self.vel_north_mps), known(self.vel_east_mps),
+                              known(self.vel_up_mps), self.sources[k], self.alt_kinds[k], self.callsigns[k])
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,6 +30,7 @@ from gcs.model import (
     AckReport,
     HeartbeatReport,
     IntentReport,
+    PositionBatch,
     PositionReport,
     Report,
     TargetReport,
@@ -127,6 +128,10 @@ class Monitor:
         else:
             self.vehicles.ingest(report)
 
+    def ingest_batch(self, batch: PositionBatch) -> None:
+        """Position reports as columns (replay's array decode): the same as :meth:`ingest` of each."""
+        self.store.ingest_batch(batch)
+
     def fleet_goals_m(self) -> dict[str, tuple[float, float]]:
         """East/north of the goals the registry holds for the fleet (frozen while under command)."""
         frame = self.store.frame
@@ -186,15 +191,29 @@ class Monitor:
         orders: Orders | None = None
         goals_m: Mapping[str, tuple[float, float]] | None = None
         if self.controller is not None:
+            near, newly = self._near_fleet(active, upd.newly_confirmed)
             goals_m = self.fleet_goals_m()
             acks, self._acks = self._acks, []
-            loop_events, orders = self.controller.on_cycle(now_s, upd.newly_confirmed, active, snap, goals_m, acks)
+            loop_events, orders = self.controller.on_cycle(now_s, newly, near, snap, goals_m, acks)
             events.extend(loop_events)
         elif upd.newly_confirmed and self.handler is not None:
-            goals = self.store.goals_m({x for c in active for x in (c.a, c.b)})
-            events.extend(self.handler.on_confirmed(now_s, upd.newly_confirmed, active, snap, goals))
+            near, newly = self._near_fleet(active, upd.newly_confirmed)
+            goals = self.store.goals_m({x for c in near for x in (c.a, c.b)})
+            events.extend(self.handler.on_confirmed(now_s, newly, near, snap, goals))
         self.cycles += 1
         return CycleResult(now_s, tuple(events), snap, found, active, orders, goals_m)
+
+    def _near_fleet(self, active: ConflictTable, newly: Sequence[ActiveConflict]
+                    ) -> tuple[ConflictTable, tuple[ActiveConflict, ...]]:
+        """What resolution looks at: the conflicts of the confirmed clusters that hold a fleet vehicle
+        (:meth:`ConflictTable.around`), and those of ``newly`` (confirmed this cycle) among them.  A
+        cluster with no fleet vehicle is not resolution's business, and at airspace scale the rest of
+        the table is hundreds of thousands of pairs."""
+        near = active.around(self.lifecycle.known_serials(self._fleet))
+        if not len(near):
+            return near, ()
+        keys = {c.key for c in near}  # the consumers read every one of them anyway
+        return near, tuple(c for c in newly if c.key in keys)
 
     def _split(self) -> SectorSplit | None:
         """The sector split of ``[zenoh] sector_deg`` (None: the whole airspace), once the frame is known."""

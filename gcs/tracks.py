@@ -66,7 +66,6 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from itertools import compress
 from math import isfinite
-from operator import attrgetter
 from types import MappingProxyType
 from typing import Any
 
@@ -76,7 +75,7 @@ from numpy.typing import NDArray
 from gcs.config import InputConfig, StationConfig
 from gcs.counters import Counters
 from gcs.geodesy import EARTH_MEAN_RADIUS_M, FloatArray, LocalFrame, great_circle_m, north_east_offset_m
-from gcs.model import AltitudeKind, HeartbeatReport, PositionReport, Source, TargetReport
+from gcs.model import AltitudeKind, HeartbeatReport, PositionBatch, PositionReport, Source, TargetReport
 
 _log = logging.getLogger("gcs.tracks")
 
@@ -86,7 +85,6 @@ _MAV_AUTOPILOT_INVALID = 8  # MAV_AUTOPILOT_INVALID: a component that is not the
 HOLD_MAX_REPORTS = 256  # auto origin: reports held at most until enough agree
 MAX_TRACKS = 10_000  # tracks held at most (MAVLink systems besides); ~10x a dense real sky within 300 km
 _VEHICLE_PREFIX = "sys:"
-_SOURCE_OF = attrgetter("source")
 _NO_CALLSIGNS: Mapping[str, str] = MappingProxyType({})
 
 
@@ -120,15 +118,11 @@ class TrackSnapshot:
     vs_mps: FloatArray  # (N,) climb rate, up positive
     age_s: FloatArray  # (N,) time_s - report time (negative for a report stamped after time_s)
     dropped: tuple[str, ...]  # tracks dropped at this cycle for timeout (those that had an altitude)
-    # Row k's last accepted report (its source, altitude kind, ...) and the callsigns last reported,
-    # frozen with the snapshot (a store's snapshot always has them; one built by hand may not: empty).
-    last_reports: tuple[PositionReport, ...] = ()
+    # Row k's source and altitude kind (those of its last accepted report) and the callsigns last
+    # reported, frozen with the snapshot (a store's snapshot always has them; one built by hand may not: empty).
+    sources: tuple[Source, ...] = ()
+    alt_kinds: tuple[AltitudeKind, ...] = ()
     callsigns: Mapping[str, str] = field(default_factory=lambda: _NO_CALLSIGNS)
-
-    @cached_property
-    def sources(self) -> tuple[Source, ...]:
-        """Row k's source (``last_reports`` must be known)."""
-        return tuple(map(_SOURCE_OF, self.last_reports))
 
     @cached_property
     def _rows(self) -> dict[str, int]:
@@ -267,9 +261,10 @@ class TrackStore:
         self._vu: list[float] = []
         self._est: list[bool] = []
         self._n: list[int] = []
-        self._last: list[PositionReport] = []
+        self._src: list[Source] = []  # the last accepted report's
+        self._kind: list[AltitudeKind] = []
         self._columns: tuple[list[Any], ...] = (self._ids, self._t, self._lat, self._lon, self._alt, self._vn,
-                                                self._ve, self._vu, self._est, self._n, self._last)
+                                                self._ve, self._vu, self._est, self._n, self._src, self._kind)
         # Rarely written, keyed by track id.
         self._callsigns: dict[str, str] = {}
         self._callsigns_view: Mapping[str, str] | None = None  # a frozen copy for snapshots, while unchanged
@@ -337,12 +332,95 @@ class TrackStore:
         self._vn[row] = vn
         self._ve[row] = ve
         self._n[row] += 1
-        self._last[row] = report
+        self._src[row] = report.source
+        self._kind[row] = report.alt_kind
         cs = report.callsign
         if cs is not None and self._callsigns.get(track_id) != cs:
             self._callsigns[track_id] = cs
             self._callsigns_view = None  # the next snapshot copies them
         return True
+
+    def ingest_batch(self, batch: PositionBatch) -> None:
+        """Take the reports of ``batch`` in order: the same as :meth:`ingest` of each row, in bulk.
+
+        The rows that :meth:`ingest` takes with no side path (a track already held, a newer time,
+        inside the lat/lon box surely in range, an altitude and a horizontal velocity) are written
+        as arrays, the last of each track's winning; every other row (a new track, one to judge
+        for range, without altitude or velocity) goes through :meth:`ingest` itself, in its place.
+        The times must not go back (replay's fast path guarantees it); if they do, every row goes
+        the per-report way."""
+        n = len(batch)
+        if not n:
+            return
+        t = batch.time_s
+        if self.frame is None or (n > 1 and bool(np.any(t[1:] < t[:-1]))):
+            for k in range(n):
+                self.ingest(batch.report(k))
+            return
+        get = self._rows.get
+        rows = np.fromiter((get(tid, -1) for tid in batch.track_ids), dtype=np.int64, count=n)
+        lat, lon = batch.lat_deg, batch.lon_deg
+        simple = ((rows >= 0) & (lat >= self._lat_lo) & (lat <= self._lat_hi) & (lon >= self._lon_lo)
+                  & (lon <= self._lon_hi) & ~np.isnan(batch.alt_m) & ~np.isnan(batch.vel_north_mps)
+                  & ~np.isnan(batch.vel_east_mps))
+        start = 0
+        for k in np.flatnonzero(~simple).tolist():
+            if k > start:
+                self._ingest_rows(batch, rows, start, k)
+            self.ingest(batch.report(k))
+            start = k + 1
+        if start < n:
+            self._ingest_rows(batch, rows, start, n)
+
+    def _ingest_rows(self, batch: PositionBatch, rows: np.ndarray, k0: int, k1: int) -> None:
+        """Rows ``k0:k1`` of ``batch``, all simple (see :meth:`ingest_batch`), at ``rows`` of the store."""
+        r = rows[k0:k1]
+        t = batch.time_s[k0:k1]
+        order = np.argsort(r, kind="stable")  # by row, in arrival order within each
+        rs, ts = r[order], t[order]
+        first = np.ones(len(rs), dtype=bool)
+        first[1:] = rs[1:] != rs[:-1]
+        tl = self._t
+        prev = np.empty(len(rs))
+        prev[first] = [tl[x] for x in rs[first].tolist()]
+        later = np.flatnonzero(~first)
+        prev[later] = ts[later - 1]  # times never go back: the previous row of the track, taken or not, is the latest
+        fresh = ts > prev
+        stale = len(fresh) - int(np.count_nonzero(fresh))
+        if stale:
+            self._counters.count("stale_report", stale)
+        taken = order[fresh] + k0  # batch rows taken, grouped by track, in arrival order within each
+        if not len(taken):
+            return
+        tr = rows[taken]
+        last = np.ones(len(tr), dtype=bool)  # the last taken row of each track sets it
+        last[:-1] = tr[:-1] != tr[1:]
+        counts = np.diff(np.append(np.flatnonzero(np.append(True, tr[1:] != tr[:-1])), len(tr)))
+        win = taken[last]
+        wr = tr[last].tolist()
+        cols = (self._t, self._lat, self._lon, self._alt, self._vn, self._ve)
+        for col, values in zip(cols, (batch.time_s, batch.lat_deg, batch.lon_deg, batch.alt_m, batch.vel_north_mps,
+                                      batch.vel_east_mps), strict=True):
+            for x, v in zip(wr, values[win].tolist(), strict=True):
+                col[x] = v
+        vu = batch.vel_up_mps[win]
+        vu = np.where(np.isnan(vu), 0.0, vu)  # unknown climb: 0 (no count: unknown, not non-finite)
+        est, nn, src, kind = self._est, self._n, self._src, self._kind
+        sources, kinds = batch.sources, batch.alt_kinds
+        for x, v, c, k in zip(wr, vu.tolist(), counts.tolist(), win.tolist(), strict=True):
+            self._vu[x] = v
+            est[x] = False
+            nn[x] += c
+            src[x] = sources[k]
+            kind[x] = kinds[k]
+        cs = batch.callsigns
+        for k in taken.tolist():  # in each track's arrival order: its last callsign stays
+            c = cs[k]
+            if c is not None:
+                tid = batch.track_ids[k]
+                if self._callsigns.get(tid) != c:
+                    self._callsigns[tid] = c
+                    self._callsigns_view = None
 
     # -- ingest: the slow paths -----------------------------------------------------
 
@@ -419,7 +497,7 @@ class TrackStore:
         self._rows[track_id] = row
         nan = float("nan")
         for column, blank in zip(self._columns, (track_id, -float("inf"), nan, nan, nan, 0.0, 0.0, 0.0,
-                                                  False, 0, None), strict=True):
+                                                  False, 0, Source.ADSB, AltitudeKind.MSL), strict=True):
             column.append(blank)
         return row
 
@@ -518,9 +596,8 @@ class TrackStore:
     def info(self, track_id: str) -> TrackInfo:
         """Metadata of a held track; KeyError if there is none."""
         row = self._rows[track_id]
-        last = self._last[row]
-        return TrackInfo(track_id=track_id, source=last.source, callsign=self._callsigns.get(track_id),
-                         last_report_s=self._t[row], reports=self._n[row], alt_kind=last.alt_kind,
+        return TrackInfo(track_id=track_id, source=self._src[row], callsign=self._callsigns.get(track_id),
+                         last_report_s=self._t[row], reports=self._n[row], alt_kind=self._kind[row],
                          velocity_estimated=self._est[row], heartbeat=self._heartbeats.get(track_id),
                          has_altitude=isfinite(self._alt[row]))
 
@@ -537,13 +614,13 @@ class TrackStore:
         columns = [t, *(np.array(c, dtype=np.float64) for c in (self._lat, self._lon, self._alt,
                                                                   self._vn, self._ve, self._vu))]
         ids: tuple[str, ...] = tuple(self._ids)
-        lasts: tuple[PositionReport, ...] = tuple(self._last)
+        sources: tuple[Source, ...] = tuple(self._src)
+        kinds: tuple[AltitudeKind, ...] = tuple(self._kind)
         usable = np.isfinite(columns[3])
         if not usable.all():
-            keep = np.flatnonzero(usable)
+            keep = np.flatnonzero(usable).tolist()
             columns = [c[keep] for c in columns]
-            ids = tuple(ids[k] for k in keep)
-            lasts = tuple(lasts[k] for k in keep)
+            ids, sources, kinds = (tuple(c[k] for k in keep) for c in (ids, sources, kinds))  # type: ignore[assignment]
         t, lat, lon, alt, vn, ve, vu = columns
         if self._callsigns_view is None:
             self._callsigns_view = MappingProxyType(dict(self._callsigns))
@@ -557,7 +634,8 @@ class TrackStore:
         pos_m, vel_mps, alt_m, vs_mps, age_s = _frozen(
             np.column_stack((east + v_east * age, north + v_north * age)),
             np.column_stack((v_east, v_north)), alt + vu * age, vu, age)
-        return TrackSnapshot(now_s, ids, pos_m, alt_m, vel_mps, vs_mps, age_s, dropped, lasts, self._callsigns_view)
+        return TrackSnapshot(now_s, ids, pos_m, alt_m, vel_mps, vs_mps, age_s, dropped, sources, kinds,
+                             self._callsigns_view)
 
     def _drop(self, alive: NDArray[np.bool_]) -> tuple[str, ...]:
         """Remove the rows not ``alive``, keeping the others' order; the ids of those that had an altitude."""
