@@ -163,3 +163,67 @@ def test_most_urgent_ranks_by_entry_then_cpa_and_a_table_is_its_cycles() -> None
     assert [c.key for c in lc.table] == [("a", "b")] and lc.table[0].cycles == 2
     with pytest.raises(ValueError, match="read-only"):
         first.t_in_s[0] = 1.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_around_the_fleet_gives_exactly_the_clusters_that_hold_a_fleet_vehicle(seed: int) -> None:
+    import random
+
+    from gcs.resolution import clusters
+
+    rng = random.Random(seed)
+    names = [f"icao:{k:06X}" for k in range(60)] + [f"sys:{k}" for k in range(1, 6)]
+    lc = ConflictLifecycle(2, 5.0, 50.0)
+    pairs = set()
+    for _ in range(rng.randrange(20, 120)):
+        a, b = rng.sample(names, 2)
+        pairs.add((min(a, b), max(a, b)))
+    first = {k: pred(30.0) for k in pairs if rng.random() < 0.7}  # seen twice: confirmed; the rest once: not
+    lc.update(0.0, first)
+    lc.update(1.0, {k: pred(30.0) for k in pairs})
+    table = lc.table
+    fleet = [f"sys:{k}" for k in range(1, 6) if rng.random() < 0.6]
+    near = table.around(lc.known_serials(fleet))
+    want_groups = [g for g in clusters(table) if set(g) & set(fleet)]
+    assert clusters(near) == want_groups
+    inside = {x for g in want_groups for x in g} | set(fleet)
+    want_pairs = sorted(c.key for c in table if c.a in inside or c.b in inside)
+    assert sorted(c.key for c in near) == want_pairs  # and every pair of a track in them, confirmed or not
+    assert [c.key for c in near] == sorted(c.key for c in near)
+    if want_groups:
+        assert len(near) < len(table) or not set(names) - inside
+
+
+def test_around_nothing_or_no_known_track_is_empty() -> None:
+    lc = ConflictLifecycle(1, 5.0, 50.0)
+    lc.update(0.0, {("icao:000001", "icao:000002"): pred(10.0)})
+    assert len(lc.table.around([])) == 0
+    assert len(lc.table.around(lc.known_serials(["sys:1"]))) == 0
+    near = lc.table.around(lc.known_serials(["icao:000002"]))
+    assert [c.key for c in near] == [("icao:000001", "icao:000002")]
+
+
+def test_component_roots_agree_with_a_plain_union_find() -> None:
+    import random
+
+    import numpy as np
+
+    from gcs.detect_kernel import component_roots
+
+    rng = random.Random(3)
+    for _ in range(30):
+        n = rng.randrange(1, 80)
+        edges = [(rng.randrange(n), rng.randrange(n)) for _ in range(rng.randrange(0, 2 * n))]
+        parent = list(range(n))
+
+        def find(x: int) -> int:
+            while parent[x] != x:
+                x = parent[x]
+            return x
+
+        for a, b in edges:
+            ra, rb = find(a), find(b)
+            parent[max(ra, rb)] = min(ra, rb)
+        a = np.array([e[0] for e in edges], dtype=np.int64)
+        b = np.array([e[1] for e in edges], dtype=np.int64)
+        assert component_roots(n, a, b).tolist() == [find(x) for x in range(n)]
