@@ -18,7 +18,7 @@ from abc import ABC, abstractmethod
 from types import TracebackType
 from typing import Any, Protocol, Self, TextIO
 
-from gcs.events import SummaryEvent
+from gcs.events import SummaryEvent, json_line
 from gcs.view import CycleView
 
 
@@ -69,8 +69,7 @@ class JsonLinesSink(Consumer):
     def on_cycle(self, view: CycleView) -> None:
         if not view.events:
             return
-        for ev in view.events:
-            self.out.write(json.dumps(ev.to_dict(), separators=(", ", ": ")) + "\n")
+        self.out.write("".join([json_line(ev) + "\n" for ev in view.events]))
         self.out.flush()
 
 

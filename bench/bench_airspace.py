@@ -47,6 +47,11 @@ def _warm() -> None:
     except ImportError:  # the code before issue 11 has none
         return
     detect_kernel.ready()
+    try:
+        from adapters import tlog_kernel  # type: ignore[attr-defined]
+    except ImportError:  # the code before issue 11 has none
+        return
+    tlog_kernel.ready()
 
 
 def measure_replay(tlog: str, toml: str) -> dict[str, Any]:

@@ -136,6 +136,17 @@ def detect_pairs(x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray, z
         for r in range(_cells_of(c_lo, c_hi, k, nyz, nz, cells)):
             entries[fill[cells[r]]] = k
             fill[cells[r]] += 1
+    # Each entry's box and lowest cell, in entry order: the inner loop below reads them in sequence.
+    n_entries = entries.shape[0]
+    e_box = np.empty((n_entries, 6))
+    e_cell = np.empty((n_entries, 3), dtype=np.int64)
+    for r in range(n_entries):
+        b = entries[r]
+        for axis in range(3):
+            e_box[r, axis] = lo[axis, b]
+            e_box[r, 3 + axis] = hi[axis, b]
+            e_cell[r, axis] = c_lo[axis, b]
+    cursor = start[:-1].copy()  # cell c's entry of the track being looked at (tracks come in order)
     cap = 1024 + 4 * n
     cols = np.empty((4, cap))
     ij = np.empty((2, cap), dtype=np.int64)
@@ -150,16 +161,20 @@ def detect_pairs(x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray, z
                     buf[nc] = b
                     nc += 1
         else:
+            ax0, ay0, az0 = lo[0, a], lo[1, a], lo[2, a]
+            ax1, ay1, az1 = hi[0, a], hi[1, a], hi[2, a]
+            cx, cy, cz = c_lo[0, a], c_lo[1, a], c_lo[2, a]
             for q in range(_cells_of(c_lo, c_hi, a, nyz, nz, cells)):
                 c = cells[q]
-                for r in range(start[c], start[c + 1]):
-                    b = entries[r]
-                    # after a only, and only in the first cell both cover: each pair once
-                    if b <= a or (max(c_lo[0, a], c_lo[0, b]) * nyz + max(c_lo[1, a], c_lo[1, b]) * nz
-                                  + max(c_lo[2, a], c_lo[2, b])) != c:
+                here = cursor[c]  # a's own entry: the tracks after a in this cell follow it
+                cursor[c] = here + 1
+                for r in range(here + 1, start[c + 1]):
+                    # only in the first cell both cover: each pair once
+                    if (max(cx, e_cell[r, 0]) * nyz + max(cy, e_cell[r, 1]) * nz + max(cz, e_cell[r, 2])) != c:
                         continue
-                    if _overlap(lo, hi, a, b):
-                        buf[nc] = b
+                    if not (ax0 >= e_box[r, 3] or e_box[r, 0] >= ax1 or ay0 >= e_box[r, 4] or e_box[r, 1] >= ay1
+                            or az0 >= e_box[r, 5] or e_box[r, 2] >= az1):
+                        buf[nc] = entries[r]
                         nc += 1
             for r in range(n_big):
                 b = bigs[r]

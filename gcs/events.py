@@ -7,13 +7,32 @@ millimetre so that golden replay outputs are stable across platforms.
 
 from __future__ import annotations
 
+import functools
+import json
 import math
+import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
+
+_SEPARATORS = (", ", ": ")  # the --json line's (and the Zenoh samples')
+_PLAIN = re.compile(r"[ !#-\[\]-~]*")  # printable ASCII but the quote and the backslash: JSON as it is
 
 
 def _r(x: float) -> float:
     return round(float(x), 3)
+
+
+def _num(x: float) -> str:
+    """``json.dumps(_r(x))``, faster."""
+    v = round(float(x), 3)
+    return repr(v) if math.isfinite(v) else json.dumps(v)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _str(s: str) -> str:
+    """``json.dumps(s)``, faster for the names that come again and again."""
+    return f'"{s}"' if _PLAIN.fullmatch(s) else json.dumps(s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,6 +53,12 @@ class ConflictEvent:
                 "t_in_s": _r(self.t_in_s), "t_out_s": _r(self.t_out_s), "t_cpa_s": _r(self.t_cpa_s),
                 "d_cpa_m": _r(self.d_cpa_m), "confirmed": self.confirmed}
 
+    def to_json(self) -> str:
+        """``json_line`` of it: the JSON of :meth:`to_dict`, built directly (thousands a cycle at scale)."""
+        return (f'{{"event": "conflict", "time": {_num(self.time_s)}, "a": {_str(self.a)}, "b": {_str(self.b)}, '
+                f'"t_in_s": {_num(self.t_in_s)}, "t_out_s": {_num(self.t_out_s)}, "t_cpa_s": {_num(self.t_cpa_s)}, '
+                f'"d_cpa_m": {_num(self.d_cpa_m)}, "confirmed": {"true" if self.confirmed else "false"}}}')
+
 
 @dataclass(frozen=True, slots=True)
 class ConflictCleared:
@@ -48,6 +73,10 @@ class ConflictCleared:
         return {"event": "conflict_cleared", "time": _r(self.time_s), "a": self.a, "b": self.b,
                 "reason": self.reason}
 
+    def to_json(self) -> str:
+        return (f'{{"event": "conflict_cleared", "time": {_num(self.time_s)}, "a": {_str(self.a)}, '
+                f'"b": {_str(self.b)}, "reason": {_str(self.reason)}}}')
+
 
 @dataclass(frozen=True, slots=True)
 class TrackEvent:
@@ -59,6 +88,9 @@ class TrackEvent:
 
     def to_dict(self) -> dict[str, Any]:
         return {"event": self.kind, "time": _r(self.time_s), "track": self.track_id}
+
+    def to_json(self) -> str:
+        return f'{{"event": {_str(self.kind)}, "time": {_num(self.time_s)}, "track": {_str(self.track_id)}}}'
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,3 +210,15 @@ class Event(Protocol):
     def time_s(self) -> float: ...
 
     def to_dict(self) -> dict[str, Any]: ...
+
+
+_FAST_JSON: dict[type, Callable[[Any], str]] = {ConflictEvent: ConflictEvent.to_json,
+                                                ConflictCleared: ConflictCleared.to_json,
+                                                TrackEvent: TrackEvent.to_json}
+
+
+def json_line(event: Any) -> str:
+    """The event's ``--json`` line (without the newline): ``json.dumps(event.to_dict())`` with the
+    line's separators, built directly for the events that come by the thousand."""
+    fast = _FAST_JSON.get(type(event))
+    return fast(event) if fast is not None else json.dumps(event.to_dict(), separators=_SEPARATORS)

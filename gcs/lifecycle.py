@@ -292,16 +292,27 @@ class ConflictLifecycle:
         # only the changes become objects, in (a, b) order: the clears, then the rest
         lost = set(lost_tracks)
         clears: list[ConflictCleared] = []
-        for r in np.flatnonzero(~kept):
-            a, b = str(old.lo[r]), str(old.hi[r])
+        gone = np.flatnonzero(~kept)
+        for a, b in zip(old.lo[gone].tolist(), old.hi[gone].tolist(), strict=True):
             a, b = (a, b) if a < b else (b, a)
             clears.append(ConflictCleared(time_s, a, b, "track_lost" if (a in lost or b in lost) else "resolved"))
-        clears.sort(key=lambda e: (e.a, e.b))
-        news: list[tuple[PairKey, ConflictEvent, ActiveConflict | None]] = []
-        for r in np.flatnonzero(report):
-            c = table.row(int(r))
-            p = c.last
-            ev = ConflictEvent(time_s, c.a, c.b, p.t_in_s, p.t_out_s, p.t_cpa_s, p.d_cpa_m, c.confirmed)
-            news.append((c.key, ev, c if (newly[r] or new_now[r]) else None))
-        news.sort(key=lambda x: x[0])
-        return LifecycleUpdate((*clears, *(e for _, e, _ in news)), tuple(c for _, _, c in news if c is not None))
+        clears.sort(key=_pair_of)
+        rows = np.flatnonzero(report)
+        news: list[ConflictEvent] = []
+        fresh: list[ActiveConflict] = []
+        picked = newly[rows] | new_now[rows]
+        for r, a, b, ti, to, tc, dc, conf, pick in zip(
+                rows.tolist(), n_lo[rows].tolist(), n_hi[rows].tolist(), t_in[rows].tolist(), t_out[rows].tolist(),
+                t_cpa[rows].tolist(), d_cpa[rows].tolist(), confirmed[rows].tolist(), picked.tolist(), strict=True):
+            if b < a:
+                a, b = b, a
+            news.append(ConflictEvent(time_s, a, b, ti, to, tc, dc, conf))
+            if pick:
+                fresh.append(table.row(r))
+        news.sort(key=_pair_of)
+        fresh.sort(key=_pair_of)
+        return LifecycleUpdate((*clears, *news), tuple(fresh))
+
+
+def _pair_of(x: ConflictEvent | ConflictCleared | ActiveConflict) -> PairKey:
+    return (x.a, x.b)

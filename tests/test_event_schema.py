@@ -279,3 +279,28 @@ def test_mutated_zenoh_samples_do_not_validate(zenoh_samples: dict[str, Any]) ->
                   {**snap, "conflicts": [{**snap["tracks"][0]}]}]
     for bad in bad_snaps:
         assert list(SNAPSHOT_VALIDATOR.iter_errors(bad)), bad
+
+
+def test_the_fast_json_lines_are_json_dumps_of_the_dicts() -> None:
+    """ConflictEvent, ConflictCleared and TrackEvent build their lines directly (gcs.events.json_line):
+    the same text as json.dumps of to_dict, for odd names and odd numbers too."""
+    import random
+
+    from gcs.events import ConflictCleared, ConflictEvent, TrackEvent, json_line
+
+    rng = random.Random(7)
+    names = ["icao:ABCDEF", "sys:1", "sys:3@station \"B\"", "sys:2@Zürich", "tab\there", "back\\slash", "", "é"]
+    numbers = [0.0, -0.0, 1e-4, 0.0005, 0.0015, 2.5, 1e21, -123456.789123, float("inf"), float("-inf"),
+               float("nan"), 1_760_000_000.1234, np.float64(3.14159)]
+    seen = 0
+    for _ in range(400):
+        a, b = rng.choice(names), rng.choice(names)
+        x = [rng.choice(numbers) if rng.random() < 0.5 else rng.uniform(-1e4, 1e4) for _ in range(5)]
+        for ev in (ConflictEvent(x[0], a, b, x[1], x[2], x[3], x[4], rng.random() < 0.5),
+                   ConflictCleared(x[0], a, b, rng.choice(("resolved", "track_lost"))),
+                   TrackEvent(rng.choice(("track_new", "track_lost")), x[0], a)):
+            assert json_line(ev) == json.dumps(ev.to_dict(), separators=(", ", ": ")), ev
+            seen += 1
+    assert seen == 1200
+    summary = gcs.events.SummaryEvent(1.0, 2, 3, 4, 5, 6, (("x", 1),))
+    assert json_line(summary) == json.dumps(summary.to_dict(), separators=(", ", ": "))
