@@ -178,9 +178,9 @@ def test_around_the_fleet_gives_exactly_the_clusters_that_hold_a_fleet_vehicle(s
     for _ in range(rng.randrange(20, 120)):
         a, b = rng.sample(names, 2)
         pairs.add((min(a, b), max(a, b)))
-    first = {k: pred(30.0) for k in pairs if rng.random() < 0.7}  # seen twice: confirmed; the rest once: not
+    first = {k: pred(30.0) for k in sorted(pairs) if rng.random() < 0.7}  # seen twice: confirmed; the rest once
     lc.update(0.0, first)
-    lc.update(1.0, {k: pred(30.0) for k in pairs})
+    lc.update(1.0, {k: pred(30.0) for k in sorted(pairs)})
     table = lc.table
     fleet = [f"sys:{k}" for k in range(1, 6) if rng.random() < 0.6]
     near = table.around(lc.known_serials(fleet))
@@ -190,8 +190,8 @@ def test_around_the_fleet_gives_exactly_the_clusters_that_hold_a_fleet_vehicle(s
     want_pairs = sorted(c.key for c in table if c.a in inside or c.b in inside)
     assert sorted(c.key for c in near) == want_pairs  # and every pair of a track in them, confirmed or not
     assert [c.key for c in near] == sorted(c.key for c in near)
-    if want_groups:
-        assert len(near) < len(table) or not set(names) - inside
+    outside = [c for c in table if c.a not in inside and c.b not in inside]
+    assert len(near) + len(outside) == len(table)
 
 
 def test_around_nothing_or_no_known_track_is_empty() -> None:
