@@ -112,24 +112,29 @@ class ConflictTable(Sequence[ActiveConflict]):
         return ConflictTable(self.time_s, *(_frozen(getattr(self, f)[rows]) for f in _COLUMNS))
 
     def around(self, serials: Iterable[int]) -> ConflictTable:
-        """The pairs of the confirmed clusters that hold any of the tracks numbered ``serials``, and
+        """The table of :meth:`around_rows`."""
+        return self.take(self.around_rows(serials))
+
+    def around_rows(self, serials: Iterable[int]) -> IntArray:
+        """The rows of the pairs of the confirmed clusters that hold any of the tracks numbered ``serials``, and
         every other pair of a track in those clusters: all that a resolver looking at those tracks
         reads (:func:`gcs.resolution.clusters` of it gives exactly their clusters).  Array work: the
         rest of the airspace costs nothing in Python."""
         seeds = np.fromiter(serials, dtype=np.int64)
+        none = np.zeros(0, dtype=np.int64)
         if not len(self) or not len(seeds):
-            return ConflictTable.empty(self.time_s)
+            return none
         lo, hi = self.key >> _SHIFT, self.key & _LOW
         nodes, inv = np.unique(np.concatenate((lo, hi)), return_inverse=True)
         at = np.searchsorted(nodes, seeds)
         at = at[(at < len(nodes)) & (nodes[np.minimum(at, len(nodes) - 1)] == seeds)]
         if not len(at):
-            return ConflictTable.empty(self.time_s)
+            return none
         a, b = inv[: len(lo)], inv[len(lo):]
         roots = detect_kernel.component_roots(len(nodes), a[self.confirmed], b[self.confirmed])
         inside = np.isin(roots, roots[at])
         inside[at] = True  # a seed with no confirmed pair still brings its own pairs
-        return self.take(np.flatnonzero(inside[a] | inside[b]))
+        return np.flatnonzero(inside[a] | inside[b])
 
     def row(self, k: int) -> ActiveConflict:
         a, b = str(self.lo[k]), str(self.hi[k])
@@ -176,12 +181,23 @@ class ConflictTable(Sequence[ActiveConflict]):
 _COLUMNS = tuple(f for f in ConflictTable.__dataclass_fields__ if f != "time_s")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, eq=False)
 class LifecycleUpdate:
-    """What one cycle changed."""
+    """What one cycle changed: its events, and the pairs confirmed in it (``newly_rows`` of ``table``,
+    ascending; as objects, sorted by ``(a, b)``, on first use of :attr:`newly_confirmed`)."""
 
     events: tuple[ConflictEvent | ConflictCleared, ...]
-    newly_confirmed: tuple[ActiveConflict, ...]
+    table: ConflictTable
+    newly_rows: IntArray
+
+    @cached_property
+    def newly_confirmed(self) -> tuple[ActiveConflict, ...]:
+        return self.confirmed_in(self.newly_rows)
+
+    def confirmed_in(self, rows: IntArray) -> tuple[ActiveConflict, ...]:
+        """Those of the pairs confirmed in this cycle that are among ``rows`` of the table, as objects."""
+        rows = self.newly_rows if rows is self.newly_rows else np.intersect1d(self.newly_rows, rows)
+        return tuple(sorted((self.table.row(int(r)) for r in rows), key=_pair_of))
 
 
 class ConflictLifecycle:
@@ -299,19 +315,14 @@ class ConflictLifecycle:
         clears.sort(key=_pair_of)
         rows = np.flatnonzero(report)
         news: list[ConflictEvent] = []
-        fresh: list[ActiveConflict] = []
-        picked = newly[rows] | new_now[rows]
-        for r, a, b, ti, to, tc, dc, conf, pick in zip(
-                rows.tolist(), n_lo[rows].tolist(), n_hi[rows].tolist(), t_in[rows].tolist(), t_out[rows].tolist(),
-                t_cpa[rows].tolist(), d_cpa[rows].tolist(), confirmed[rows].tolist(), picked.tolist(), strict=True):
+        for a, b, ti, to, tc, dc, conf in zip(n_lo[rows].tolist(), n_hi[rows].tolist(), t_in[rows].tolist(),
+                                              t_out[rows].tolist(), t_cpa[rows].tolist(), d_cpa[rows].tolist(),
+                                              confirmed[rows].tolist(), strict=True):
             if b < a:
                 a, b = b, a
             news.append(ConflictEvent(time_s, a, b, ti, to, tc, dc, conf))
-            if pick:
-                fresh.append(table.row(r))
         news.sort(key=_pair_of)
-        fresh.sort(key=_pair_of)
-        return LifecycleUpdate((*clears, *news), tuple(fresh))
+        return LifecycleUpdate((*clears, *news), table, np.flatnonzero(newly | new_now))
 
 
 def _pair_of(x: ConflictEvent | ConflictCleared | ActiveConflict) -> PairKey:

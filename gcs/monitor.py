@@ -25,7 +25,7 @@ from gcs.counters import Counters
 from gcs.detection import Conflicts, DetectionParams, detect
 from gcs.events import Event, TrackEvent
 from gcs.intents import IntentBook, IntentUser
-from gcs.lifecycle import ActiveConflict, ConflictLifecycle, ConflictTable
+from gcs.lifecycle import ActiveConflict, ConflictLifecycle, ConflictTable, LifecycleUpdate
 from gcs.model import (
     AckReport,
     HeartbeatReport,
@@ -71,6 +71,38 @@ class CycleController(Protocol):
                  acks: Sequence[AckReport] = ()) -> tuple[list[Event], Orders]: ...
 
 
+class _IdColumns:
+    """What a cycle needs per snapshot row, kept from one cycle to the next: each track's lifecycle
+    serial, its name (an object array, for the conflict table) and whether it is another station's.
+
+    Between two cycles the snapshot's rows mostly stay as they were, new tracks coming at the end
+    (rows are in first-seen order); while the last cycle's ids are a prefix of this one's, only
+    the new rows are looked at."""
+
+    def __init__(self) -> None:
+        self.ids: tuple[str, ...] = ()
+        self.serial = np.zeros(0, dtype=np.int64)
+        self.names = np.empty(0, dtype=object)
+        self.foreign = np.zeros(0, dtype=bool)
+        self.any_foreign = False
+
+    def update(self, ids: tuple[str, ...], lifecycle: ConflictLifecycle) -> int:
+        """Bring the columns to ``ids`` (dropped tracks already forgotten); how many leading rows were kept."""
+        m = len(self.ids)
+        if not (len(ids) >= m and ids[:m] == self.ids):
+            m = 0
+        tail = ids[m:]
+        names = np.empty(len(tail), dtype=object)
+        names[:] = tail
+        foreign = np.fromiter(("@" in t for t in tail), dtype=bool, count=len(tail))
+        self.serial = np.concatenate((self.serial[:m], lifecycle.serials(tail)))
+        self.names = np.concatenate((self.names[:m], names))
+        self.foreign = np.concatenate((self.foreign[:m], foreign))
+        self.any_foreign = bool(self.foreign.any())
+        self.ids = ids
+        return m
+
+
 @dataclass(frozen=True)
 class CycleResult:
     time_s: float
@@ -100,6 +132,7 @@ class Monitor:
         self._acks: list[AckReport] = []
         self._fleet = frozenset(vehicle_track_id(s) for s in config.fleet.sysids)
         self._known: set[str] = set()  # tracks announced (track_new) and not yet lost
+        self._id_columns = _IdColumns()
         # other stations' published plans: the planner keeps clear of their vehicles along them
         self.intents = IntentBook.from_config(config, counters)
         if isinstance(handler, IntentUser):
@@ -159,12 +192,15 @@ class Monitor:
                 events.append(TrackEvent("track_lost", now_s, tid))
         if len(snap.dropped) > len(self._known):  # a flood went: a set never shrinks on deletion, rebuild it
             self._known = set(self._known)
-        for tid in snap.ids:
+        lc = self.lifecycle
+        lc.forget(snap.dropped)
+        cols = self._id_columns
+        kept = cols.update(snap.ids, lc)
+        for tid in snap.ids[kept:]:  # the rows kept from the last cycle's snapshot are all known
             if tid not in self._known:
                 self._known.add(tid)
                 events.append(TrackEvent("track_new", now_s, tid))
         split = self._split()
-        ids = snap.ids
         if split is None:
             found = detect(snap.pos_m, snap.vel_mps, snap.alt_m, snap.vs_mps, self.params)
         else:  # a sector: detect among the tracks it takes, rows mapped back to the snapshot's
@@ -172,16 +208,12 @@ class Monitor:
             found = detect(snap.pos_m[rows], snap.vel_mps[rows], snap.alt_m[rows], snap.vs_mps[rows], self.params)
             found = dataclasses.replace(found, i=rows[found.i], j=rows[found.j])
         # Two other stations' vehicles (sys:N@B): theirs to report, not ours.
-        foreign = np.fromiter(("@" in t for t in ids), dtype=bool, count=len(ids))
-        if foreign.any():
+        foreign = cols.foreign
+        if cols.any_foreign:
             found = _select(found, ~(foreign[found.i] & foreign[found.j]))
         if split is not None:  # only the pairs this daemon reports go on (gcs/sectors.py)
             found = _select(found, split.reported(snap, found.i, found.j))
-        lc = self.lifecycle
-        lc.forget(snap.dropped)
-        serial = lc.serials(ids)
-        names = np.empty(len(ids), dtype=object)
-        names[:] = ids
+        serial, names = cols.serial, cols.names
         upd = lc.update_columns(now_s, serial[found.i], serial[found.j], names[found.i], names[found.j],
                                 found.t_in_s, found.t_out_s, found.t_cpa_s, found.d_cpa_m, snap.dropped)
         active = lc.table
@@ -191,29 +223,25 @@ class Monitor:
         orders: Orders | None = None
         goals_m: Mapping[str, tuple[float, float]] | None = None
         if self.controller is not None:
-            near, newly = self._near_fleet(active, upd.newly_confirmed)
+            near, newly = self._near_fleet(upd)
             goals_m = self.fleet_goals_m()
             acks, self._acks = self._acks, []
             loop_events, orders = self.controller.on_cycle(now_s, newly, near, snap, goals_m, acks)
             events.extend(loop_events)
-        elif upd.newly_confirmed and self.handler is not None:
-            near, newly = self._near_fleet(active, upd.newly_confirmed)
+        elif len(upd.newly_rows) and self.handler is not None:
+            near, newly = self._near_fleet(upd)
             goals = self.store.goals_m({x for c in near for x in (c.a, c.b)})
             events.extend(self.handler.on_confirmed(now_s, newly, near, snap, goals))
         self.cycles += 1
         return CycleResult(now_s, tuple(events), snap, found, active, orders, goals_m)
 
-    def _near_fleet(self, active: ConflictTable, newly: Sequence[ActiveConflict]
-                    ) -> tuple[ConflictTable, tuple[ActiveConflict, ...]]:
+    def _near_fleet(self, upd: LifecycleUpdate) -> tuple[ConflictTable, tuple[ActiveConflict, ...]]:
         """What resolution looks at: the conflicts of the confirmed clusters that hold a fleet vehicle
-        (:meth:`ConflictTable.around`), and those of ``newly`` (confirmed this cycle) among them.  A
-        cluster with no fleet vehicle is not resolution's business, and at airspace scale the rest of
-        the table is hundreds of thousands of pairs."""
-        near = active.around(self.lifecycle.known_serials(self._fleet))
-        if not len(near):
-            return near, ()
-        keys = {c.key for c in near}  # the consumers read every one of them anyway
-        return near, tuple(c for c in newly if c.key in keys)
+        (:meth:`ConflictTable.around`), and those confirmed this cycle among them.  A cluster with
+        no fleet vehicle is not resolution's business, and at airspace scale the rest of the table
+        is hundreds of thousands of pairs."""
+        rows = upd.table.around_rows(self.lifecycle.known_serials(self._fleet))
+        return upd.table.take(rows), upd.confirmed_in(rows)
 
     def _split(self) -> SectorSplit | None:
         """The sector split of ``[zenoh] sector_deg`` (None: the whole airspace), once the frame is known."""
