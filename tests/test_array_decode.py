@@ -374,3 +374,29 @@ def test_packet_status_agrees_that_block_rows_are_whole_good_packets(tmp_path: P
                     status, length, msgid, sysid, compid = packet_status(x.packet(k), 0)
                     assert (status, length, msgid) == (0, int(x.length[k]), int(x.msgid[k]))
                     assert (sysid, compid) != GCS
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_id_columns_kept_between_cycles_give_the_events_of_fresh_ones(tmp_path: Path, seed: int,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The monitor keeps each row's serial, name and foreign flag while the snapshot's rows only grow
+    (gcs.monitor._IdColumns); rebuilt every cycle instead, a replay gives the same events."""
+    import gcs.monitor
+
+    path = tmp_path / "random.tlog"
+    random_log(path, 40 + seed, records=4000)
+    kept = _replay(path, TIGHT_TOML, True, tmp_path / "a.tlog")
+    update = gcs.monitor._IdColumns.update
+    calls = {"kept": 0}
+
+    def fresh(self: Any, ids: tuple[str, ...], lifecycle: Any) -> int:
+        calls["kept"] += update(self, ids, lifecycle) > 0  # what the cache would have kept...
+        self.ids = ()  # ... rebuilt from nothing instead
+        self.serial, self.names, self.foreign = self.serial[:0], self.names[:0], self.foreign[:0]
+        return update(self, ids, lifecycle)
+
+    monkeypatch.setattr(gcs.monitor._IdColumns, "update", fresh)
+    rebuilt = _replay(path, TIGHT_TOML, True, tmp_path / "b.tlog")
+    assert rebuilt == kept
+    assert calls["kept"] > 10
+    assert '"track_lost"' in kept[0]  # tracks come and go: the rows do not only grow
