@@ -120,6 +120,24 @@ def _course_table() -> tuple[np.ndarray, np.ndarray]:
     return np.array([math.cos(r) for r in rad]), np.array([math.sin(r) for r in rad])
 
 
+_SOURCES = np.array([Source.GLOBAL_POSITION, Source.ADSB], dtype=object)  # by "is ADSB_VEHICLE"
+_KINDS = np.array([AltitudeKind.MSL, AltitudeKind.PRESSURE], dtype=object)  # by "is a pressure altitude"
+
+
+def _names(codes: np.ndarray, cache: dict[int, str], name: Callable[[int], str]) -> np.ndarray:
+    """The track ids of ``codes`` (system ids or ICAO addresses), each distinct one named once."""
+    distinct, where = np.unique(codes, return_inverse=True)
+    out = np.empty(len(distinct), dtype=object)
+    for u, code in enumerate(distinct.tolist()):
+        tid = cache.get(code)
+        if tid is None:
+            if len(cache) > _MAX_CACHED:  # a log of endless distinct garbage must not grow it for ever
+                cache.clear()
+            tid = cache[code] = name(code)
+        out[u] = tid
+    return out[where]
+
+
 def _unknown_msgid(msg: Any) -> tuple[int, int]:
     """(msgid, sysid) of a MAVLink_unknown, read from its raw packet (v1 or v2)."""
     buf = msg.get_msgbuf()
@@ -199,12 +217,13 @@ class Translator:
     HOT_IDS: frozenset[int] = frozenset({_GPI, _ADSB})
 
     def translate_block(self, block: RecordBlock) -> tuple[PositionBatch, np.ndarray]:
-        """The position reports of a block of GLOBAL_POSITION_INT / ADSB_VEHICLE records, as columns.
+        """The position reports of a block's GLOBAL_POSITION_INT / ADSB_VEHICLE records, as columns.
 
         Returns the batch of the rows that translate cleanly (the same values :meth:`translate`
         gives, and the same silent ``adsb_field_not_valid`` counts) and, ascending, the block rows
-        that do not (bad input: each must go through :meth:`translate` itself, in its place, which
-        counts and names its problem).  The batch's rows are the block's other rows, in order.
+        that do not: other messages, and bad input.  Each of those must go through
+        :meth:`translate` itself, in its place (which counts and names a problem).  The batch's
+        rows are the block's other rows, in order.
         """
         n = len(block)
         t_s = block.time_us / 1e6
@@ -214,27 +233,23 @@ class Translator:
         vn, ve, vu = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
         bad = np.zeros(n, dtype=bool)
         not_valid = np.zeros(n, dtype=np.int64)  # fields with a value not flagged valid (ADS-B; silent)
-        ids: list[str] = [""] * n
-        sources: list[Source] = [Source.GLOBAL_POSITION] * n
-        kinds: list[AltitudeKind] = [AltitudeKind.MSL] * n
-        callsigns: list[str | None] = [None] * n
-        gpi = np.flatnonzero(block.msgid == _GPI)
+        ids = np.empty(n, dtype=object)
+        is_adsb = block.msgid == _ADSB
+        is_gpi = block.msgid == _GPI
+        bad |= ~(is_adsb | is_gpi)  # another message: translate takes it
+        pressure = np.zeros(n, dtype=bool)
+        callsigns = np.full(n, None, dtype=object)
+        gpi = np.flatnonzero(is_gpi)
         if len(gpi):
             m = block.payload[gpi, :wire_dtype(_GPI).itemsize].copy().view(wire_dtype(_GPI))[:, 0]
             lat_e7[gpi], lon_e7[gpi] = m["lat"], m["lon"]
             alt[gpi] = m["alt"] * _MM
             vn[gpi], ve[gpi] = m["vx"] * _CM, m["vy"] * _CM
             vu[gpi] = -(m["vz"].astype(np.float64)) * _CM  # NED: vz is positive down
-            vid = self._vehicle_ids
-            for k, sysid in zip(gpi.tolist(), block.sysid[gpi].tolist(), strict=True):
-                tid = vid.get(sysid)
-                if tid is None:
-                    tid = vid[sysid] = vehicle_track_id(sysid)
-                ids[k] = tid
-        adsb = np.flatnonzero(block.msgid == _ADSB)
+            ids[gpi] = _names(block.sysid[gpi], self._vehicle_ids, vehicle_track_id)
+        adsb = np.flatnonzero(is_adsb)
         if len(adsb):
-            self._adsb_block(block, adsb, lat_e7, lon_e7, alt, vn, ve, vu, bad, ids, sources, kinds, callsigns,
-                             not_valid)
+            self._adsb_block(block, adsb, lat_e7, lon_e7, alt, vn, ve, vu, bad, ids, pressure, callsigns, not_valid)
         lat, lon = lat_e7 * _DEG_E7, lon_e7 * _DEG_E7
         cfg = self._cfg
         with np.errstate(invalid="ignore"):
@@ -247,18 +262,14 @@ class Translator:
         nv = int(not_valid[keep].sum())
         if nv:  # as translate counts them, for the rows it takes (a rejected report counts none)
             self._counters.count("adsb_field_not_valid", nv)
-        if len(keep) < n:
-            kl = keep.tolist()
-            ids, sources, kinds = [ids[k] for k in kl], [sources[k] for k in kl], [kinds[k] for k in kl]
-            callsigns = [callsigns[k] for k in kl]
-        batch = PositionBatch(ids, t_s[keep], lat[keep], lon[keep], alt[keep], vn[keep], ve[keep], vu[keep], sources,
-                              kinds, callsigns)
+        batch = PositionBatch(ids[keep].tolist(), t_s[keep], lat[keep], lon[keep], alt[keep], vn[keep], ve[keep],
+                              vu[keep], _SOURCES[is_adsb[keep].view(np.int8)].tolist(),
+                              _KINDS[pressure[keep].view(np.int8)].tolist(), callsigns[keep].tolist())
         return batch, np.flatnonzero(bad)
 
     def _adsb_block(self, block: RecordBlock, rows: np.ndarray, lat_e7: np.ndarray, lon_e7: np.ndarray,
                     alt: np.ndarray, vn: np.ndarray, ve: np.ndarray, vu: np.ndarray, bad: np.ndarray,
-                    ids: list[str], sources: list[Source], kinds: list[AltitudeKind],
-                    callsigns: list[str | None], not_valid_out: np.ndarray) -> None:
+                    ids: np.ndarray, pressure: np.ndarray, callsigns: np.ndarray, not_valid_out: np.ndarray) -> None:
         """ADSB_VEHICLE rows of ``block`` into the columns (see :meth:`_adsb`, whose rules these are)."""
         dt = wire_dtype(_ADSB)
         m = block.payload[rows, :dt.itemsize].copy().view(dt)[:, 0]
@@ -269,6 +280,7 @@ class Translator:
         alt_type = m["altitude_type"].astype(np.int64)
         qnh, geo = mavlink.ADSB_ALTITUDE_TYPE_PRESSURE_QNH, mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC
         wrong |= has_alt & (alt_type != qnh) & (alt_type != geo)
+        pressure[rows] = has_alt & (alt_type == qnh)
         altitude = m["altitude"]
         alt[rows] = np.where(has_alt, altitude * _MM, np.nan)
         not_valid = (~has_alt & (altitude != 0)).astype(np.int64)
@@ -287,28 +299,24 @@ class Translator:
         vu[rows] = np.where(vert, ver * _CM, np.nan)
         not_valid += ~vert & (ver != 0)
         bad[rows] = wrong
-        aid, text_of = self._adsb_ids, self._callsign_text
-        geo_kind = _ALT_KINDS
-        for k, ic, fl, at, raw, nv in zip(rows.tolist(), icao.tolist(), flags.tolist(), alt_type.tolist(),
-                                          m["callsign"].tolist(), not_valid.tolist(), strict=True):
-            tid = aid.get(ic)
-            if tid is None:
-                tid = aid[ic] = adsb_track_id(ic)
-            ids[k] = tid
-            sources[k] = Source.ADSB
-            if fl & _F_ALT:
-                kinds[k] = geo_kind.get(at, AltitudeKind.MSL)
+        ids[rows] = _names(icao, self._adsb_ids, adsb_track_id)
+        # callsigns: each distinct raw value decoded once (see _adsb), then spread by index
+        raws, where = np.unique(m["callsign"], return_inverse=True)
+        text_of = self._callsign_text
+        texts = np.empty(len(raws), dtype=object)
+        for u, raw in enumerate(raws.tolist()):
             text = text_of.get(raw)
             if text is None:
+                if len(text_of) > _MAX_CACHED:  # a log of endless distinct garbage must not grow it for ever
+                    text_of.clear()
                 text = text_of[raw] = raw.split(b"\x00", 1)[0].decode("ascii", errors="replace").strip("\x00 ")
-            if fl & _F_CALLSIGN:
-                callsigns[k] = text or None
-            elif text:
-                nv += 1
-            not_valid_out[k] = nv
-        for cache in (aid, text_of):
-            if len(cache) > _MAX_CACHED:  # a log of endless distinct garbage must not grow them for ever
-                cache.clear()
+            texts[u] = text
+        filled = (texts != "")[where]
+        flagged = flags & _F_CALLSIGN != 0
+        not_valid += ~flagged & filled
+        shown = flagged & filled
+        callsigns[rows[shown]] = texts[where[shown]]
+        not_valid_out[rows] = not_valid
 
     # -- GLOBAL_POSITION_INT ----------------------------------------------------------------
 

@@ -204,11 +204,12 @@ class Pipeline:
         return not self._drains and self._shared_input is None
 
     def step_block(self, block: RecordBlock, decoder: PacketDecoder) -> None:
-        """:meth:`step` of every record of ``block`` (hot records on the reader's fast path, none of
+        """:meth:`step` of every record of ``block`` (records on the reader's fast path, none of
         gcs's own: times never go back), in bulk: the block is cut at the cycles due among its
-        records, and each piece is recorded, translated and ingested as columns.  The same
-        cycles, reports and counters as one :meth:`step` per record; ``decoder`` decodes the rows
-        that are bad input, which :meth:`Translator.translate` judges one by one, in their place."""
+        records, and each piece is recorded, translated and ingested, its position reports as
+        columns.  The same cycles, reports and counters as one :meth:`step` per record;
+        ``decoder`` decodes the other rows (other messages, bad input), which
+        :meth:`Translator.translate` takes one by one, in their place."""
         t = block.time_us / 1e6
         n, i = len(block), 0
         while i < n:
@@ -237,9 +238,10 @@ class Pipeline:
                 self.monitor.ingest_batch(batch.rows(start, upto))
                 start = upto
             rec = block.record(k, decoder)
-            report = self.translator.translate(rec.msg, rec.time_s)
-            if report is not None:
-                self.monitor.ingest(report)
+            if rec.msg is not None:
+                report = self.translator.translate(rec.msg, rec.time_s)
+                if report is not None:
+                    self.monitor.ingest(report)
         if start < len(batch):
             self.monitor.ingest_batch(batch.rows(start, len(batch)))
 

@@ -292,6 +292,7 @@ class RecordBlock:
     segment: int
     end: int  # reader's: the buffer position after the block
     lo_us: int  # reader's: the latest time after the block
+    want: frozenset[int] | None = None  # the reader's want_ids: the rows :meth:`record` decodes
 
     def __len__(self) -> int:
         return int(self.time_us.shape[0])
@@ -301,10 +302,12 @@ class RecordBlock:
         return self.raw[s:s + int(self.length[k])]
 
     def record(self, k: int, decoder: PacketDecoder | None = None) -> TlogRecord:
-        """Row k as the per-record reader yields it (decoded by ``decoder``, if given)."""
+        """Row k as the per-record reader yields it (decoded by ``decoder``, if given, when the reader
+        wants its id)."""
         packet = self.packet(k)
         msgid = int(self.msgid[k])
-        msg = None if decoder is None else decoder.decode(packet, msgid)
+        want = self.want
+        msg = None if decoder is None or (want is not None and msgid not in want) else decoder.decode(packet, msgid)
         return TlogRecord(int(self.time_us[k]) / 1e6, msgid, int(self.sysid[k]), int(self.compid[k]), packet, msg,
                           self.segment)
 
@@ -316,24 +319,29 @@ class RecordBlock:
         b1 = int(self.start[k1 - 1] + self.length[k1 - 1]) if k1 > k0 else b0
         return RecordBlock(self.raw[b0:b1], self.time_us[k0:k1], self.msgid[k0:k1], self.sysid[k0:k1],
                            self.compid[k0:k1], self.start[k0:k1] - b0, self.length[k0:k1], self.payload[k0:k1],
-                           self.segment, self.end, self.lo_us)
+                           self.segment, self.end, self.lo_us, self.want)
 
 
 class _HotIds:
-    """What :func:`adapters.tlog_kernel.scan` needs: the hot ids' CRC_EXTRA and payload sizes."""
+    """What :func:`adapters.tlog_kernel.scan` needs: every known id's CRC_EXTRA, and the payload
+    sizes of the hot ones (the others' payloads are not copied: they are decoded one by one)."""
 
-    def __init__(self, hot_ids: Collection[int], exclude: tuple[int, int]) -> None:
+    def __init__(self, hot_ids: Collection[int], exclude: tuple[int, int], want: frozenset[int] | None) -> None:
         from adapters import tlog_kernel  # numba: loaded only by a reader that walks blocks
 
         self.ids = frozenset(hot_ids)
-        top = max(self.ids, default=0) + 1
+        self.known = frozenset(mavlink.mavlink_map)
+        self.want = want
+        top = max(self.known) + 1
         self.extra = np.full(top, -1, dtype=np.int64)
         self.size = np.zeros(top, dtype=np.int64)
+        for msgid, t in mavlink.mavlink_map.items():
+            self.extra[msgid] = t.crc_extra
         for msgid in self.ids:
             t = mavlink.mavlink_map[msgid]
             if t.unpacker.size > tlog_kernel.PAYLOAD_COLUMNS:
                 raise ValueError(f"message id {msgid}: a payload of {t.unpacker.size} bytes is too long for a block")
-            self.extra[msgid], self.size[msgid] = t.crc_extra, t.unpacker.size
+            self.size[msgid] = t.unpacker.size
         self.crc = _crc_table()
         self.exclude = exclude
         self._scan = tlog_kernel.scan
@@ -348,7 +356,7 @@ class _HotIds:
             return None
         start = cols[0] - pos + 8
         return RecordBlock(buf[pos:nxt], cols[1], cols[2], cols[3], cols[4], start, cols[5] + 12, payload, segment,
-                           nxt, int(lo))
+                           nxt, int(lo), self.want)
 
 
 def _crc_table() -> np.ndarray:
@@ -493,14 +501,15 @@ class TlogReader:
         return self._walk(None)  # type: ignore[return-value]
 
     def blocks(self, hot_ids: Collection[int], exclude: tuple[int, int] = (-1, -1)) -> Iterator[TlogRecord | RecordBlock]:
-        """The records as :meth:`__iter__` gives them, except that runs of records of the ``hot_ids``
-        on the fast path (see :mod:`adapters.tlog_kernel`; not from the ``exclude`` (system,
-        component)) come framed and CRC-checked at once, as :class:`RecordBlock`\\ s, undecoded.
-        Every other record, and every problem, goes the per-record way, so the records, their
-        order and the counters are those of :meth:`__iter__`."""
+        """The records as :meth:`__iter__` gives them, except that runs of records on the fast path
+        (see :mod:`adapters.tlog_kernel`: unsigned MAVLink 2 of a known id, not from the ``exclude``
+        (system, component)) come framed and CRC-checked at once, as :class:`RecordBlock`\\ s,
+        undecoded; the payloads of the ``hot_ids`` come with them, zero-padded.  Every other record,
+        and every problem, goes the per-record way, so the records, their order and the counters
+        are those of :meth:`__iter__`."""
         if self._fh is None:
             raise RuntimeError("TlogReader iterated before start()")
-        return self._walk(_HotIds(hot_ids, exclude))
+        return self._walk(_HotIds(hot_ids, exclude, self._want))
 
     def _walk(self, hot: _HotIds | None) -> Iterator[TlogRecord | RecordBlock]:
         want = self._want
@@ -528,7 +537,7 @@ class TlogReader:
                 # A run of hot records on the fast path, framed in compiled code (a cheap look at the first one's
                 # id first: a log of other messages pays a few comparisons a record for this).
                 if (hot is not None and arr is not None and lo_us >= 0 and end - pos >= 18 and buf[pos + 8] == _V2
-                        and buf[pos + 15] | buf[pos + 16] << 8 | buf[pos + 17] << 16 in hot.ids):
+                        and buf[pos + 15] | buf[pos + 16] << 8 | buf[pos + 17] << 16 in hot.known):
                     block = hot.scan(arr, buf, pos, stop_at, end, lo_us, prev_us, segment)
                     if block is not None:
                         pos = block.end

@@ -233,10 +233,10 @@ def test_translate_block_gives_what_translate_gives_row_by_row(tmp_path: Path) -
             for k in range(len(x)):
                 rec = x.record(k, decoder)
                 want = per_row.translate(rec.msg, rec.time_s)
-                if k in slow_set:
-                    assert want is None  # bad input: translate counts its problem, in its place
+                if k in slow_set:  # another message, or bad input: translate takes it (and counts a problem)
+                    assert want is None or rec.msgid not in HOT
                     block_tr.translate(rec.msg, rec.time_s)
-                    bad_rows += 1
+                    bad_rows += rec.msgid in HOT
                 else:
                     assert isinstance(want, PositionReport)
                     assert batch.report(b) == want
