@@ -124,18 +124,29 @@ _SOURCES = np.array([Source.GLOBAL_POSITION, Source.ADSB], dtype=object)  # by "
 _KINDS = np.array([AltitudeKind.MSL, AltitudeKind.PRESSURE], dtype=object)  # by "is a pressure altitude"
 
 
-def _names(codes: np.ndarray, cache: dict[int, str], name: Callable[[int], str]) -> np.ndarray:
-    """The track ids of ``codes`` (system ids or ICAO addresses), each distinct one named once."""
-    distinct, where = np.unique(codes, return_inverse=True)
+def _mapped(values: np.ndarray, cache: dict[Any, Any], fn: Callable[[Any], Any]) -> tuple[np.ndarray, np.ndarray]:
+    """``fn`` of each distinct value of ``values`` (through ``cache``), and where each value's is."""
+    distinct, where = np.unique(values, return_inverse=True)
     out = np.empty(len(distinct), dtype=object)
-    for u, code in enumerate(distinct.tolist()):
-        tid = cache.get(code)
-        if tid is None:
+    for u, value in enumerate(distinct.tolist()):
+        got = cache.get(value)
+        if got is None:
             if len(cache) > _MAX_CACHED:  # a log of endless distinct garbage must not grow it for ever
                 cache.clear()
-            tid = cache[code] = name(code)
-        out[u] = tid
-    return out[where]
+            got = cache[value] = fn(value)
+        out[u] = got
+    return out, where
+
+
+def _names(codes: np.ndarray, cache: dict[Any, Any], name: Callable[[int], str]) -> np.ndarray:
+    """The track ids of ``codes`` (system ids or ICAO addresses), each distinct one named once."""
+    names, where = _mapped(codes, cache, name)
+    return names[where]
+
+
+def _callsign_text(raw: bytes) -> str:
+    """ADSB_VEHICLE's callsign field as :meth:`Translator._adsb` reads it (pymavlink cuts it at a NUL)."""
+    return raw.split(b"\x00", 1)[0].decode("ascii", errors="replace").strip("\x00 ")
 
 
 def _unknown_msgid(msg: Any) -> tuple[int, int]:
@@ -174,7 +185,7 @@ class Translator:
         # the array decode's caches: track ids by system and ICAO address, callsign texts by raw bytes
         self._vehicle_ids: dict[int, str] = {}
         self._adsb_ids: dict[int, str] = {}
-        self._callsign_text: dict[bytes, str] = {}
+        self._callsign_texts: dict[bytes, str] = {}
         self._handlers: dict[int, Callable[[Any, float], Report | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
@@ -301,16 +312,7 @@ class Translator:
         bad[rows] = wrong
         ids[rows] = _names(icao, self._adsb_ids, adsb_track_id)
         # callsigns: each distinct raw value decoded once (see _adsb), then spread by index
-        raws, where = np.unique(m["callsign"], return_inverse=True)
-        text_of = self._callsign_text
-        texts = np.empty(len(raws), dtype=object)
-        for u, raw in enumerate(raws.tolist()):
-            text = text_of.get(raw)
-            if text is None:
-                if len(text_of) > _MAX_CACHED:  # a log of endless distinct garbage must not grow it for ever
-                    text_of.clear()
-                text = text_of[raw] = raw.split(b"\x00", 1)[0].decode("ascii", errors="replace").strip("\x00 ")
-            texts[u] = text
+        texts, where = _mapped(m["callsign"], self._callsign_texts, _callsign_text)
         filled = (texts != "")[where]
         flagged = flags & _F_CALLSIGN != 0
         not_valid += ~flagged & filled
