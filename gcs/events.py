@@ -222,3 +222,4 @@ def json_line(event: Any) -> str:
     line's separators, built directly for the events that come by the thousand."""
     fast = _FAST_JSON.get(type(event))
     return fast(event) if fast is not None else json.dumps(event.to_dict(), separators=_SEPARATORS)
+

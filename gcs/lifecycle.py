@@ -180,6 +180,13 @@ class ConflictTable(Sequence[ActiveConflict]):
 
 _COLUMNS = tuple(f for f in ConflictTable.__dataclass_fields__ if f != "time_s")
 
+# Building the cycle's events (thousands at airspace scale): the slots of the frozen event set through
+# their descriptors, without the generated __init__'s object.__setattr__ per field, which costs three
+# times as much.  The same objects (tests/test_lifecycle.py checks them equal to the constructors').
+_NEW = object.__new__
+_SET_EVENT = tuple(ConflictEvent.__dict__[name].__set__ for name in ConflictEvent.__slots__)
+_SET_CLEARED = tuple(ConflictCleared.__dict__[name].__set__ for name in ConflictCleared.__slots__)
+
 
 @dataclass(frozen=True, eq=False)
 class LifecycleUpdate:
@@ -264,13 +271,21 @@ class ConflictLifecycle:
         predictions; each pair at most once."""
         old = self.table
         swap = si > sj
-        lo, hi = np.where(swap, sj, si), np.where(swap, si, sj)
-        n_lo, n_hi = np.where(swap, nj, ni), np.where(swap, ni, nj)
+        if swap.any():
+            lo, hi = np.where(swap, sj, si), np.where(swap, si, sj)
+            n_lo, n_hi = np.where(swap, nj, ni), np.where(swap, ni, nj)
+        else:
+            lo, hi, n_lo, n_hi = si, sj, ni, nj
         key = (lo << _SHIFT) | hi
-        order = np.argsort(key, kind="stable")
-        key, n_lo, n_hi = key[order], n_lo[order], n_hi[order]
-        t_in, t_out, t_cpa, d_cpa = (np.asarray(c, dtype=np.float64)[order] for c in (t_in_s, t_out_s, t_cpa_s,
-                                                                                     d_cpa_m))
+        t_in, t_out, t_cpa, d_cpa = (np.asarray(c, dtype=np.float64) for c in (t_in_s, t_out_s, t_cpa_s, d_cpa_m))
+        # Detection gives its pairs sorted by row, and serials mostly grow with the rows: often sorted already.
+        if len(key) > 1 and not bool(np.all(key[1:] > key[:-1])):
+            order = np.argsort(key, kind="stable")
+            key, n_lo, n_hi = key[order], n_lo[order], n_hi[order]
+            t_in, t_out, t_cpa, d_cpa = t_in[order], t_out[order], t_cpa[order], d_cpa[order]
+        else:  # the table's own copies: the caller's arrays are not frozen under it
+            key, n_lo, n_hi = key.copy(), n_lo.copy(), n_hi.copy()
+            t_in, t_out, t_cpa, d_cpa = t_in.copy(), t_out.copy(), t_cpa.copy(), d_cpa.copy()
         # the join: where each detected pair was in the last table
         at = np.searchsorted(old.key, key)
         at_c = np.minimum(at, max(len(old) - 1, 0))
@@ -309,18 +324,35 @@ class ConflictLifecycle:
         lost = set(lost_tracks)
         clears: list[ConflictCleared] = []
         gone = np.flatnonzero(~kept)
+        new = _NEW
+        c_time, c_a, c_b, c_reason = _SET_CLEARED
         for a, b in zip(old.lo[gone].tolist(), old.hi[gone].tolist(), strict=True):
             a, b = (a, b) if a < b else (b, a)
-            clears.append(ConflictCleared(time_s, a, b, "track_lost" if (a in lost or b in lost) else "resolved"))
+            ev = new(ConflictCleared)  # ConflictCleared(time_s, a, b, reason), slot by slot (see _SET_EVENT)
+            c_time(ev, time_s)
+            c_a(ev, a)
+            c_b(ev, b)
+            c_reason(ev, "track_lost" if (a in lost or b in lost) else "resolved")
+            clears.append(ev)
         clears.sort(key=_pair_of)
         rows = np.flatnonzero(report)
         news: list[ConflictEvent] = []
+        e_time, e_a, e_b, e_in, e_out, e_cpa, e_d, e_conf = _SET_EVENT
         for a, b, ti, to, tc, dc, conf in zip(n_lo[rows].tolist(), n_hi[rows].tolist(), t_in[rows].tolist(),
                                               t_out[rows].tolist(), t_cpa[rows].tolist(), d_cpa[rows].tolist(),
                                               confirmed[rows].tolist(), strict=True):
             if b < a:
                 a, b = b, a
-            news.append(ConflictEvent(time_s, a, b, ti, to, tc, dc, conf))
+            ev = new(ConflictEvent)  # ConflictEvent(time_s, a, b, ti, to, tc, dc, conf), slot by slot
+            e_time(ev, time_s)
+            e_a(ev, a)
+            e_b(ev, b)
+            e_in(ev, ti)
+            e_out(ev, to)
+            e_cpa(ev, tc)
+            e_d(ev, dc)
+            e_conf(ev, conf)
+            news.append(ev)
         news.sort(key=_pair_of)
         return LifecycleUpdate((*clears, *news), table, np.flatnonzero(newly | new_now))
 

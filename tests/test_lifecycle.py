@@ -227,3 +227,19 @@ def test_component_roots_agree_with_a_plain_union_find() -> None:
         a = np.array([e[0] for e in edges], dtype=np.int64)
         b = np.array([e[1] for e in edges], dtype=np.int64)
         assert component_roots(n, a, b).tolist() == [find(x) for x in range(n)]
+
+
+def test_events_built_slot_by_slot_are_the_constructors() -> None:
+    """The lifecycle builds its events through the slots (gcs.lifecycle._SET_EVENT): field order and equality."""
+    import dataclasses
+
+    lc = ConflictLifecycle(1, 5.0, 50.0)
+    up = lc.update(10.0, {("a", "b"): pred(20.0, 30.0, 40.0)})
+    gone = lc.update(11.0, {}, lost_tracks=["b"])
+    for ev in (*up.events, *gone.events):
+        cls = type(ev)
+        assert cls.__slots__ == tuple(f.name for f in dataclasses.fields(cls))
+        rebuilt = cls(*(getattr(ev, f.name) for f in dataclasses.fields(cls)))
+        assert rebuilt == ev and hash(rebuilt) == hash(ev) and repr(rebuilt) == repr(ev)
+    assert up.events == (ConflictEvent(10.0, "a", "b", 20.0, 40.0, 30.0, 30.0, True),)
+    assert gone.events == (ConflictCleared(11.0, "a", "b", "track_lost"),)
