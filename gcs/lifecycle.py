@@ -343,16 +343,16 @@ class ConflictLifecycle:
                                               confirmed[rows].tolist(), strict=True):
             if b < a:
                 a, b = b, a
-            ev = new(ConflictEvent)  # ConflictEvent(time_s, a, b, ti, to, tc, dc, conf), slot by slot
-            e_time(ev, time_s)
-            e_a(ev, a)
-            e_b(ev, b)
-            e_in(ev, ti)
-            e_out(ev, to)
-            e_cpa(ev, tc)
-            e_d(ev, dc)
-            e_conf(ev, conf)
-            news.append(ev)
+            ce = new(ConflictEvent)  # ConflictEvent(time_s, a, b, ti, to, tc, dc, conf), slot by slot
+            e_time(ce, time_s)
+            e_a(ce, a)
+            e_b(ce, b)
+            e_in(ce, ti)
+            e_out(ce, to)
+            e_cpa(ce, tc)
+            e_d(ce, dc)
+            e_conf(ce, conf)
+            news.append(ce)
         news.sort(key=_pair_of)
         return LifecycleUpdate((*clears, *news), table, np.flatnonzero(newly | new_now))
 
