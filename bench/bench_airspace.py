@@ -1,6 +1,7 @@
 """Airspace scale (issue 11): busy traffic replayed whole, and detection of 100,000 sparse tracks, before and after.
 
-    python bench/bench_airspace.py [--tracks 5000,10000,30000] [--duration-s 30] [--before REV] [--write]
+    python bench/bench_airspace.py [--tracks 5000,10000,30000] [--duration-s 30] [--before REV]
+                                   [--sparse N] [--throughput N] [--section TITLE] [--write]
 
 Busy traffic is ``sitl_fixtures.airspace`` (straight-line ADS-B tracks over a 40 km square, 500 m /
 120 s zone, one report a second per track).  Each log is recorded once, then replayed as
@@ -13,8 +14,14 @@ lifecycle and the per-conflict work), its peak RSS, and the events written.  A s
 
 The 100,000-track case is :func:`gcs.detection.detect` alone on uniform traffic over a 100 km
 square (0-30 m/s, altitude 0-1500 m, +-5 m/s vertically) with a 500 m / 100 m / 120 s zone:
-median of 3 calls after a warm-up, CPU time.
-``--write`` replaces the ``## Airspace scale`` section of docs/benchmarks.md.
+median of 3 calls after a warm-up, CPU time (``--sparse 0``: not run).
+
+Throughput (``--throughput N``, 0: not run): a log of N sparse tracks (busy traffic over a 100 km
+square, 300 s) replayed whole by each code version, and this checkout's per-record path
+(``array_decode=False``); then the decode stage alone: the reader's blocks, framed and CRC-checked in
+compiled code, decoded as structured arrays into position columns (``Translator.translate_block``,
+the other rows translated one by one), against the code before's reader + per-message translate.
+``--write`` replaces the ``--section`` (default ``## Airspace scale``) of docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -122,6 +129,59 @@ class _Counting:
         self.out.flush()
 
 
+def measure_throughput(tlog: str, toml: str) -> dict[str, Any]:
+    """In this process: whole replays (array decode on and, where it exists, off) and the decode stage alone."""
+    import inspect
+
+    from adapters.decode import Translator
+    from adapters.output import JsonLinesSink
+    from adapters.runner import replay
+    from adapters.tlog import TlogReader
+    from gcs.config import load_config
+    from gcs.counters import Counters
+
+    _warm()
+    cfg = load_config(Path(toml).read_text())
+    out: dict[str, Any] = {}
+    modes = [("replay", {})]
+    if "array_decode" in inspect.signature(replay).parameters:
+        modes.append(("replay_per_record", {"array_decode": False}))
+    for name, kw in modes:
+        with open(os.devnull, "w") as sink:
+            c0 = time.process_time()
+            summary = replay(Path(tlog), cfg, Counters(), [JsonLinesSink(sink)], **kw)  # type: ignore[arg-type]
+            out[name] = summary["records"] / (time.process_time() - c0)
+            out["records"] = summary["records"]
+    tr = Translator(cfg.input, Counters())
+    n = 0
+    c0 = time.process_time()
+    with TlogReader(tlog, Counters(), want_ids=Translator.WANTED_IDS) as reader:
+        if hasattr(reader, "blocks"):
+            from adapters.tlog import PacketDecoder, RecordBlock  # type: ignore[attr-defined]
+
+            decoder = PacketDecoder()
+            for x in reader.blocks(Translator.HOT_IDS, (255, 190)):
+                if isinstance(x, RecordBlock):
+                    _, slow = tr.translate_block(x)
+                    for k in slow.tolist():
+                        rec = x.record(k, decoder)
+                        if rec.msg is not None:
+                            tr.translate(rec.msg, rec.time_s)
+                    n += len(x)
+                else:
+                    if x.msg is not None:
+                        tr.translate(x.msg, x.time_s)
+                    n += 1
+        else:
+            for rec in reader:
+                if rec.msg is not None:
+                    tr.translate(rec.msg, rec.time_s)
+                n += 1
+    out["decode"] = n / (time.process_time() - c0)
+    out["rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return out
+
+
 def measure_detect(n: int) -> dict[str, Any]:
     import numpy as np
 
@@ -159,9 +219,12 @@ def main() -> None:
     ap.add_argument("--tracks", default="5000,10000,30000")
     ap.add_argument("--duration-s", type=float, default=30.0)
     ap.add_argument("--sparse", type=int, default=100_000)
+    ap.add_argument("--throughput", type=int, default=1000)
     ap.add_argument("--before", default=BEFORE)
+    ap.add_argument("--section", default=SECTION)
     ap.add_argument("--write", action="store_true")
     ap.add_argument("--measure-replay", nargs=2, metavar=("TLOG", "TOML"), help=argparse.SUPPRESS)
+    ap.add_argument("--measure-throughput", nargs=2, metavar=("TLOG", "TOML"), help=argparse.SUPPRESS)
     ap.add_argument("--measure-detect", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.measure_replay:
@@ -170,12 +233,15 @@ def main() -> None:
     if args.measure_detect:
         print(json.dumps(measure_detect(args.measure_detect)))
         return
+    if args.measure_throughput:
+        print(json.dumps(measure_throughput(*args.measure_throughput)))
+        return
     sys.path.insert(0, str(ROOT))
     from sitl_fixtures.airspace import busy_airspace, config_toml
     from sitl_fixtures.record import record_tlog
 
     before_load = load()
-    rows, det_rows = [], []
+    rows, det_rows, tp_rows = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         old = work / "before"
@@ -185,7 +251,7 @@ def main() -> None:
             text = config_toml()
             assert "[input]" not in text
             toml.write_text(text + "\n[input]\nmax_tracks = 100000  # the default holds 10,000\n")
-            for n in (int(x) for x in args.tracks.split(",")):
+            for n in [int(x) for x in args.tracks.split(",") if x]:
                 tlog = work / f"busy{n}.tlog"
                 record_tlog(busy_airspace(n, seed=1, duration_s=args.duration_s), tlog)
                 res = {name: _run(code, "--measure-replay", str(tlog), str(toml))
@@ -200,18 +266,27 @@ def main() -> None:
                                 f"{rest / max(r['detect_s'], 1e-9):.2f} | {r['records'] / r['cpu_s'] / 1e3:.0f} | "
                                 f"{r['rss_mib']:.0f} |")
                     print(rows[-1], flush=True)
-            for name, code in (("before", old), ("after", ROOT)):
+            for name, code in (("before", old), ("after", ROOT)) if args.sparse else ():
                 r = _run(code, "--measure-detect", str(args.sparse))
                 det_rows.append(f"| {args.sparse:,} | {name} | {r['candidates']:,} | {r['conflicts']:,} | "
                                 f"{r['cpu_s']:.3f} | {r['rss_mib']:.0f} |")
                 print(det_rows[-1], flush=True)
+            if args.throughput:
+                tlog = work / "sparse.tlog"
+                record_tlog(busy_airspace(args.throughput, seed=2, side_m=100_000.0, duration_s=300.0), tlog)
+                for name, code in (("before", old), ("after", ROOT)):
+                    r = _run(code, "--measure-throughput", str(tlog), str(toml))
+                    per = f"{r['replay_per_record'] / 1e3:,.0f}k" if "replay_per_record" in r else "-"
+                    tp_rows.append(f"| {args.throughput:,} | {name} | {r['records']:,} | {r['replay'] / 1e3:,.0f}k | "
+                                   f"{per} | {r['decode'] / 1e3:,.0f}k |")
+                    print(tp_rows[-1], flush=True)
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=ROOT, check=False)
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
     dirty = subprocess.run(["git", "status", "--porcelain", "gcs", "adapters"], cwd=ROOT, capture_output=True,
                            text=True).stdout.strip()
     text = "\n".join([
-        SECTION, "",
+        args.section, "",
         f"`python bench/bench_airspace.py --tracks {args.tracks} --duration-s {args.duration_s:g} --before "
         f"{args.before}`, {datetime.date.today().isoformat()}, {machine('numpy', 'pymavlink')}. *before* is commit "
         f"{args.before}, *after* {rev.strip()}{' with uncommitted changes' if dirty else ''}, each in its own process "
@@ -225,11 +300,18 @@ def main() -> None:
         "| tracks | code | conflicts held (last 10 cycles) | records | events | CPU s | CPU per s of log | "
         "detection per s | rest of the cycle per s | rest / detection | k records/s (CPU) | peak RSS MiB |",
         "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, "",
-        f"Detection alone, {args.sparse:,} tracks uniform over a 100 km square (0-30 m/s, altitude 0-1500 m, "
-        "+-5 m/s vertically), 500 m / 100 m / 120 s zone, median of 3 calls (CPU):", "",
-        "| tracks | code | candidates | conflicts | `detect` CPU s | peak RSS MiB |",
-        "| ---: | --- | ---: | ---: | ---: | ---: |", *det_rows, ""])
-    emit(SECTION, text, args.write)
+        *([f"Detection alone, {args.sparse:,} tracks uniform over a 100 km square (0-30 m/s, altitude 0-1500 m, "
+           "+-5 m/s vertically), 500 m / 100 m / 120 s zone, median of 3 calls (CPU):", "",
+           "| tracks | code | candidates | conflicts | `detect` CPU s | peak RSS MiB |",
+           "| ---: | --- | ---: | ---: | ---: | ---: |", *det_rows, ""] if det_rows else []),
+        *([f"Throughput: {args.throughput:,} sparse tracks (busy traffic over a 100 km square, seed 2, 300 s of log), "
+           "records per CPU second. *Whole replay* as `gcs replay LOG --json > /dev/null` runs it; *per-record* the "
+           "same with `array_decode=False`; *decode stage* the reader and translation alone (after: blocks framed "
+           "and CRC-checked in compiled code, decoded as structured arrays into position columns, the other rows "
+           "one by one; before: the reader and the per-message translator).", "",
+           "| tracks | code | records | whole replay | per-record path | decode stage |",
+           "| ---: | --- | ---: | ---: | ---: | ---: |", *tp_rows, ""] if tp_rows else [])])
+    emit(args.section, text, args.write)
 
 
 if __name__ == "__main__":
