@@ -1,10 +1,12 @@
-"""The track store: one track per target, snapshotted into the station frame each cycle.
+r"""The track store: one track per target, snapshotted into the station frame each cycle.
 
 Ingest is the hot path (every message of every link, >100k a second in replay), so
 :meth:`TrackStore.ingest` only writes the report's fields into per-track columns: a dict
-maps the track id to its row, the columns are plain Python lists (a list item write
-costs ~13 ns here against ~40 ns for a numpy element; ``list.append`` grows by
-over-allocation, amortised O(1)).  No pyproj per message.  Once a cycle,
+maps the track id to its row, the numeric columns are ``array.array``\ s (an item write costs
+~55 ns here, about a numpy element's, against ~25 ns for a list's; but a numpy array is made of
+one by a copy of its buffer, a few µs for 10,000 tracks where a list takes 0.3 ms, and replay's
+bulk ingest writes into it through a numpy view), the others plain lists; ``append`` grows by
+over-allocation, amortised O(1).  No pyproj per message.  Once a cycle,
 :meth:`TrackStore.snapshot` turns the columns into numpy arrays, converts ALL tracks
 WGS84 -> station ENU in one vectorised pyproj call (:class:`gcs.geodesy.LocalFrame`),
 rotates their velocities into the station axes, and extrapolates each track linearly
@@ -61,6 +63,7 @@ from __future__ import annotations
 
 import logging
 import math
+from array import array
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -252,18 +255,18 @@ class TrackStore:
         # Columns, one row per track (rows are compacted when tracks are dropped).
         self._rows: dict[str, int] = {}
         self._ids: list[str] = []
-        self._t: list[float] = []
-        self._lat: list[float] = []
-        self._lon: list[float] = []
-        self._alt: list[float] = []  # nan: never known
-        self._vn: list[float] = []  # target's own north/east/up axes
-        self._ve: list[float] = []
-        self._vu: list[float] = []
+        self._t = array("d")
+        self._lat = array("d")
+        self._lon = array("d")
+        self._alt = array("d")  # nan: never known
+        self._vn = array("d")  # target's own north/east/up axes
+        self._ve = array("d")
+        self._vu = array("d")
         self._est: list[bool] = []
-        self._n: list[int] = []
+        self._n = array("q")
         self._src: list[Source] = []  # the last accepted report's
         self._kind: list[AltitudeKind] = []
-        self._columns: tuple[list[Any], ...] = (self._ids, self._t, self._lat, self._lon, self._alt, self._vn,
+        self._columns: tuple[Any, ...] = (self._ids, self._t, self._lat, self._lon, self._alt, self._vn,
                                                 self._ve, self._vu, self._est, self._n, self._src, self._kind)
         # Rarely written, keyed by track id.
         self._callsigns: dict[str, str] = {}
@@ -380,9 +383,8 @@ class TrackStore:
         rs, ts = r[order], t[order]
         first = np.ones(len(rs), dtype=bool)
         first[1:] = rs[1:] != rs[:-1]
-        tl = self._t
         prev = np.empty(len(rs))
-        prev[first] = [tl[x] for x in rs[first].tolist()]
+        prev[first] = np.frombuffer(self._t, dtype=np.float64)[rs[first]]
         later = np.flatnonzero(~first)
         prev[later] = ts[later - 1]  # times never go back: the previous row of the track, taken or not, is the latest
         fresh = ts > prev
@@ -397,20 +399,19 @@ class TrackStore:
         last[:-1] = tr[:-1] != tr[1:]
         counts = np.diff(np.append(np.flatnonzero(np.append(True, tr[1:] != tr[:-1])), len(tr)))
         win = taken[last]
-        wr = tr[last].tolist()
-        cols = (self._t, self._lat, self._lon, self._alt, self._vn, self._ve)
-        for col, values in zip(cols, (batch.time_s, batch.lat_deg, batch.lon_deg, batch.alt_m, batch.vel_north_mps,
-                                      batch.vel_east_mps), strict=True):
-            for x, v in zip(wr, values[win].tolist(), strict=True):
-                col[x] = v
+        at = tr[last]
         vu = batch.vel_up_mps[win]
         vu = np.where(np.isnan(vu), 0.0, vu)  # unknown climb: 0 (no count: unknown, not non-finite)
-        est, nn, src, kind = self._est, self._n, self._src, self._kind
+        for col, values in ((self._t, batch.time_s[win]), (self._lat, batch.lat_deg[win]),
+                            (self._lon, batch.lon_deg[win]), (self._alt, batch.alt_m[win]),
+                            (self._vn, batch.vel_north_mps[win]), (self._ve, batch.vel_east_mps[win]),
+                            (self._vu, vu)):
+            np.frombuffer(col, dtype=np.float64)[at] = values  # a view for the write only: the column can grow again
+        np.frombuffer(self._n, dtype=np.int64)[at] += counts
+        est, src, kind = self._est, self._src, self._kind
         sources, kinds = batch.sources, batch.alt_kinds
-        for x, v, c, k in zip(wr, vu.tolist(), counts.tolist(), win.tolist(), strict=True):
-            self._vu[x] = v
+        for x, k in zip(at.tolist(), win.tolist(), strict=True):
             est[x] = False
-            nn[x] += c
             src[x] = sources[k]
             kind[x] = kinds[k]
         cs = batch.callsigns
@@ -648,8 +649,9 @@ class TrackStore:
             self._windows.pop(track_id, None)
             self._targets.pop(track_id, None)
         keep = alive.tolist()
-        for column in self._columns:
-            column[:] = compress(column, keep)  # a list shrinks its buffer below half use
+        for column in self._columns:  # a list or an array shrinks its buffer below half use
+            column[:] = (array(column.typecode, compress(column, keep)) if isinstance(column, array)
+                         else list(compress(column, keep)))
         self._rows = {track_id: row for row, track_id in enumerate(self._ids)}
         if len(dead) > len(self._ids):  # most went (a flood): dicts never shrink on deletion, so rebuild them
             self._callsigns = dict(self._callsigns)
