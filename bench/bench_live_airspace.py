@@ -1,0 +1,184 @@
+"""Live ingest at airspace scale (issue 11): busy traffic streamed over UDP into a live gcs.
+
+    python bench/bench_live_airspace.py [--tracks 10000,30000] [--duration-s 20] [--write]
+
+Busy traffic (``sitl_fixtures.airspace``, one ADS-B report a second per track, the relay's
+HEARTBEAT and GLOBAL_POSITION_INT) is recorded to a tlog, then a sender (a separate process)
+streams its packets over UDP loopback at the log's own pace, re-timed to now, to
+``gcs`` running live (``run_live`` on ``udpin``, in this process: links on their threads,
+the loop on the main one).  Reported: the packets sent and taken by the loop, the share lost
+(the kernel's socket buffer, and the link and loop queues: ``link_queue_full``,
+``pipeline_queue_full``), the cycles run against the seconds streamed, how late each cycle's
+view came after its cycle time (the loop's grace ``LIVE_GRACE_S`` included), and the gcs
+process's CPU per second.  No assertion on timing anywhere: these are figures, for
+docs/benchmarks.md (``--write`` replaces its ``## Live airspace`` section).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import resource
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from benchdoc import emit, load, machine
+
+ROOT = Path(__file__).resolve().parent.parent
+SECTION = "## Live airspace"
+
+
+def send(tlog: str, port: int, start_wall_s: float) -> None:
+    """The sender (run as its own process): every record's packet at its time, re-timed to ``start_wall_s``."""
+    from adapters.tlog import TlogReader
+    from gcs.counters import Counters
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+    dest = ("127.0.0.1", port)
+    sent = 0
+    t0: float | None = None
+    with TlogReader(tlog, Counters(), want_ids=()) as reader:
+        for rec in reader:
+            if t0 is None:
+                t0 = rec.time_s
+            due = start_wall_s + (rec.time_s - t0)
+            delay = due - time.time()
+            if delay > 0.002:
+                time.sleep(delay)
+            while True:
+                try:
+                    sock.sendto(rec.packet, dest)
+                    break
+                except BlockingIOError:  # pragma: no cover - the send buffer is large
+                    time.sleep(0.0005)
+            sent += 1
+    print(sent, flush=True)
+
+
+def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
+    from adapters.runner import run_live
+    from gcs import detect_kernel
+    from gcs.config import load_config
+    from gcs.counters import Counters
+    from gcs.resolver import beam_kernel
+
+    beam_kernel.ready()
+    detect_kernel.ready()
+    cfg = load_config(Path(toml).read_text())
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    lags: list[float] = []
+    conflicts: list[int] = []
+
+    class Lag:
+        def on_cycle(self, view: Any) -> None:
+            if view.events and getattr(view.events[-1], "kind", "") == "summary":
+                return
+            lags.append(time.time() - view.time_s)
+            conflicts.append(len(view.conflicts))
+
+        def start(self) -> None: ...
+
+        def stop(self) -> None: ...
+
+        def __enter__(self) -> Any:
+            return self
+
+        def __exit__(self, *exc: Any) -> None: ...
+
+    counters = Counters()
+    stop = threading.Event()
+    start_wall = time.time() + 1.5
+    env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'bench'}")
+    sender = subprocess.Popen([sys.executable, str(Path(__file__)), "--send", tlog, str(port), repr(start_wall)],
+                              env=env, stdout=subprocess.PIPE, text=True)
+    c0 = time.process_time()
+    timer = threading.Timer(start_wall - time.time() + duration_s + 3.0, stop.set)
+    timer.start()
+    try:
+        summary = run_live([f"udpin:127.0.0.1:{port}"], cfg, counters, [Lag()], stop=stop)  # type: ignore[list-item]
+    finally:
+        timer.cancel()
+        out, _ = sender.communicate(timeout=120)
+    cpu = time.process_time() - c0
+    wall = time.time() - (start_wall - 1.5)
+    sent = int(out.strip().splitlines()[-1])
+    steady = lags[2:] or lags
+    c = counters.as_dict()
+    return {"sent": sent, "taken": summary["records"], "cycles": summary["cycles"], "cpu_s": cpu, "wall_s": wall,
+            "lag_median_s": statistics.median(steady) if steady else float("nan"),
+            "lag_max_s": max(steady) if steady else float("nan"),
+            "conflicts": conflicts[-1] if conflicts else 0,
+            "queue_full": c.get("link_queue_full", 0) + c.get("pipeline_queue_full", 0),
+            "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tracks", default="10000,30000")
+    ap.add_argument("--duration-s", type=float, default=20.0)
+    ap.add_argument("--write", action="store_true")
+    ap.add_argument("--send", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--measure", nargs=3, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.send:
+        send(args.send[0], int(args.send[1]), float(args.send[2]))
+        return
+    import json
+
+    if args.measure:
+        print(json.dumps(measure(args.measure[0], args.measure[1], float(args.measure[2]))))
+        return
+    sys.path.insert(0, str(ROOT))
+    from sitl_fixtures.airspace import busy_airspace, config_toml
+    from sitl_fixtures.record import record_tlog
+
+    before_load = load()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        toml = work / "busy.toml"
+        toml.write_text(config_toml() + "\n[input]\nmax_tracks = 100000\n")
+        for n in [int(x) for x in args.tracks.split(",") if x]:
+            tlog = work / f"busy{n}.tlog"
+            record_tlog(busy_airspace(n, seed=1, duration_s=args.duration_s), tlog)
+            env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'bench'}")
+            res = subprocess.run([sys.executable, str(Path(__file__)), "--measure", str(tlog), str(toml),
+                                  str(args.duration_s)], env=env, capture_output=True, text=True, check=False)
+            if res.returncode != 0:
+                raise SystemExit(res.stderr[-3000:])
+            r = json.loads(res.stdout.strip().splitlines()[-1])
+            lost = r["sent"] - r["taken"]
+            rows.append(f"| {n:,} | {r['sent']:,} | {r['taken']:,} | {lost / max(r['sent'], 1):.1%} | "
+                        f"{r['queue_full']:,} | {r['cycles']} | {r['conflicts']:,} | {r['lag_median_s']:.2f} | "
+                        f"{r['lag_max_s']:.2f} | {r['cpu_s'] / r['wall_s']:.2f} | {r['rss_mib']:.0f} |")
+            print(rows[-1], flush=True)
+    text = "\n".join([
+        SECTION, "",
+        f"`python bench/bench_live_airspace.py --tracks {args.tracks} --duration-s {args.duration_s:g}`, "
+        f"{datetime.date.today().isoformat()}, {machine('numpy', 'pymavlink')}. Load average {before_load} before, "
+        f"{load()} after.", "",
+        f"Busy traffic (seed 1, 40 km square, one ADS-B report a second per track), {args.duration_s:g} s streamed "
+        "over UDP loopback by a separate process at the log's pace into `run_live` on `udpin`. *Lost*: sent but "
+        "never taken by the loop (the kernel's socket buffer, or the link and loop queues); *lag*: wall time "
+        "from a cycle's time to its view reaching a consumer (the loop's grace included), after the first two "
+        "cycles; *CPU/s*: the gcs process's CPU seconds per wall second (its link threads and loop).", "",
+        "| tracks | packets sent | taken | lost | queue full | cycles | conflicts held | lag median s | lag max s | "
+        "CPU/s | peak RSS MiB |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, ""])
+    emit(SECTION, text, args.write)
+
+
+if __name__ == "__main__":
+    main()
