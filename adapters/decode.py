@@ -32,12 +32,12 @@ from __future__ import annotations
 
 import functools
 import math
-import re
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from adapters.framing import format_items
 from adapters.mav import mavlink
 from adapters.modes import mode_name
 from gcs.config import InputConfig
@@ -97,7 +97,7 @@ def wire_dtype(msgid: int) -> np.dtype:
     """The numpy structured dtype of a message's full wire payload (little-endian, wire order), from
     pymavlink's own unpacker format and field names."""
     mtype = mavlink.mavlink_map[msgid]
-    items = re.findall(r"(\d*)([a-zA-Z?])", mtype.unpacker.format[1:])
+    items = format_items(mtype)
     fields: list[Any] = []
     for name, (count, code) in zip(mtype.ordered_fieldnames, items, strict=True):
         n = int(count or 1)

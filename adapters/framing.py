@@ -115,6 +115,15 @@ def _tables() -> _Tables:
     return _Tables(known, extra, v1_len_ok.reshape(-1), crc, crc2, zlo.reshape(-1), zhi.reshape(-1))
 
 
+_FORMAT_ITEM = re.compile(r"(\d*)([a-zA-Z?])")
+
+
+def format_items(mtype: Any) -> list[tuple[str, str]]:
+    """(count, struct code) of each item of a message type's wire format (pymavlink's unpacker, after
+    its byte-order mark): the one place its layout is read, by the decoders of one message and of many."""
+    return _FORMAT_ITEM.findall(mtype.unpacker.format[1:])
+
+
 # --------------------------------------------------------------------------- one packet
 
 def packet_status(buf: bytes | bytearray, pos: int, *, check_crc: bool = True) -> Status:

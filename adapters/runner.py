@@ -394,32 +394,23 @@ def replay(path: str | Path, config: Config, counters: Counters, consumers: Sequ
         for rec in records:
             if stop is not None and stop.is_set():
                 break
-            if isinstance(rec, RecordBlock):
-                if reopen is not None and reopen.is_set():
-                    reopen.clear()
-                    reopen_record(writer)
-                if rec.segment != segment:
-                    _log.info("log %s: its clock starts again at %.6f (segment %d, after %.6f): ending the segment, "
-                              "replaying the next on its own clock", path, rec.time_us[0] / 1e6, rec.segment,
-                              clock.now_s())
-                    pipe.new_segment(clock.now_s())
-                    segment, clock = rec.segment, ManualClock(float("-inf"))
-                clock.set(int(rec.time_us[-1]) / 1e6)
-                pipe.step_block(rec, decoder)
-                if writer is not None:
-                    writer.tick()
-                continue
             if reopen is not None and reopen.is_set():
                 reopen.clear()
                 reopen_record(writer)
                 if sidecar is not None:
                     reopen_record(sidecar)
-            seg = getattr(rec, "segment", 0)
-            if seg != segment:
+            if rec.segment != segment:
+                first_s = int(rec.time_us[0]) / 1e6 if isinstance(rec, RecordBlock) else rec.time_s
                 _log.info("log %s: its clock starts again at %.6f (segment %d, after %.6f): ending the segment, "
-                          "replaying the next on its own clock", path, rec.time_s, seg, clock.now_s())
+                          "replaying the next on its own clock", path, first_s, rec.segment, clock.now_s())
                 pipe.new_segment(clock.now_s())
-                segment, clock, wall0 = seg, ManualClock(float("-inf")), None
+                segment, clock, wall0 = rec.segment, ManualClock(float("-inf")), None
+            if isinstance(rec, RecordBlock):  # never gcs's own packets, never paced: the whole block at once
+                clock.set(int(rec.time_us[-1]) / 1e6)
+                pipe.step_block(rec, decoder)
+                if writer is not None:
+                    writer.tick()
+                continue
             if (rec.sysid, rec.compid) != (GCS_SYSID, GCS_COMPID):
                 clock.set(rec.time_s)  # the log clock never runs backwards; gcs's own packets do not move it
             now = clock.now_s()

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import operator
 import os
-import re
 import stat
 import struct
 from collections.abc import Callable, Collection, Iterator
@@ -69,9 +68,11 @@ from adapters.framing import (
     SHORT,
     UNKNOWN_ID,
     crc_ok,
+    format_items,
     header_candidates,
     packet_status,
 )
+from adapters.framing import _tables as framing_tables
 from adapters.mav import mavlink
 from gcs.counters import Counters
 from gcs.errors import LogFileError
@@ -194,7 +195,6 @@ def _describe(head: bytes) -> str:
     return "unrecognised binary data"
 
 
-_FORMAT_ITEM = re.compile(r"(\d*)([a-zA-Z?])")
 _Plan = tuple[Any, struct.Struct, Callable[[tuple[Any, ...]], tuple[Any, ...]], tuple[int, ...]]
 
 
@@ -219,7 +219,7 @@ class PacketDecoder:
         mtype = mavlink.mavlink_map.get(msgid)
         if mtype is None or sum(mtype.lengths) != len(mtype.lengths):
             return None  # unknown, or numeric arrays: MAVLink.decode
-        items = [kind for count, kind in _FORMAT_ITEM.findall(mtype.unpacker.format[1:])
+        items = [kind for count, kind in format_items(mtype)
                  for _ in range(1 if kind == "s" else int(count or 1))]
         if len(items) != len(mtype.orders):
             return None
@@ -273,11 +273,11 @@ class TlogRecord:
 
 @dataclass(frozen=True, eq=False)
 class RecordBlock:
-    """A run of consecutive records of hot messages, framed and CRC-checked, not yet decoded.
+    """A run of consecutive records on the reader's fast path, framed and CRC-checked, not yet decoded.
 
     Row k: ``time_us[k]`` (UNIX µs, never below the row before: the fast path), ``msgid``,
-    ``sysid``, ``compid``, its packet at ``raw[start[k]:start[k] + length[k]]`` and its
-    payload, zero-padded to the full wire length, in ``payload[k]``.  ``raw`` is the block's
+    ``sysid``, ``compid``, its packet at ``raw[start[k]:start[k] + length[k]]`` and, for a hot
+    message, its payload, zero-padded to the full wire length, in ``payload[k]``.  ``raw`` is the block's
     bytes exactly as in the log (timestamps and packets), for re-recording.
     """
 
@@ -342,7 +342,7 @@ class _HotIds:
             if t.unpacker.size > tlog_kernel.PAYLOAD_COLUMNS:
                 raise ValueError(f"message id {msgid}: a payload of {t.unpacker.size} bytes is too long for a block")
             self.size[msgid] = t.unpacker.size
-        self.crc = _crc_table()
+        self.crc = framing_tables().crc
         self.exclude = exclude
         self._scan = tlog_kernel.scan
         tlog_kernel.ready()
@@ -357,12 +357,6 @@ class _HotIds:
         start = cols[0] - pos + 8
         return RecordBlock(buf[pos:nxt], cols[1], cols[2], cols[3], cols[4], start, cols[5] + 12, payload, segment,
                            nxt, int(lo), self.want)
-
-
-def _crc_table() -> np.ndarray:
-    from adapters.framing import _tables
-
-    return _tables().crc
 
 
 # Building a record on the reader's fast path: the slots set through their descriptors, without the

@@ -1,20 +1,21 @@
 """The compiled walk of the tlog reader's fast path (issue 11): frames a run of records at once.
 
 :meth:`adapters.tlog.TlogReader.blocks` hands the bytes in its buffer to :func:`scan`, which
-walks the records from a position for as long as each one is on the reader's fast path *and*
-is a hot message (GLOBAL_POSITION_INT, ADSB_VEHICLE): an 8-byte big-endian timestamp at most
-one step (1 s) after the latest time so far, then an unsigned MAVLink 2 packet whose header is
-plausible (incompat flags 0, a payload of at least one byte, whole in the buffer), of a hot
-id, whose CRC (X.25 over the header after the magic, the payload and the id's CRC_EXTRA)
-checks out, and not from the excluded (system, component) (gcs's own packets, which move no
-clock).  It stops at the first record that is not, and the reader's per-record path judges
-that one exactly as before (garbage, bad CRC, a time jump, a signed packet, any other id...).
+walks the records from a position for as long as each one is on the reader's fast path: an
+8-byte big-endian timestamp at most one step (1 s) after the latest time so far, then an
+unsigned MAVLink 2 packet whose header is plausible (incompat flags 0, a payload of at least
+one byte, whole in the buffer), of a known id, whose CRC (X.25 over the header after the magic,
+the payload and the id's CRC_EXTRA) checks out, and not from the excluded (system, component)
+(gcs's own packets, which move no clock).  It stops at the first record that is not, and the
+reader's per-record path judges that one exactly as before (garbage, bad CRC, a time jump, a
+signed or MAVLink 1 packet, an unknown id...).
 
-Each record's payload is copied into a row of a zero-filled matrix, which restores the
-trailing zero bytes that MAVLink 2 trims: the rows are the messages' full wire payloads, to be
-viewed as numpy structured arrays (:mod:`adapters.decode_block`).  A payload longer than the
-dialect's (a newer dialect's extension fields) is cut to it, as pymavlink's decoder does.
-Compiled with numba (``cache=True``); the GIL is released while it runs.
+The payload of each record of a hot message (a non-zero ``size``) is copied into a row of a
+zero-filled matrix, which restores the trailing zero bytes that MAVLink 2 trims: the rows are
+the messages' full wire payloads, to be viewed as numpy structured arrays
+(:meth:`adapters.decode.Translator.translate_block`).  A payload longer than the dialect's (a
+newer dialect's extension fields) is cut to it, as pymavlink's decoder does.  Compiled with
+numba (``cache=True``); the GIL is released while it runs.
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ PAYLOAD_COLUMNS = 40  # bytes per payload row: at least the longest hot payload 
 def scan(buf: np.ndarray, pos: int, stop_at: int, end: int, lo_us: int, hi_us: int, prev_us: int, step_us: int,
          crc_table: np.ndarray, extra: np.ndarray, size: np.ndarray, ex_sys: int, ex_comp: int,
          cap: int) -> tuple[int, int, int, int, np.ndarray, np.ndarray]:
-    """Walk the fast-path hot records from ``pos`` (none starting past ``stop_at``; ``cap``: the first guess of how many).
+    """Walk the fast-path records from ``pos`` (none starting past ``stop_at``; ``cap``: the first guess of how many).
 
-    ``extra[msgid]`` is a hot id's CRC_EXTRA (-1: not hot), ``size[msgid]`` its full payload
-    length.  ``lo_us`` is the latest time so far (``hi_us`` = ``lo_us + step_us``), ``prev_us``
+    ``extra[msgid]`` is a known id's CRC_EXTRA (-1: unknown), ``size[msgid]`` a hot id's full
+    payload length (0: not hot, its payload is not copied).  ``lo_us`` is the latest time so far (``hi_us`` = ``lo_us + step_us``), ``prev_us``
     the last record's.  Returns (records, the position after them, the latest time, the last
     record's time, their int64 columns [offset, time_us, msgid, sysid, compid, payload length]
     (6, records), their payloads (records, PAYLOAD_COLUMNS), zero-padded).

@@ -25,7 +25,7 @@ def _r(x: float) -> float:
 
 def _num(x: float) -> str:
     """``json.dumps(_r(x))``, faster."""
-    v = round(float(x), 3)
+    v = _r(x)
     return repr(v) if math.isfinite(v) else json.dumps(v)
 
 

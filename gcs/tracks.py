@@ -381,12 +381,11 @@ class TrackStore:
         t = batch.time_s[k0:k1]
         order = np.argsort(r, kind="stable")  # by row, in arrival order within each
         rs, ts = r[order], t[order]
-        first = np.ones(len(rs), dtype=bool)
-        first[1:] = rs[1:] != rs[:-1]
-        prev = np.empty(len(rs))
-        prev[first] = np.frombuffer(self._t, dtype=np.float64)[rs[first]]
-        later = np.flatnonzero(~first)
-        prev[later] = ts[later - 1]  # times never go back: the previous row of the track, taken or not, is the latest
+        # a row is taken when newer than its track's latest time: the store's, or (times never go back) the
+        # previous row of the same track in the batch, whether that one was taken or not
+        prev = np.frombuffer(self._t, dtype=np.float64)[rs]
+        later = np.flatnonzero(rs[1:] == rs[:-1]) + 1
+        prev[later] = np.maximum(prev[later], ts[later - 1])
         fresh = ts > prev
         stale = len(fresh) - int(np.count_nonzero(fresh))
         if stale:
