@@ -462,23 +462,37 @@ class MavlinkFramer:
     a few ns to a few tens of ns per junk byte, whatever the bytes.
     """
 
-    def __init__(self, report: Callable[[str, str], None]) -> None:
+    def __init__(self, report: Callable[[str, str], None], raw_ids: frozenset[int] = frozenset()) -> None:
         self._mav = mavlink.MAVLink(None)
         self._report = report
+        self._raw_ids = raw_ids
         self._buf = bytearray()
         self._in_bad_run = False
 
     def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:
         """Decode what ``data`` completes.  A ``datagram`` holds whole packets (UDP):
-        whatever it leaves incomplete is a truncated packet, not the start of one."""
+        whatever it leaves incomplete is a truncated packet, not the start of one.
+
+        An unsigned MAVLink 2 packet of one of the ``raw_ids`` comes undecoded, as its ``bytes``
+        (its CRC checked here): the live run loop decodes those in blocks, as arrays (issue 11).
+        Every other packet comes as pymavlink's message."""
         buf = self._buf
         buf += data
         msgs: list[Any] = []
+        raw_ids = self._raw_ids
         pos, n = 0, len(buf)
         while pos < n:
             # pymavlink's decode checks the CRC as packet_status would: not twice on the fast path
             status, length, msgid, _sysid, _compid = packet_status(buf, pos, check_crc=False)
-            if status == OK:
+            if status == OK and msgid in raw_ids and buf[pos] == _V2 and not buf[pos + 2]:
+                status = packet_status(buf, pos)[0]  # the CRC, which no decode checks here
+                if status == OK:
+                    self._in_bad_run = False
+                    msgs.append(bytes(buf[pos:pos + length]))
+                    pos += length
+                    continue
+                self._fault_at(buf, pos, status, length, msgid)
+            elif status == OK:
                 msg = self._decode(buf[pos:pos + length])
                 if msg is not None and buf[pos + 2] & _SIGNED and buf[pos] == _V2:
                     inside = _inside_signature(buf, pos, length)

@@ -53,9 +53,15 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
 
+import numpy as np
+
+from adapters import udp_batch
 from adapters.framing import MavlinkFramer
+from adapters.framing import _tables as framing_tables
 from adapters.mav import mavlink
 from adapters.signing import sign_outgoing
+from adapters.tlog import PacketDecoder
+from adapters.udp_batch import DatagramReader
 from gcs.clock import Clock
 from gcs.counters import Counters
 from gcs.errors import LinkError
@@ -65,6 +71,7 @@ _log = logging.getLogger("gcs.links")
 
 _READ_SIZE = 65536
 _DRAIN_DATAGRAMS = 64  # datagrams read per wake-up, at most (then the link ticks again)
+_GPI_ID = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 # A UDP source that sent _JUNK_RUN datagrams in a row without one valid packet is a junk source: only 1
 # of its datagrams in _JUNK_SAMPLE is framed (the rest cost a recvfrom) until one holds a valid packet.
 _JUNK_RUN, _JUNK_SAMPLE, _JUNK_SOURCES_MAX = 32, 16, 4096
@@ -218,6 +225,11 @@ class _Udp(_Transport):
     @property
     def can_send(self) -> bool:
         return self.is_open and (self._dest is not None or bool(self._peers))
+
+    @property
+    def sock(self) -> socket.socket:
+        assert self._sock is not None
+        return self._sock
 
     @property
     def peers(self) -> list[Any]:
@@ -468,8 +480,21 @@ class LinkPacket:
 
     time_s: float  # receipt time from the injected clock, UNIX s
     link: str  # the link's name (its URL unless named)
-    msg: Any  # the pymavlink message (never BAD_DATA: bad data is counted, not delivered)
+    # the pymavlink message (never BAD_DATA: bad data is counted, not delivered); None for a packet of
+    # the link's raw_ids, CRC-checked, left for the run loop to decode in blocks (unsigned MAVLink 2)
+    msg: Any
     packet: bytes  # the raw packet, msg.get_msgbuf(), for recording
+
+    @property
+    def sysid(self) -> int:
+        """The sending system's id."""
+        return int(self.msg.get_srcSystem()) if self.msg is not None else self.packet[5]
+
+
+# A raw packet's LinkPacket, built slot by slot, without the frozen dataclass's __init__ (one
+# object.__setattr__ per field), which costs twice as much: the same object (tested equal).
+_NEW_PACKET = object.__new__
+_SET_PACKET = tuple(LinkPacket.__dict__[name].__set__ for name in ("time_s", "link", "msg", "packet"))
 
 
 @dataclass
@@ -583,7 +608,8 @@ class MavlinkLink:
                  state_interval_s: float = 1.0, limits_for: frozenset[int] = frozenset(),
                  signing_key: bytes | None = None, link_id: int = 0,
                  peer_timeout_s: float = 30.0, max_peers: int = 16, max_vehicles: int = 64,
-                 max_requests_per_s: float = 20.0) -> None:
+                 max_requests_per_s: float = 20.0, raw_ids: frozenset[int] = frozenset(),
+                 batch_sink: Callable[[list[LinkPacket]], None] | None = None) -> None:
         self.url = url
         self.name = name or url
         self.address = parse_link_url(url, baud)
@@ -616,7 +642,19 @@ class MavlinkLink:
         self._transport = _TRANSPORTS[self.address.scheme](self.address, connect_timeout_s, write_timeout_s)
         if isinstance(self._transport, _Udp):
             self._transport.max_peers = max_peers
-        self._framer = MavlinkFramer(self._bad_data)
+        # raw_ids: unsigned MAVLink 2 packets of these ids are delivered undecoded (LinkPacket.msg None)
+        self._framer = MavlinkFramer(self._bad_data, raw_ids)
+        self._raw_ids = raw_ids
+        # UDP with raw ids (the run loop's links): many datagrams a call, framed at once (adapters.udp_batch)
+        self._batch: DatagramReader | None = None
+        if raw_ids and udp_batch.AVAILABLE and isinstance(self._transport, _Udp):
+            udp_batch.ready()  # compiled (or loaded) before the first datagram
+            self._batch = DatagramReader(_DRAIN_DATAGRAMS, _READ_SIZE)
+            self._decoder = PacketDecoder()
+            tables = framing_tables()
+            self._extra = np.where(tables.known, tables.extra, -1)
+            self._crc = tables.crc
+        self._batch_sink = batch_sink  # given: the packets of one read in one call, instead of sink per packet
         self._streams: dict[int, _Streams] = {}
         self._reported: set[tuple[str, int]] = set()  # (problem kind, sysid) already logged: at most 3 x 256
         self._junk: dict[Any, int] = {}  # UDP source -> datagrams in a row without a valid packet
@@ -827,48 +865,135 @@ class MavlinkLink:
 
     def _read(self) -> None:
         """What came: on UDP, up to ``_DRAIN_DATAGRAMS`` datagrams that are waiting."""
-        for _ in range(_DRAIN_DATAGRAMS if self._transport.datagrams else 1):
-            try:
-                data = self._transport.read()
-            except OSError as exc:
-                self._close(str(exc) or type(exc).__name__)
+        packets: list[LinkPacket] = []
+        try:
+            if self._batch is not None and isinstance(self._transport, _Udp) and self._transport.is_open:
+                self._read_batch(self._batch, self._transport, packets)
                 return
-            self._check_connection()  # before what the new connection said
-            if not data:
-                return
-            self._take(data)
+            for _ in range(_DRAIN_DATAGRAMS if self._transport.datagrams else 1):
+                try:
+                    data = self._transport.read()
+                except OSError as exc:
+                    self._close(str(exc) or type(exc).__name__)
+                    return
+                self._check_connection()  # before what the new connection said
+                if not data:
+                    return
+                self._take(data, packets)
+        finally:
+            self._deliver(packets)
 
-    def _take(self, data: bytes) -> None:
+    def _deliver(self, packets: list[LinkPacket]) -> None:
+        """Hand what one read brought on: to ``batch_sink`` at once, or to ``sink`` one by one."""
+        if not packets:
+            return
+        if self._batch_sink is not None:
+            try:
+                self._batch_sink(packets)
+            except Exception:  # a bug downstream must not kill the link
+                _log.exception("link %s: the packet sink failed", self.name)
+            return
+        for packet in packets:
+            try:
+                self._sink(packet)
+            except Exception:  # a bug downstream must not kill the link
+                _log.exception("link %s: the packet sink failed", self.name)
+
+    def _read_batch(self, batch: DatagramReader, udp: _Udp, packets: list[LinkPacket]) -> None:
+        """Up to ``_DRAIN_DATAGRAMS`` waiting datagrams in one call, framed at once
+        (:mod:`adapters.udp_batch`); a datagram that is not clean goes to :meth:`_take`, and each
+        run of clean ones from one sender to :meth:`_heard` at once."""
+        try:
+            m = batch.read(udp.sock)
+        except OSError as exc:
+            self._close(str(exc) or type(exc).__name__)
+            return
+        self._check_connection()
+        if not m:
+            return
+        kinds, cols, _ = udp_batch.frame(batch.data, batch.size, batch.lengths, m, self._extra, self._crc)
+        kind = kinds.tolist()
+        dg, off, length, msgid = cols[0].tolist(), cols[1].tolist(), cols[2].tolist(), cols[3].tolist()
+        dg.append(m)  # a sentinel
+        view, raw_ids, decode = batch.view, self._raw_ids, self._decoder.decode
+        clean, empty = udp_batch.CLEAN, udp_batch.EMPTY
+        k = 0  # the next clean packet
+        for first, end, source in batch.senders(m):
+            junk = source in self._junk  # a junk source: each datagram judged as before (sampled)
+            d = first
+            while d < end:
+                if kind[d] != clean or junk:
+                    if kind[d] != empty:
+                        udp.source = source
+                        self._take(batch.datagram(d), packets)
+                    d += 1
+                    continue
+                stop = d + 1
+                while stop < end and kind[stop] == clean:
+                    stop += 1
+                msgs: list[Any] = []
+                while dg[k] < stop:
+                    packet = bytes(view[off[k]:off[k] + length[k]])
+                    if msgid[k] in raw_ids:
+                        msgs.append(packet)
+                    else:
+                        try:
+                            msgs.append(decode(packet, msgid[k]))
+                        except Exception as exc:  # untrusted bytes (its CRC checked out)
+                            self._bad_data("bad_crc", f"bad MAVLink packet: {exc}")
+                    k += 1
+                if msgs:
+                    udp.source = source
+                    self._heard(source, msgs, packets, stop - d)
+                d = stop
+
+    def _take(self, data: bytes, packets: list[LinkPacket]) -> None:
+        """Frame ``data`` and note what it holds; its packets go on ``packets``."""
         source = getattr(self._transport, "source", None)  # a UDP datagram's sender
         if source is not None and self._skip_junk(source):
             return
         msgs = self._framer.feed(data, datagram=self._transport.datagrams)
         if source is not None:
             self._note_junk(source, bool(msgs))
-        if not msgs:
-            return  # junk makes nobody a peer
+        if msgs:  # junk makes nobody a peer
+            self._heard(source, msgs, packets)
+
+    def _heard(self, source: Any, msgs: list[Any], packets: list[LinkPacket], datagrams: int = 1) -> None:
+        """The packets of one read of ``source`` (``datagrams`` of them): its peer noted, and on ``packets``."""
         now_s = time.monotonic()
         rank = PEER_OTHER
+        raw = bytes
         for msg in msgs:
-            if msg.get_type() == "HEARTBEAT" and _is_autopilot(msg):
+            if type(msg) is not raw and msg.get_type() == "HEARTBEAT" and _is_autopilot(msg):
                 rank = max(rank, PEER_FLEET if msg.get_srcSystem() in self._limits_for else PEER_AUTOPILOT)
+        sysids = {m[5] if type(m) is raw else m.get_srcSystem() for m in msgs}  # a raw packet is MAVLink 2
         with self._send_lock:  # a send on another thread reads the peers and routes
-            accepted, new_peer = self._transport.heard({m.get_srcSystem() for m in msgs}, rank, now_s)
+            accepted, new_peer = self._transport.heard(sysids, rank, now_s)
         if new_peer:
             self._log_peers(now_s, "link %s: new peer %s", self.name, source)
             self._greet(source)
         elif not accepted:
-            self._counters.problem("link_peers_full", f"{self.name}: {source} not added as a peer: the table "
-                                   f"is full ({len(self.peers)} peers, [links] max_peers)")
+            for _ in range(datagrams):
+                self._counters.problem("link_peers_full", f"{self.name}: {source} not added as a peer: the "
+                                       f"table is full ({len(self.peers)} peers, [links] max_peers)")
         time_s = tlog_time(self._clock.now_s())  # as a recording stores it: a replay sees the same times
+        self.received += len(msgs)
+        name = self.name
+        new_packet, (set_time, set_link, set_msg, set_packet) = _NEW_PACKET, _SET_PACKET
         for msg in msgs:
-            self.received += 1
-            if accepted:
-                self._note(msg, now_s, new_peer)
-            try:
-                self._sink(LinkPacket(time_s, self.name, msg, bytes(msg.get_msgbuf())))
-            except Exception:  # a bug downstream must not kill the link
-                _log.exception("link %s: the packet sink failed", self.name)
+            if type(msg) is raw:
+                if accepted and msg[7] == _GPI_ID and not msg[8] and not msg[9]:
+                    self._position_heard(msg[5], now_s)
+                pkt = new_packet(LinkPacket)  # LinkPacket(time_s, name, None, msg), slot by slot (see _SET_PACKET)
+                set_time(pkt, time_s)
+                set_link(pkt, name)
+                set_msg(pkt, None)
+                set_packet(pkt, msg)
+                packets.append(pkt)
+            else:
+                if accepted:
+                    self._note(msg, now_s, new_peer)
+                packets.append(LinkPacket(time_s, name, msg, bytes(msg.get_msgbuf())))
 
     def _skip_junk(self, source: Any) -> bool:
         """Whether to drop this datagram of ``source`` unread: it is a junk source (``_JUNK_RUN`` datagrams
@@ -928,12 +1053,15 @@ class MavlinkLink:
         if kind == "HEARTBEAT" and _is_autopilot(msg):
             self._autopilot_heartbeat(msg, sysid, msg.get_srcComponent(), now_s, new_peer)
         elif kind == "GLOBAL_POSITION_INT":
-            self._ignored.pop(sysid, None)  # it answers after all
-            streams = self._streams.get(sysid)
-            if streams is not None:
-                streams.last_position_s = now_s
-                streams.requests = 0
-                streams.gave_up = False
+            self._position_heard(sysid, now_s)
+
+    def _position_heard(self, sysid: int, now_s: float) -> None:
+        self._ignored.pop(sysid, None)  # it answers after all
+        streams = self._streams.get(sysid)
+        if streams is not None:
+            streams.last_position_s = now_s
+            streams.requests = 0
+            streams.gave_up = False
 
     def _autopilot_heartbeat(self, msg: Any, sysid: int, compid: int, now_s: float, new_peer: bool) -> None:
         """A vehicle's autopilot heartbeated: admit it and ask it for its streams.  The fleet is always
@@ -1078,21 +1206,31 @@ class LinkSet:
     """
 
     def __init__(self, urls: Sequence[str], clock: Clock, counters: Counters, *, max_queued: int = 100_000,
-                 **link_kwargs: Any) -> None:
+                 wake_only: bool = False, **link_kwargs: Any) -> None:
         self._queue: queue.Queue[LinkPacket] = queue.Queue(max_queued)
+        # wake_only: the packets reach only the listeners (the run loop takes them from its recorder), and
+        # :meth:`wait` says that some arrived; nothing is queued for :meth:`get`
+        self._wake_only = wake_only
+        self._arrived = threading.Event()
         self._counters = counters
-        self.links = [MavlinkLink(url, self._deliver, clock, counters, link_id=i, **link_kwargs)
-                      for i, url in enumerate(urls)]
+        self.links = [MavlinkLink(url, self._deliver, clock, counters, link_id=i, batch_sink=self._deliver_batch,
+                                  **link_kwargs) for i, url in enumerate(urls)]
         self._by_name = {link.name: link for link in self.links}
         if len(self._by_name) != len(self.links):
             raise LinkError("opening links", f"the same link given twice in {list(urls)}")
         self._last_link: dict[int, MavlinkLink] = {}
         self._listeners: list[Callable[[LinkPacket], None]] = []
+        self._batch_listeners: list[Callable[[list[LinkPacket]], None]] = []
         self._injected = mavlink.MAVLink(None)
 
     def add_listener(self, listener: Callable[[LinkPacket], None]) -> None:
         """Also hand every packet to ``listener``, on the link's own thread (it must be quick)."""
         self._listeners.append(listener)
+
+    def add_batch_listener(self, listener: Callable[[list[LinkPacket]], None]) -> None:
+        """Also hand the packets of each read (in order) to ``listener`` at once, on the link's thread,
+        before the per-packet listeners."""
+        self._batch_listeners.append(listener)
 
     def inject(self, frame: bytes, link: str, time_s: float) -> None:
         """Deliver one packet heard elsewhere (a PX4 vehicle's ACK on MAVSDK's link) as if on ``link``:
@@ -1130,6 +1268,12 @@ class LinkSet:
                  tb: TracebackType | None) -> None:
         self.stop()
 
+    def wait(self, timeout_s: float) -> bool:
+        """(``wake_only``) Whether packets arrived since the last call, waiting up to ``timeout_s`` for some."""
+        arrived = self._arrived.wait(max(0.0, timeout_s))
+        self._arrived.clear()  # a packet delivered after this is in its listeners already: the caller sees it
+        return arrived
+
     def get(self, timeout_s: float) -> LinkPacket | None:
         """The next packet from any link, or None after ``timeout_s``."""
         try:
@@ -1143,16 +1287,31 @@ class LinkSet:
         return self._last_link.get(sysid)
 
     def _deliver(self, packet: LinkPacket) -> None:  # on the link's own thread
-        link = self._by_name[packet.link]
-        sysid = packet.msg.get_srcSystem()
-        if sysid in link.vehicles:
-            self._last_link[sysid] = link
-        for listener in self._listeners:
+        self._deliver_batch([packet])
+
+    def _deliver_batch(self, packets: list[LinkPacket]) -> None:  # on the link's own thread
+        link = self._by_name[packets[0].link]
+        vehicles = link.vehicles
+        if vehicles:
+            for packet in packets:
+                sysid = packet.sysid
+                if sysid in vehicles:
+                    self._last_link[sysid] = link
+        for batch_listener in self._batch_listeners:
             try:
-                listener(packet)
+                batch_listener(packets)
             except Exception:  # a bug in a listener must not kill the link
-                _log.exception("link %s: a packet listener failed", packet.link)
-        try:
-            self._queue.put_nowait(packet)
-        except queue.Full:
-            self._counters.problem("link_queue_full", f"{packet.link}: packet queue full, packet dropped")
+                _log.exception("link %s: a packet listener failed", link.name)
+        for packet in packets:
+            for listener in self._listeners:
+                try:
+                    listener(packet)
+                except Exception:  # a bug in a listener must not kill the link
+                    _log.exception("link %s: a packet listener failed", packet.link)
+            if not self._wake_only:
+                try:
+                    self._queue.put_nowait(packet)
+                except queue.Full:
+                    self._counters.problem("link_queue_full", f"{packet.link}: packet queue full, packet dropped")
+        if self._wake_only:
+            self._arrived.set()

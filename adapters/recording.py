@@ -154,16 +154,28 @@ class Recorder:
         self.write_errors = 0
 
     def received(self, packet: LinkPacket) -> None:
+        self.received_batch([packet])
+
+    def received_batch(self, packets: list[LinkPacket]) -> None:
+        """:meth:`received` of each of ``packets``, in order, under one lock (a
+        :meth:`LinkSet.add_batch_listener <adapters.links.LinkSet.add_batch_listener>` listener)."""
         with self._lock:
-            t_s = self._stamp(packet.time_s)
-            if t_s != packet.time_s:
-                packet = dataclasses.replace(packet, time_s=t_s)
-            self._write(t_s, packet.packet)
-            if len(self._queue) >= self._max_queued:
-                self._counters.problem("pipeline_queue_full", f"{packet.link}: the run loop has {len(self._queue)} "
-                                       "packets waiting; packet recorded, not processed")
-                return
-            self._queue.append(packet)
+            queue, limit, replace = self._queue, self._max_queued, dataclasses.replace
+            for packet in packets:
+                t_s = self._stamp(packet.time_s)
+                if t_s != packet.time_s:
+                    packet = replace(packet, time_s=t_s)
+                self._write(t_s, packet.packet)
+                if len(queue) >= limit:
+                    self._counters.problem("pipeline_queue_full", f"{packet.link}: the run loop has {len(queue)} "
+                                           "packets waiting; packet recorded, not processed")
+                    continue
+                queue.append(packet)
+
+    @property
+    def waiting(self) -> int:
+        """Received packets not yet taken."""
+        return len(self._queue)
 
     def injected(self, frame: bytes, link: str, time_s: float) -> None:
         """A packet heard outside the links (``link`` names where: a PX4 ACK through MAVSDK):

@@ -25,12 +25,12 @@ import numpy as np
 
 from adapters.clock import ScaledClock, WallClock
 from adapters.decode import Translator
-from adapters.links import GCS_COMPID, GCS_SYSID, LinkSet, tlog_time
+from adapters.links import GCS_COMPID, GCS_SYSID, LinkPacket, LinkSet, tlog_time
 from adapters.output import Consumer, EventConsumer
 from adapters.recording import Recorder, TlogWriter, reopen_record
 from adapters.shared_record import SharedBatch, SharedReader, SharedWriter, sidecar_path
 from adapters.signing import load_signing_key
-from adapters.tlog import PacketDecoder, RecordBlock, TlogReader
+from adapters.tlog import PacketBlocks, PacketDecoder, RecordBlock, TlogReader
 from adapters.uplink import ArduPilotUplink
 from gcs.clock import ManualClock
 from gcs.closed_loop import ClosedLoop
@@ -48,6 +48,8 @@ _log = logging.getLogger("gcs.runner")
 # before T, on its way from a link thread to the recorder, is in it.  One later than that is stamped after
 # the cycle (Recorder.advance): either way a replay of the recording sees exactly what the cycle saw.
 LIVE_GRACE_S = 0.02
+LIVE_TAKE_EVERY_S = 0.02  # live, a trickle of packets waits this long (at most) to be taken with the next
+_LIVE_BLOCK_MIN = 32  # live, a run of this many hot packets is decoded as a block
 MAX_QUEUED = 100_000  # live, received packets waiting for the loop (it has stalled): more are recorded, not processed
 
 
@@ -467,16 +469,18 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
         sidecar = _shared_writer(stack, record, consumers, counters)  # the other stations' reports
         recorder = Recorder(writer, counters, max_queued=MAX_QUEUED)
         lk = config.links
-        kwargs: dict[str, Any] = {"limits_for": frozenset(config.fleet.sysids), "peer_timeout_s": lk.peer_timeout_s,
+        # the hot messages come undecoded from the links, and are decoded here in blocks (_LiveFeed)
+        kwargs: dict[str, Any] = {"raw_ids": Translator.HOT_IDS,
+                                  "limits_for": frozenset(config.fleet.sysids), "peer_timeout_s": lk.peer_timeout_s,
                                   "max_peers": lk.max_peers, "max_vehicles": lk.max_vehicles,
                                   "stream_requests_max": lk.stream_requests_max,
                                   "max_requests_per_s": lk.max_requests_per_s, **(link_kwargs or {})}
         if config.fleet.signing_key_file:
             kwargs["signing_key"] = load_signing_key(config.fleet.signing_key_file)
             _log.info("signing every packet sent (key from %s)", config.fleet.signing_key_file)
-        # The link queue only wakes the loop (the packets come from the recorder): it must not fill first.
-        links = LinkSet(list(urls), clock, counters, on_sent=recorder.sent, max_queued=2 * MAX_QUEUED, **kwargs)
-        links.add_listener(recorder.received)  # before the links start: every packet is recorded at receipt
+        # The links only wake the loop: the packets come from the recorder, in the record's order.
+        links = LinkSet(list(urls), clock, counters, on_sent=recorder.sent, wake_only=True, **kwargs)
+        links.add_batch_listener(recorder.received_batch)  # before the links start: every packet recorded at receipt
         stack.enter_context(links)
         for consumer in consumers:
             if isinstance(consumer, LinksAware):
@@ -490,6 +494,8 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
         pipe = stack.enter_context(Pipeline(config, counters, [*consumers, *uplinks], handler,
                                             solve_clock=time.perf_counter,
                                             shared_record=None if sidecar is None else sidecar.write_batch))
+        feed = _LiveFeed(pipe, counters)
+        last_take_s = time.monotonic()
         _log.info("listening on %s", ", ".join(urls))
         while not stop.is_set():
             now = clock.now_s()
@@ -505,22 +511,73 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
                 sidecar.tick()
             nxt = pipe.scheduler.next_cycle_s
             wait = 0.5 if nxt is None else min(0.5, max(0.0, nxt - now))
-            # The link queue only wakes the loop: the packets come from the recorder, in the record's order.
-            woken = links.get(wait)
+            woken = links.wait(wait)
+            if woken and recorder.waiting < _LIVE_BLOCK_MIN:
+                # A trickle: let it gather a moment (never past a cycle due), so that a busy airspace's
+                # packets are taken in blocks, not a few at a time.
+                settle = min(LIVE_TAKE_EVERY_S - (time.monotonic() - last_take_s), wait / time_scale)
+                if settle > 0.0:
+                    stop.wait(settle)
             # A backlog (after a long cycle) is taken first, each packet at its own time: a cycle then
             # sees every report stamped before it, as in replay.  The clock moves the cycles on only
-            # once the queue is empty, and the recorder stamps every later packet after them.
-            tick_s = None if woken is not None else tlog_time(clock.now_s() - LIVE_GRACE_S * time_scale)
-            for pkt in recorder.take() if tick_s is None else recorder.advance(tick_s):
-                pipe.step(pkt.time_s, pkt)
+            # once no packet came, and the recorder stamps every later packet after them.
+            tick_s = None if woken else tlog_time(clock.now_s() - LIVE_GRACE_S * time_scale)
+            last_take_s = time.monotonic()
+            feed.step(recorder.take() if tick_s is None else recorder.advance(tick_s))
             if tick_s is not None:
                 pipe.step(tick_s, None)
-        for pkt in recorder.take():  # what was recorded before the stop is processed, as a replay will
-            pipe.step(pkt.time_s, pkt)
+        feed.step(recorder.take())  # what was recorded before the stop is processed, as a replay will
         if recorder.clamped:
             _log.info("record: %d packets stamped a little later than their own time, to keep the record "
                       "in order (and the run saw them at that time)", recorder.clamped)
         return pipe.finish()
+
+
+class _LiveFeed:
+    """Hands the live packets, in the record's order, to the pipeline.  The links deliver the hot
+    messages undecoded (``raw_ids``): a run of at least ``_LIVE_BLOCK_MIN`` of them is made into
+    blocks by the tlog reader's compiled walk, over the bytes the record holds
+    (:class:`~adapters.tlog.PacketBlocks`), and each block goes through :meth:`Pipeline.step_block`:
+    decoded, translated and ingested as arrays, as a replay of the record does.  Shorter runs, and
+    the packets the walk does not take, are decoded one by one and go through :meth:`Pipeline.step`."""
+
+    def __init__(self, pipe: Pipeline, counters: Counters) -> None:
+        self._pipe = pipe
+        self._counters = counters
+        self._decoder = PacketDecoder()
+        self._blocks = PacketBlocks(Translator.HOT_IDS, (GCS_SYSID, GCS_COMPID))
+
+    def step(self, packets: Sequence[LinkPacket]) -> None:
+        pipe = self._pipe
+        i, n = 0, len(packets)
+        while i < n:
+            if packets[i].msg is not None:
+                pipe.step(packets[i].time_s, packets[i])
+                i += 1
+                continue
+            j = i + 1
+            while j < n and packets[j].msg is None:
+                j += 1
+            run = packets[i:j]
+            if j - i < _LIVE_BLOCK_MIN or not pipe.takes_blocks:
+                for pkt in run:
+                    self._one(pkt)
+            else:
+                for block in self._blocks.blocks([round(p.time_s * 1e6) for p in run], [p.packet for p in run]):
+                    if isinstance(block, int):
+                        self._one(run[block])
+                    else:
+                        pipe.step_block(block, self._decoder)
+            i = j
+
+    def _one(self, pkt: LinkPacket) -> None:
+        raw = pkt.packet
+        try:
+            msg = self._decoder.decode(raw, raw[7] | raw[8] << 8 | raw[9] << 16)  # a raw packet is MAVLink 2
+        except Exception as exc:  # untrusted bytes (its CRC checked out)
+            self._counters.problem("bad_crc", f"{pkt.link}: bad MAVLink packet: {exc}")
+            return
+        self._pipe.step(pkt.time_s, dataclasses.replace(pkt, msg=msg))
 
 
 @runtime_checkable

@@ -53,7 +53,7 @@ import operator
 import os
 import stat
 import struct
-from collections.abc import Callable, Collection, Iterator
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -357,6 +357,36 @@ class _HotIds:
         start = cols[0] - pos + 8
         return RecordBlock(buf[pos:nxt], cols[1], cols[2], cols[3], cols[4], start, cols[5] + 12, payload, segment,
                            nxt, int(lo), self.want)
+
+
+class PacketBlocks:
+    """Live packets, each with its time, made into blocks (:class:`RecordBlock`) by the reader's compiled walk
+    (:mod:`adapters.tlog_kernel`) over the bytes a record of them holds: the live run loop decodes
+    them exactly as a replay of its record does.  ``hot_ids`` and ``exclude`` as for
+    :meth:`TlogReader.blocks`."""
+
+    def __init__(self, hot_ids: Collection[int], exclude: tuple[int, int] = (-1, -1)) -> None:
+        self._hot = _HotIds(hot_ids, exclude, None)
+
+    def blocks(self, times_us: Sequence[int], packets: Sequence[bytes]) -> Iterator[RecordBlock | int]:
+        """The packets, in order: runs on the fast path as blocks, and the index of each packet that
+        is not (gcs's own ids, an unknown id, a bad CRC, signed: for the caller to take one by one).
+        ``times_us`` never go back."""
+        pack = _TS.pack
+        raw = b"".join([part for t, p in zip(times_us, packets, strict=True) for part in (pack(t), p)])
+        arr = np.frombuffer(raw, dtype=np.uint8)
+        end, pos, k = len(raw), 0, 0
+        while pos < end:
+            t = times_us[k]
+            block = self._hot.scan(arr, raw, pos, end, end, t, t, 0)
+            if block is None:
+                yield k
+                pos += 8 + len(packets[k])
+                k += 1
+                continue
+            yield block
+            pos = block.end
+            k += len(block)
 
 
 # Building a record on the reader's fast path: the slots set through their descriptors, without the

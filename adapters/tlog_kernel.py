@@ -27,6 +27,17 @@ PAYLOAD_COLUMNS = 40  # bytes per payload row: at least the longest hot payload 
 
 
 @nb.njit(cache=True, nogil=True)
+def crc_good(buf: np.ndarray, p: int, plen: int, extra: int, crc_table: np.ndarray) -> bool:
+    """Whether the MAVLink 2 packet at ``buf[p]`` (payload ``plen`` bytes, the id's CRC_EXTRA
+    ``extra``) has a good CRC: X.25 over the header after the magic, the payload and CRC_EXTRA."""
+    crc = 0xFFFF
+    for k in range(p + 1, p + 10 + plen):
+        crc = (crc >> 8) ^ int(crc_table[(crc ^ int(buf[k])) & 0xFF])
+    crc = (crc >> 8) ^ int(crc_table[(crc ^ extra) & 0xFF])
+    return crc == (int(buf[p + 10 + plen]) | (int(buf[p + 11 + plen]) << 8))
+
+
+@nb.njit(cache=True, nogil=True)
 def scan(buf: np.ndarray, pos: int, stop_at: int, end: int, lo_us: int, hi_us: int, prev_us: int, step_us: int,
          crc_table: np.ndarray, extra: np.ndarray, size: np.ndarray, ex_sys: int, ex_comp: int,
          cap: int) -> tuple[int, int, int, int, np.ndarray, np.ndarray]:
@@ -61,11 +72,7 @@ def scan(buf: np.ndarray, pos: int, stop_at: int, end: int, lo_us: int, hi_us: i
         sysid, compid = int(buf[p + 5]), int(buf[p + 6])
         if sysid == ex_sys and compid == ex_comp:
             break
-        crc = 0xFFFF
-        for k in range(p + 1, p + 10 + plen):
-            crc = (crc >> 8) ^ int(crc_table[(crc ^ int(buf[k])) & 0xFF])
-        crc = (crc >> 8) ^ int(crc_table[(crc ^ int(extra[msgid])) & 0xFF])
-        if crc != (int(buf[p + 10 + plen]) | (int(buf[p + 11 + plen]) << 8)):
+        if not crc_good(buf, p, plen, int(extra[msgid]), crc_table):
             break
         if m == cap:  # grow both by half again
             cap = cap + cap // 2 + 16

@@ -321,6 +321,8 @@ class ArduPilotUplink:
 
     def _on_packet(self, packet: LinkPacket) -> None:
         msg = packet.msg
+        if msg is None:  # a position, undecoded (the links' raw_ids): nothing for the uplink
+            return
         kind = msg.get_type()
         sysid = msg.get_srcSystem()
         if sysid not in self._fleet:
