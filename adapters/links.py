@@ -918,17 +918,19 @@ class MavlinkLink:
         view, raw_ids, decode = batch.view, self._raw_ids, self._decoder.decode
         clean, empty = udp_batch.CLEAN, udp_batch.EMPTY
         k = 0  # the next clean packet
+        junk = self._junk  # sources of datagrams without a valid packet lately: each datagram judged as before
         for first, end, source in batch.senders(m):
-            junk = source in self._junk  # a junk source: each datagram judged as before (sampled)
             d = first
             while d < end:
-                if kind[d] != clean or junk:
+                if kind[d] != clean or source in junk:
                     if kind[d] != empty:
                         udp.source = source
                         self._take(batch.datagram(d), packets)
                     d += 1
+                    while dg[k] < d:  # a clean datagram taken that way: its packets were taken with it
+                        k += 1
                     continue
-                stop = d + 1
+                stop = d + 1  # a run of clean datagrams (which cannot make the source junk)
                 while stop < end and kind[stop] == clean:
                     stop += 1
                 msgs: list[Any] = []

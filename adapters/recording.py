@@ -151,6 +151,8 @@ class Recorder:
         self._last_s = float("-inf")
         self._mav = mavlink.MAVLink(None)
         self.clamped = 0  # packets stamped later than their own time, to keep the record in order
+        self._closed = False  # take_last was called
+        self.after_close = 0  # packets received after it, dropped
         self.write_errors = 0
 
     def received(self, packet: LinkPacket) -> None:
@@ -160,6 +162,9 @@ class Recorder:
         """:meth:`received` of each of ``packets``, in order, under one lock (a
         :meth:`LinkSet.add_batch_listener <adapters.links.LinkSet.add_batch_listener>` listener)."""
         with self._lock:
+            if self._closed:  # the run loop has taken its last packet: a replay must not see more
+                self.after_close += len(packets)
+                return
             queue, limit, replace = self._queue, self._max_queued, dataclasses.replace
             for packet in packets:
                 t_s = self._stamp(packet.time_s)
@@ -171,6 +176,16 @@ class Recorder:
                                            "packets waiting; packet recorded, not processed")
                     continue
                 queue.append(packet)
+
+    def take_last(self) -> list[LinkPacket]:
+        """:meth:`take`, for the last time: received packets after this are neither recorded nor
+        handed on (``after_close`` counts them), so the record holds exactly what the run took.
+        What is sent is still recorded (the hand-back on stop)."""
+        with self._lock:
+            self._closed = True
+            out = list(self._queue)
+            self._queue.clear()
+        return out
 
     @property
     def waiting(self) -> int:

@@ -526,11 +526,16 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             feed.step(recorder.take() if tick_s is None else recorder.advance(tick_s))
             if tick_s is not None:
                 pipe.step(tick_s, None)
-        feed.step(recorder.take())  # what was recorded before the stop is processed, as a replay will
+        feed.step(recorder.take_last())  # what was recorded before the stop is processed, as a replay will
+        # (and what comes after is not recorded: the record ends with the run's input)
         if recorder.clamped:
             _log.info("record: %d packets stamped a little later than their own time, to keep the record "
                       "in order (and the run saw them at that time)", recorder.clamped)
-        return pipe.finish()
+        summary = pipe.finish()
+    if recorder.after_close:  # the links have stopped
+        _log.info("record: %d packets received while the run stopped, after the loop's last; not recorded",
+                  recorder.after_close)
+    return summary
 
 
 class _LiveFeed:

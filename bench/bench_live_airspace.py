@@ -36,34 +36,6 @@ ROOT = Path(__file__).resolve().parent.parent
 SECTION = "## Live airspace"
 
 
-def send(tlog: str, port: int, start_wall_s: float) -> None:
-    """The sender (run as its own process): every record's packet at its time, re-timed to ``start_wall_s``."""
-    from adapters.tlog import TlogReader
-    from gcs.counters import Counters
-
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-    dest = ("127.0.0.1", port)
-    sent = 0
-    t0: float | None = None
-    with TlogReader(tlog, Counters(), want_ids=()) as reader:
-        for rec in reader:
-            if t0 is None:
-                t0 = rec.time_s
-            due = start_wall_s + (rec.time_s - t0)
-            delay = due - time.time()
-            if delay > 0.002:
-                time.sleep(delay)
-            while True:
-                try:
-                    sock.sendto(rec.packet, dest)
-                    break
-                except BlockingIOError:  # pragma: no cover - the send buffer is large
-                    time.sleep(0.0005)
-            sent += 1
-    print(sent, flush=True)
-
-
 def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
     from adapters.runner import run_live
     from gcs import detect_kernel
@@ -101,8 +73,9 @@ def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
     stop = threading.Event()
     start_wall = time.time() + 1.5
     env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'bench'}")
-    sender = subprocess.Popen([sys.executable, str(Path(__file__)), "--send", tlog, str(port), repr(start_wall)],
-                              env=env, stdout=subprocess.PIPE, text=True)
+    sender = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.stream", tlog, f"127.0.0.1:{port}",
+                               "--start-unix-s", repr(start_wall)], env=env, stdout=subprocess.PIPE, text=True,
+                              cwd=ROOT)
     c0 = time.process_time()
     timer = threading.Timer(start_wall - time.time() + duration_s + 3.0, stop.set)
     timer.start()
@@ -129,12 +102,8 @@ def main() -> None:
     ap.add_argument("--tracks", default="10000,30000")
     ap.add_argument("--duration-s", type=float, default=20.0)
     ap.add_argument("--write", action="store_true")
-    ap.add_argument("--send", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--measure", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.send:
-        send(args.send[0], int(args.send[1]), float(args.send[2]))
-        return
     import json
 
     if args.measure:

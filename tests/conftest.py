@@ -10,15 +10,17 @@ import pytest
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     """Build the compiled code once, before any test: improved+'s beam search, detection's pair search and
-    replay's block walk (on a fresh clone numba compiles them, ~15 s, ~5 s and ~2 s, and caches them on disk), so
+    replay's block walk and the links' datagram walk (on a fresh clone numba compiles them, ~15 s, ~5 s, ~2 s and
+    ~2 s, and caches them on disk), so
     that no test's deadline, and no daemon a test starts, pays for it."""
-    from adapters import tlog_kernel
+    from adapters import tlog_kernel, udp_batch
     from gcs import detect_kernel
     from gcs.resolver import beam_kernel
 
     beam_kernel.ready()
     detect_kernel.ready()
     tlog_kernel.ready()
+    udp_batch.ready()
 
 
 @pytest.fixture
