@@ -46,6 +46,7 @@ import queue
 import re
 import select
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -71,6 +72,7 @@ _log = logging.getLogger("gcs.links")
 
 _READ_SIZE = 65536
 _DRAIN_DATAGRAMS = 64  # datagrams read per wake-up, at most (then the link ticks again)
+_DRAIN_BATCHES = 16  # with recvmmsg, reads of _DRAIN_DATAGRAMS per wake-up, at most
 _GPI_ID = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 # A UDP source that sent _JUNK_RUN datagrams in a row without one valid packet is a junk source: only 1
 # of its datagrams in _JUNK_SAMPLE is framed (the rest cost a recvfrom) until one holds a valid packet.
@@ -317,12 +319,14 @@ class _Udp(_Transport):
 
 
 UDP_RECEIVE_BUFFER_BYTES = 4 << 20  # asked for: a burst of junk must not overflow the kernel's buffer
+# Python's socket module lacks Linux's SO_RCVBUFFORCE (which may pass net.core.rmem_max, given CAP_NET_ADMIN)
+_SO_RCVBUFFORCE = 33 if sys.platform.startswith("linux") else None
 
 
 def _enlarge_receive_buffer(sock: socket.socket) -> int:
     """Ask for a UDP receive buffer of ``UDP_RECEIVE_BUFFER_BYTES`` (SO_RCVBUFFORCE if allowed, else
     SO_RCVBUF, which the kernel caps at net.core.rmem_max); what the kernel granted."""
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", _SO_RCVBUFFORCE), socket.SO_RCVBUF):
         if opt is None:
             continue
         try:
@@ -868,7 +872,11 @@ class MavlinkLink:
         packets: list[LinkPacket] = []
         try:
             if self._batch is not None and isinstance(self._transport, _Udp) and self._transport.is_open:
-                self._read_batch(self._batch, self._transport, packets)
+                # Drained while this thread holds the GIL: the run loop may hold it for the next 5 ms
+                # (sys.getswitchinterval), in which a busy airspace sends a hundred datagrams or more.
+                for _ in range(_DRAIN_BATCHES):
+                    if self._read_batch(self._batch, self._transport, packets) < _DRAIN_DATAGRAMS:
+                        break
                 return
             for _ in range(_DRAIN_DATAGRAMS if self._transport.datagrams else 1):
                 try:
@@ -899,18 +907,18 @@ class MavlinkLink:
             except Exception:  # a bug downstream must not kill the link
                 _log.exception("link %s: the packet sink failed", self.name)
 
-    def _read_batch(self, batch: DatagramReader, udp: _Udp, packets: list[LinkPacket]) -> None:
+    def _read_batch(self, batch: DatagramReader, udp: _Udp, packets: list[LinkPacket]) -> int:
         """Up to ``_DRAIN_DATAGRAMS`` waiting datagrams in one call, framed at once
         (:mod:`adapters.udp_batch`); a datagram that is not clean goes to :meth:`_take`, and each
-        run of clean ones from one sender to :meth:`_heard` at once."""
+        run of clean ones from one sender to :meth:`_heard` at once.  Returns how many were read."""
         try:
             m = batch.read(udp.sock)
         except OSError as exc:
             self._close(str(exc) or type(exc).__name__)
-            return
+            return 0
         self._check_connection()
         if not m:
-            return
+            return 0
         kinds, cols, _ = udp_batch.frame(batch.data, batch.size, batch.lengths, m, self._extra, self._crc)
         kind = kinds.tolist()
         dg, off, length, msgid = cols[0].tolist(), cols[1].tolist(), cols[2].tolist(), cols[3].tolist()
@@ -948,6 +956,7 @@ class MavlinkLink:
                     udp.source = source
                     self._heard(source, msgs, packets, stop - d)
                 d = stop
+        return m
 
     def _take(self, data: bytes, packets: list[LinkPacket]) -> None:
         """Frame ``data`` and note what it holds; its packets go on ``packets``."""

@@ -24,7 +24,14 @@ def _r(x: float) -> float:
 
 
 def _num(x: float) -> str:
-    """``json.dumps(_r(x))``, faster."""
+    """``json.dumps(_r(x))``, faster (a --json line holds five, and a busy cycle tens of thousands of lines).
+
+    ``"%.3f"`` rounds correctly, as ``round`` does; below 1e11 the doubles are finer than a
+    thousandth, so its digits, less the trailing zeros, are ``repr(round(x, 3))``'s.  NaN, the
+    infinities and larger values go the long way."""
+    if -1e11 < x < 1e11:  # False for NaN
+        s = ("%.3f" % x).rstrip("0")
+        return s + "0" if s[-1] == "." else s
     v = _r(x)
     return repr(v) if math.isfinite(v) else json.dumps(v)
 

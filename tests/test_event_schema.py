@@ -304,3 +304,20 @@ def test_the_fast_json_lines_are_json_dumps_of_the_dicts() -> None:
     assert seen == 1200
     summary = gcs.events.SummaryEvent(1.0, 2, 3, 4, 5, 6, (("x", 1),))
     assert json_line(summary) == json.dumps(summary.to_dict(), separators=(", ", ": "))
+
+
+def test_a_json_number_is_json_dumps_of_the_number_rounded_to_the_thousandth() -> None:
+    """``_num`` formats with "%.3f" below 1e11: the same text as json.dumps(round(x, 3)) over every scale,
+    at the halfway points, and round the switch to the long way."""
+    import random
+
+    from gcs.events import _num, _r
+
+    rng = random.Random(11)
+    values = [rng.choice((-1.0, 1.0)) * rng.random() * 2.0 ** rng.randint(-30, 50) for _ in range(100_000)]
+    values += [k / 1000 + 0.0005 for k in range(-30_000, 30_000)]  # halfway, as decimals (not as doubles)
+    values += [1_797_960_811 + k / 8000 for k in range(20_000)]  # UNIX times to the microsecond or so
+    values += [1e11, -1e11, np.nextafter(1e11, 0.0), 99_999_999_999.9995, 5e10 + 0.0625, 0.0, -0.0, -0.0004,
+               0.0004, 5, True, np.float64(2.675), float("nan"), float("inf"), -float("inf"), 1e300]
+    wrong = [x for x in values if _num(x) != json.dumps(_r(x))]
+    assert wrong == []
