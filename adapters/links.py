@@ -318,7 +318,7 @@ class _Udp(_Transport):
         return 1
 
 
-UDP_RECEIVE_BUFFER_BYTES = 4 << 20  # asked for: a burst of junk must not overflow the kernel's buffer
+UDP_RECEIVE_BUFFER_BYTES = 16 << 20  # asked for: a burst of junk, or of a busy airspace while a cycle runs, must fit
 # Python's socket module lacks Linux's SO_RCVBUFFORCE (which may pass net.core.rmem_max, given CAP_NET_ADMIN)
 _SO_RCVBUFFORCE = 33 if sys.platform.startswith("linux") else None
 

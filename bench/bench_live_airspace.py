@@ -7,7 +7,7 @@ HEARTBEAT and GLOBAL_POSITION_INT) is recorded to a tlog, then a sender (a separ
 streams its packets over UDP loopback at the log's own pace, re-timed to now, to
 ``gcs`` running live (``run_live`` on ``udpin``, in this process: links on their threads,
 the loop on the main one).  Reported: the packets sent and taken by the loop, the share lost
-(the kernel's socket buffer, and the link and loop queues: ``link_queue_full``,
+(the kernel's socket buffer, ``RcvbufErrors``, and the loop's queue,
 ``pipeline_queue_full``), the cycles run against the seconds streamed, how late each cycle's
 view came after its cycle time (the loop's grace ``LIVE_GRACE_S`` included), and the gcs
 process's CPU per second.  No assertion on timing anywhere: these are figures, for
@@ -36,11 +36,21 @@ ROOT = Path(__file__).resolve().parent.parent
 SECTION = "## Live airspace"
 
 
+def _udp_receive_drops() -> int:
+    """The kernel's count of UDP datagrams dropped for a full receive buffer (Linux; every socket)."""
+    try:
+        lines = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines() if line.startswith("Udp:")]
+        return int(lines[1][lines[0].index("RcvbufErrors")])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
 def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
     from adapters.runner import run_live
     from gcs import detect_kernel
     from gcs.config import load_config
     from gcs.counters import Counters
+    from gcs.events import SummaryEvent
     from gcs.resolver import beam_kernel
 
     beam_kernel.ready()
@@ -55,7 +65,7 @@ def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
 
     class Lag:
         def on_cycle(self, view: Any) -> None:
-            if view.events and getattr(view.events[-1], "kind", "") == "summary":
+            if view.events and isinstance(view.events[-1], SummaryEvent):  # the run's end, not a cycle
                 return
             lags.append(time.time() - view.time_s)
             conflicts.append(len(view.conflicts))
@@ -70,6 +80,7 @@ def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
         def __exit__(self, *exc: Any) -> None: ...
 
     counters = Counters()
+    drops0 = _udp_receive_drops()
     stop = threading.Event()
     start_wall = time.time() + 1.5
     env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'bench'}")
@@ -94,6 +105,7 @@ def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
             "lag_max_s": max(steady) if steady else float("nan"),
             "conflicts": conflicts[-1] if conflicts else 0,
             "queue_full": c.get("link_queue_full", 0) + c.get("pipeline_queue_full", 0),
+            "kernel_drops": _udp_receive_drops() - drops0,
             "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
 
@@ -130,7 +142,7 @@ def main() -> None:
             r = json.loads(res.stdout.strip().splitlines()[-1])
             lost = r["sent"] - r["taken"]
             rows.append(f"| {n:,} | {r['sent']:,} | {r['taken']:,} | {lost / max(r['sent'], 1):.1%} | "
-                        f"{r['queue_full']:,} | {r['cycles']} | {r['conflicts']:,} | {r['lag_median_s']:.2f} | "
+                        f"{r['kernel_drops']:,} | {r['queue_full']:,} | {r['cycles']} | {r['conflicts']:,} | {r['lag_median_s']:.2f} | "
                         f"{r['lag_max_s']:.2f} | {r['cpu_s'] / r['wall_s']:.2f} | {r['rss_mib']:.0f} |")
             print(rows[-1], flush=True)
     text = "\n".join([
@@ -139,13 +151,15 @@ def main() -> None:
         f"{datetime.date.today().isoformat()}, {machine('numpy', 'pymavlink')}. Load average {before_load} before, "
         f"{load()} after.", "",
         f"Busy traffic (seed 1, 40 km square, one ADS-B report a second per track), {args.duration_s:g} s streamed "
-        "over UDP loopback by a separate process at the log's pace into `run_live` on `udpin`. *Lost*: sent but "
-        "never taken by the loop (the kernel's socket buffer, or the link and loop queues); *lag*: wall time "
+        "over UDP loopback by a separate process (`sitl_fixtures.stream`) at the log's pace into `run_live` on "
+        "`udpin`. *Lost*: sent but never taken by the loop; *kernel drops*: of those, dropped by the kernel for a "
+        "full socket receive buffer (`RcvbufErrors`); *queue full*: recorded but not processed, the loop's queue "
+        "being full (`pipeline_queue_full`); *lag*: wall time "
         "from a cycle's time to its view reaching a consumer (the loop's grace included), after the first two "
         "cycles; *CPU/s*: the gcs process's CPU seconds per wall second (its link threads and loop).", "",
-        "| tracks | packets sent | taken | lost | queue full | cycles | conflicts held | lag median s | lag max s | "
-        "CPU/s | peak RSS MiB |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, ""])
+        "| tracks | packets sent | taken | lost | kernel drops | queue full | cycles | conflicts held | lag median s | "
+        "lag max s | CPU/s | peak RSS MiB |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, ""])
     emit(SECTION, text, args.write)
 
 
