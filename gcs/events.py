@@ -7,16 +7,35 @@ millimetre so that golden replay outputs are stable across platforms.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import gc
 import json
 import math
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 _SEPARATORS = (", ", ": ")  # the --json line's (and the Zenoh samples')
 _PLAIN = re.compile(r"[ !#-\[\]-~]*")  # printable ASCII but the quote and the backslash: JSON as it is
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector paused while a cycle's events are made, then as it was.
+
+    Every event made is kept (none is garbage), yet each 700 allocations set the collector off,
+    and its older generations walk every object alive: at 30,000 busy tracks, with 30,000 events
+    a cycle, that was a third of the lifecycle's time.  Paused, the new objects are looked at
+    once, at the next collection after."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _r(x: float) -> float:
@@ -26,11 +45,11 @@ def _r(x: float) -> float:
 def _num(x: float) -> str:
     """``json.dumps(_r(x))``, faster (a --json line holds five, and a busy cycle tens of thousands of lines).
 
-    ``"%.3f"`` rounds correctly, as ``round`` does; below 1e11 the doubles are finer than a
+    ``f"{x:.3f}"`` rounds correctly, as ``round`` does; below 1e11 the doubles are finer than a
     thousandth, so its digits, less the trailing zeros, are ``repr(round(x, 3))``'s.  NaN, the
     infinities and larger values go the long way."""
     if -1e11 < x < 1e11:  # False for NaN
-        s = ("%.3f" % x).rstrip("0")
+        s = f"{x:.3f}".rstrip("0")
         return s + "0" if s[-1] == "." else s
     v = _r(x)
     return repr(v) if math.isfinite(v) else json.dumps(v)

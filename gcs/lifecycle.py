@@ -30,7 +30,7 @@ import numpy as np
 
 from gcs import detect_kernel
 from gcs.detection import _frozen
-from gcs.events import ConflictCleared, ConflictEvent
+from gcs.events import ConflictCleared, ConflictEvent, collector_paused
 
 PairKey = tuple[str, str]
 IntArray = np.ndarray
@@ -320,40 +320,41 @@ class ConflictLifecycle:
                                    _frozen(cycles), _frozen(confirmed), _frozen(t_in), _frozen(t_out),
                                    _frozen(t_cpa), _frozen(d_cpa), _frozen(rep_entry), _frozen(rep_d))
         table = self.table
-        # only the changes become objects, in (a, b) order: the clears, then the rest
-        lost = set(lost_tracks)
-        clears: list[ConflictCleared] = []
-        gone = np.flatnonzero(~kept)
-        new = _NEW
-        c_time, c_a, c_b, c_reason = _SET_CLEARED
-        for a, b in zip(old.lo[gone].tolist(), old.hi[gone].tolist(), strict=True):
-            a, b = (a, b) if a < b else (b, a)
-            ev = new(ConflictCleared)  # ConflictCleared(time_s, a, b, reason), slot by slot (see _SET_EVENT)
-            c_time(ev, time_s)
-            c_a(ev, a)
-            c_b(ev, b)
-            c_reason(ev, "track_lost" if (a in lost or b in lost) else "resolved")
-            clears.append(ev)
-        clears.sort(key=_pair_of)
-        rows = np.flatnonzero(report)
-        news: list[ConflictEvent] = []
-        e_time, e_a, e_b, e_in, e_out, e_cpa, e_d, e_conf = _SET_EVENT
-        for a, b, ti, to, tc, dc, conf in zip(n_lo[rows].tolist(), n_hi[rows].tolist(), t_in[rows].tolist(),
-                                              t_out[rows].tolist(), t_cpa[rows].tolist(), d_cpa[rows].tolist(),
-                                              confirmed[rows].tolist(), strict=True):
-            if b < a:
-                a, b = b, a
-            ce = new(ConflictEvent)  # ConflictEvent(time_s, a, b, ti, to, tc, dc, conf), slot by slot
-            e_time(ce, time_s)
-            e_a(ce, a)
-            e_b(ce, b)
-            e_in(ce, ti)
-            e_out(ce, to)
-            e_cpa(ce, tc)
-            e_d(ce, dc)
-            e_conf(ce, conf)
-            news.append(ce)
-        news.sort(key=_pair_of)
+        with collector_paused():  # every object made here is kept: none is garbage to look for
+            # only the changes become objects, in (a, b) order: the clears, then the rest
+            lost = set(lost_tracks)
+            clears: list[ConflictCleared] = []
+            gone = np.flatnonzero(~kept)
+            new = _NEW
+            c_time, c_a, c_b, c_reason = _SET_CLEARED
+            for a, b in zip(old.lo[gone].tolist(), old.hi[gone].tolist(), strict=True):
+                a, b = (a, b) if a < b else (b, a)
+                ev = new(ConflictCleared)  # ConflictCleared(time_s, a, b, reason), slot by slot (see _SET_EVENT)
+                c_time(ev, time_s)
+                c_a(ev, a)
+                c_b(ev, b)
+                c_reason(ev, "track_lost" if (a in lost or b in lost) else "resolved")
+                clears.append(ev)
+            clears.sort(key=_pair_of)
+            rows = np.flatnonzero(report)
+            news: list[ConflictEvent] = []
+            e_time, e_a, e_b, e_in, e_out, e_cpa, e_d, e_conf = _SET_EVENT
+            for a, b, ti, to, tc, dc, conf in zip(n_lo[rows].tolist(), n_hi[rows].tolist(), t_in[rows].tolist(),
+                                                  t_out[rows].tolist(), t_cpa[rows].tolist(), d_cpa[rows].tolist(),
+                                                  confirmed[rows].tolist(), strict=True):
+                if b < a:
+                    a, b = b, a
+                ce = new(ConflictEvent)  # ConflictEvent(time_s, a, b, ti, to, tc, dc, conf), slot by slot
+                e_time(ce, time_s)
+                e_a(ce, a)
+                e_b(ce, b)
+                e_in(ce, ti)
+                e_out(ce, to)
+                e_cpa(ce, tc)
+                e_d(ce, dc)
+                e_conf(ce, conf)
+                news.append(ce)
+            news.sort(key=_pair_of)
         return LifecycleUpdate((*clears, *news), table, np.flatnonzero(newly | new_now))
 
 

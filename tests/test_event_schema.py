@@ -307,7 +307,7 @@ def test_the_fast_json_lines_are_json_dumps_of_the_dicts() -> None:
 
 
 def test_a_json_number_is_json_dumps_of_the_number_rounded_to_the_thousandth() -> None:
-    """``_num`` formats with "%.3f" below 1e11: the same text as json.dumps(round(x, 3)) over every scale,
+    """``_num`` formats with ".3f" below 1e11: the same text as json.dumps(round(x, 3)) over every scale,
     at the halfway points, and round the switch to the long way."""
     import random
 
@@ -321,3 +321,24 @@ def test_a_json_number_is_json_dumps_of_the_number_rounded_to_the_thousandth() -
                0.0004, 5, True, np.float64(2.675), float("nan"), float("inf"), -float("inf"), 1e300]
     wrong = [x for x in values if _num(x) != json.dumps(_r(x))]
     assert wrong == []
+
+
+def test_the_collector_is_paused_while_events_are_made_and_restored_after() -> None:
+    import gc
+
+    from gcs.events import collector_paused
+
+    assert gc.isenabled()
+    with collector_paused():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    with pytest.raises(ValueError), collector_paused():
+        raise ValueError("a bug while making events")
+    assert gc.isenabled()  # restored on the way out of a failure too
+    gc.disable()
+    try:
+        with collector_paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # a caller's own pause is left as it was
+    finally:
+        gc.enable()
