@@ -51,6 +51,8 @@ Status = tuple[int, int, int, int, int]  # (status, length, msgid, sysid, compid
 _NOT_A_HEADER: Status = (NOT_A_HEADER, 0, 0, 0, 0)
 _SHORT_HEADER: Status = (SHORT, 0, 0, 0, 0)
 
+_WALK_MIN = 256  # bytes waiting on a stream for a compiled walk to pay (with raw_ids)
+_WALK_CAP = 4096  # packets a walk takes at most
 _MAX_SPAN = 9 + 255  # bytes covered by a CRC before its CRC_EXTRA byte: header after the magic + payload
 
 
@@ -468,6 +470,13 @@ class MavlinkFramer:
         self._raw_ids = raw_ids
         self._buf = bytearray()
         self._in_bad_run = False
+        self._walk: Any = None  # with raw_ids, a stream's runs of clean packets are walked compiled
+        if raw_ids:
+            from adapters import udp_batch  # numba: loaded only by the run loop's links
+
+            t = _tables()
+            self._walk = (udp_batch.walk, np.where(t.known, t.extra, -1), t.crc)
+            udp_batch.ready()
 
     def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:
         """Decode what ``data`` completes.  A ``datagram`` holds whole packets (UDP):
@@ -480,8 +489,30 @@ class MavlinkFramer:
         buf += data
         msgs: list[Any] = []
         raw_ids = self._raw_ids
+        walk = None if datagram else self._walk
         pos, n = 0, len(buf)
         while pos < n:
+            if walk is not None and n - pos >= _WALK_MIN:
+                # A run of clean packets (whole, unsigned MAVLink 2, known ids, good CRCs), found by compiled
+                # code: each is what the loop below makes of it; it goes on with the first that is not.
+                view = np.frombuffer(buf, dtype=np.uint8)
+                cols, k, stop = walk[0](view, pos, n, walk[1], walk[2], _WALK_CAP)
+                del view  # the buffer is resized below: no view of it may remain
+                if k:
+                    self._in_bad_run = False
+                    for start, length, msgid in zip(cols[0].tolist(), cols[1].tolist(), cols[2].tolist(),
+                                                    strict=True):
+                        frame = buf[start:start + length]
+                        if msgid in raw_ids:
+                            msgs.append(bytes(frame))
+                            continue
+                        msg = self._decode(frame)
+                        if msg is None:  # (its CRC was good): the loop below judges it, as ever
+                            stop = start
+                            break
+                        msgs.append(msg)
+                    pos = stop
+                    continue
             # pymavlink's decode checks the CRC as packet_status would: not twice on the fast path
             status, length, msgid, _sysid, _compid = packet_status(buf, pos, check_crc=False)
             if status == OK and msgid in raw_ids and buf[pos] == _V2 and not buf[pos + 2]:

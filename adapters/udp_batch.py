@@ -202,7 +202,31 @@ def frame(data: np.ndarray, size: int, lengths: np.ndarray, m: int, extra: np.nd
     return kind, cols[:, :n].copy(), n
 
 
+@nb.njit(cache=True, nogil=True)
+def walk(data: np.ndarray, pos: int, end: int, extra: np.ndarray, crc_table: np.ndarray,
+         cap: int) -> tuple[np.ndarray, int, int]:
+    """A stream's run of clean packets from ``pos`` (whole, unsigned MAVLink 2, known ids, CRCs good):
+    their int64 columns [offset, length, msgid] (at most ``cap``), how many, and where the run stops
+    (the first byte that does not start one; ``end`` if they reach it)."""
+    cols = np.empty((3, cap), dtype=np.int64)
+    n = 0
+    n_extra = extra.shape[0]
+    while n < cap and end - pos >= 13 and data[pos] == 0xFD and data[pos + 2] == 0:
+        plen = int(data[pos + 1])
+        msgid = int(data[pos + 7]) | (int(data[pos + 8]) << 8) | (int(data[pos + 9]) << 16)
+        length = 12 + plen
+        if plen == 0 or msgid >= n_extra or extra[msgid] < 0 or end - pos < length:
+            break
+        if not crc_good(data, pos, plen, int(extra[msgid]), crc_table):
+            break
+        cols[0, n], cols[1, n], cols[2, n] = pos, length, msgid
+        n += 1
+        pos += length
+    return cols[:, :n].copy(), n, pos
+
+
 def ready() -> None:
     """Build (or load) the compiled walk before anything is timed."""
     frame(np.zeros(16, dtype=np.uint8), 16, np.zeros(1, dtype=np.int64), 1, np.full(1, -1, dtype=np.int64),
           np.zeros(256, dtype=np.int64))
+    walk(np.zeros(16, dtype=np.uint8), 0, 16, np.full(1, -1, dtype=np.int64), np.zeros(256, dtype=np.int64), 1)

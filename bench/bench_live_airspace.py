@@ -1,6 +1,7 @@
-"""Live ingest at airspace scale (issue 11): busy traffic streamed over UDP into a live gcs.
+"""Live ingest at airspace scale (issue 11): busy traffic streamed over UDP (or TCP) into a live gcs.
 
-    python bench/bench_live_airspace.py [--tracks 10000,30000] [--duration-s 20] [--write]
+    python bench/bench_live_airspace.py [--tracks 10000,30000] [--duration-s 20] [--transport udp|tcp]
+        [--section '## Live airspace'] [--write]
 
 Busy traffic (``sitl_fixtures.airspace``, one ADS-B report a second per track, the relay's
 HEARTBEAT and GLOBAL_POSITION_INT) is recorded to a tlog, then a sender (a separate process)
@@ -45,7 +46,7 @@ def _udp_receive_drops() -> int:
         return 0
 
 
-def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
+def measure(tlog: str, toml: str, duration_s: float, transport: str = "udp") -> dict[str, Any]:
     from adapters.runner import run_live
     from gcs import detect_kernel
     from gcs.config import load_config
@@ -84,14 +85,16 @@ def measure(tlog: str, toml: str, duration_s: float) -> dict[str, Any]:
     stop = threading.Event()
     start_wall = time.time() + 1.5
     env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'bench'}")
+    tcp = transport == "tcp"  # the sender serves, gcs connects (and retries until it listens)
     sender = subprocess.Popen([sys.executable, "-m", "sitl_fixtures.stream", tlog, f"127.0.0.1:{port}",
-                               "--start-unix-s", repr(start_wall)], env=env, stdout=subprocess.PIPE, text=True,
-                              cwd=ROOT)
+                               "--start-unix-s", repr(start_wall), *(["--tcp"] if tcp else [])], env=env,
+                              stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    url = f"tcp:127.0.0.1:{port}" if tcp else f"udpin:127.0.0.1:{port}"
     c0 = time.process_time()
     timer = threading.Timer(start_wall - time.time() + duration_s + 3.0, stop.set)
     timer.start()
     try:
-        summary = run_live([f"udpin:127.0.0.1:{port}"], cfg, counters, [Lag()], stop=stop)  # type: ignore[list-item]
+        summary = run_live([url], cfg, counters, [Lag()], stop=stop)  # type: ignore[list-item]
     finally:
         timer.cancel()
         out, _ = sender.communicate(timeout=120)
@@ -114,12 +117,15 @@ def main() -> None:
     ap.add_argument("--tracks", default="10000,30000")
     ap.add_argument("--duration-s", type=float, default=20.0)
     ap.add_argument("--write", action="store_true")
-    ap.add_argument("--measure", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--transport", choices=("udp", "tcp"), default="udp",
+                    help="udp: a datagram a packet into udpin; tcp: one stream, gcs the client")
+    ap.add_argument("--section", default=SECTION)
+    ap.add_argument("--measure", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
     import json
 
     if args.measure:
-        print(json.dumps(measure(args.measure[0], args.measure[1], float(args.measure[2]))))
+        print(json.dumps(measure(args.measure[0], args.measure[1], float(args.measure[2]), args.measure[3])))
         return
     sys.path.insert(0, str(ROOT))
     from sitl_fixtures.airspace import busy_airspace, config_toml
@@ -136,23 +142,29 @@ def main() -> None:
             record_tlog(busy_airspace(n, seed=1, duration_s=args.duration_s), tlog)
             env = dict(os.environ, PYTHONPATH=f"{ROOT}:{ROOT / 'bench'}")
             res = subprocess.run([sys.executable, str(Path(__file__)), "--measure", str(tlog), str(toml),
-                                  str(args.duration_s)], env=env, capture_output=True, text=True, check=False)
+                                  str(args.duration_s), args.transport], env=env, capture_output=True, text=True,
+                                 check=False)
             if res.returncode != 0:
                 raise SystemExit(res.stderr[-3000:])
             r = json.loads(res.stdout.strip().splitlines()[-1])
             lost = r["sent"] - r["taken"]
             rows.append(f"| {n:,} | {r['sent']:,} | {r['taken']:,} | {lost / max(r['sent'], 1):.1%} | "
-                        f"{r['kernel_drops']:,} | {r['queue_full']:,} | {r['cycles']} | {r['conflicts']:,} | {r['lag_median_s']:.2f} | "
-                        f"{r['lag_max_s']:.2f} | {r['cpu_s'] / r['wall_s']:.2f} | {r['rss_mib']:.0f} |")
+                        f"{r['kernel_drops']:,} | {r['queue_full']:,} | {r['cycles']} | {r['conflicts']:,} | "
+                        f"{r['lag_median_s']:.2f} | {r['lag_max_s']:.2f} | {r['cpu_s'] / r['wall_s']:.2f} | "
+                        f"{r['rss_mib']:.0f} |")
             print(rows[-1], flush=True)
+    how = ("over UDP loopback by a separate process (`sitl_fixtures.stream`), a datagram a packet, at the log's pace "
+           "into `run_live` on `udpin`" if args.transport == "udp" else
+           "over one TCP loopback stream by a separate process (`sitl_fixtures.stream --tcp`, serving) at the log's "
+           "pace into `run_live` on `tcp:` (the client)")
     text = "\n".join([
-        SECTION, "",
-        f"`python bench/bench_live_airspace.py --tracks {args.tracks} --duration-s {args.duration_s:g}`, "
+        args.section, "",
+        f"`python bench/bench_live_airspace.py --tracks {args.tracks} --duration-s {args.duration_s:g} --transport "
+        f"{args.transport}`, "
         f"{datetime.date.today().isoformat()}, {machine('numpy', 'pymavlink')}. Load average {before_load} before, "
         f"{load()} after.", "",
         f"Busy traffic (seed 1, 40 km square, one ADS-B report a second per track), {args.duration_s:g} s streamed "
-        "over UDP loopback by a separate process (`sitl_fixtures.stream`) at the log's pace into `run_live` on "
-        "`udpin`. *Lost*: sent but never taken by the loop; *kernel drops*: of those, dropped by the kernel for a "
+        f"{how}. *Lost*: sent but never taken by the loop; *kernel drops*: of those, dropped by the kernel for a "
         "full socket receive buffer (`RcvbufErrors`); *queue full*: recorded but not processed, the loop's queue "
         "being full (`pipeline_queue_full`); *lag*: wall time "
         "from a cycle's time to its view reaching a consumer (the loop's grace included), after the first two "
@@ -160,7 +172,7 @@ def main() -> None:
         "| tracks | packets sent | taken | lost | kernel drops | queue full | cycles | conflicts held | lag median s | "
         "lag max s | CPU/s | peak RSS MiB |",
         "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |", *rows, ""])
-    emit(SECTION, text, args.write)
+    emit(args.section, text, args.write)
 
 
 if __name__ == "__main__":

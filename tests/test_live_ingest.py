@@ -209,13 +209,24 @@ def test_frame_agrees_with_the_framer_on_random_datagrams() -> None:
 
 
 def test_the_framers_raw_lane_gives_the_packets_and_faults_of_its_decoding_lane() -> None:
-    """A stream (TCP) cut at random: with ``raw_ids`` the hot packets come as their bytes, the rest the same."""
+    """A stream (TCP) cut at random: with ``raw_ids`` the hot packets come as their bytes (runs of clean packets
+    found by a compiled walk), the rest the same: the same packets, in order, and the same faults."""
     rng = random.Random(3)
     stream = b"".join(random_datagram(rng) for _ in range(1500))
     results = []
+    by_walk: list[int] = []
     for raw_ids in (frozenset(), HOT):
         faults: list[str] = []
         framer = MavlinkFramer(lambda k, p, f=faults: f.append(k), raw_ids)
+        if raw_ids:  # observes how many packets the compiled walk of a stream takes; they are taken for real
+            walk = framer._walk[0]
+
+            def walked(*args: Any, walk: Any = walk) -> Any:
+                got = walk(*args)
+                by_walk.append(got[1])
+                return got
+
+            framer._walk = (walked, *framer._walk[1:])
         out: list[bytes] = []
         undecoded = 0
         pos, cut = 0, random.Random(5)
@@ -230,6 +241,7 @@ def test_the_framers_raw_lane_gives_the_packets_and_faults_of_its_decoding_lane(
     assert raw == plain and raw_faults == plain_faults
     assert len(plain) > 1000 and len(plain_faults) > 100
     assert none == 0 and undecoded > 500
+    assert sum(by_walk) > 300  # the compiled walk took runs of them
 
 
 # --------------------------------------------------------------------------- a link, both ways
