@@ -48,7 +48,8 @@ _log = logging.getLogger("gcs.runner")
 # before T, on its way from a link thread to the recorder, is in it.  One later than that is stamped after
 # the cycle (Recorder.advance): either way a replay of the recording sees exactly what the cycle saw.
 LIVE_GRACE_S = 0.02
-LIVE_TAKE_EVERY_S = 0.02  # live, a trickle of packets waits this long (at most) to be taken with the next
+LIVE_TAKE_EVERY_S = 0.02  # live, a busy airspace's trickle of packets waits this long (at most) to be taken with the next
+LIVE_BUSY_PER_S = 2000  # live, packets a second from which the links are busy (and a trickle waits)
 _LIVE_BLOCK_MIN = 32  # live, a run of this many hot packets is decoded as a block
 MAX_QUEUED = 100_000  # live, received packets waiting for the loop (it has stalled): more are recorded, not processed
 
@@ -495,6 +496,7 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
                                             solve_clock=time.perf_counter,
                                             shared_record=None if sidecar is None else sidecar.write_batch))
         feed = _LiveFeed(pipe, counters)
+        rate = _PacketRate(LIVE_BUSY_PER_S)
         last_take_s = time.monotonic()
         _log.info("listening on %s", ", ".join(urls))
         while not stop.is_set():
@@ -512,9 +514,9 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             nxt = pipe.scheduler.next_cycle_s
             wait = 0.5 if nxt is None else min(0.5, max(0.0, nxt - now))
             woken = links.wait(wait)
-            if woken and recorder.waiting < _LIVE_BLOCK_MIN:
-                # A trickle: let it gather a moment (never past a cycle due), so that a busy airspace's
-                # packets are taken in blocks, not a few at a time.
+            if woken and rate.busy and recorder.waiting < _LIVE_BLOCK_MIN:
+                # A busy airspace's trickle: let it gather a moment (never past a cycle due), so that its
+                # packets are taken in blocks, not a few at a time.  A quiet link (a fleet) never waits.
                 settle = min(LIVE_TAKE_EVERY_S - (time.monotonic() - last_take_s), wait / time_scale)
                 if settle > 0.0:
                     stop.wait(settle)
@@ -523,7 +525,9 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
             # once no packet came, and the recorder stamps every later packet after them.
             tick_s = None if woken else tlog_time(clock.now_s() - LIVE_GRACE_S * time_scale)
             last_take_s = time.monotonic()
-            feed.step(recorder.take() if tick_s is None else recorder.advance(tick_s))
+            taken = recorder.take() if tick_s is None else recorder.advance(tick_s)
+            rate.taken(len(taken), last_take_s)
+            feed.step(taken)
             if tick_s is not None:
                 pipe.step(tick_s, None)
         feed.step(recorder.take_last())  # what was recorded before the stop is processed, as a replay will
@@ -536,6 +540,25 @@ def run_live(urls: Sequence[str], config: Config, counters: Counters, consumers:
         _log.info("record: %d packets received while the run stopped, after the loop's last; not recorded",
                   recorder.after_close)
     return summary
+
+
+class _PacketRate:
+    """Whether the links bring at least ``busy_per_s`` packets a second (over the last whole second or more)."""
+
+    def __init__(self, busy_per_s: float) -> None:
+        self._busy_per_s = busy_per_s
+        self._since_s: float | None = None
+        self._count = 0
+        self.busy = False
+
+    def taken(self, n: int, now_s: float) -> None:
+        if self._since_s is None:
+            self._since_s = now_s
+        self._count += n
+        elapsed = now_s - self._since_s
+        if elapsed >= 1.0:
+            self.busy = self._count >= self._busy_per_s * elapsed
+            self._since_s, self._count = now_s, 0
 
 
 class _LiveFeed:
