@@ -82,6 +82,7 @@ class _Tables:
     crc2: npt.NDArray[np.int64]  # [16 bits]: two bytes at once, crc2[c ^ (b0 | b1 << 8)]
     zlo: npt.NDArray[np.int64]  # [k * 256 + low byte]: k zero bytes through the register
     zhi: npt.NDArray[np.int64]  # [k * 256 + high byte]
+    known_extra: npt.NDArray[np.int64]  # [msgid] CRC_EXTRA, -1 for an unknown id (the compiled walks' table)
 
 
 @functools.cache
@@ -114,7 +115,8 @@ def _tables() -> _Tables:
     for k in range(_MAX_SPAN):
         zlo[k + 1] = (zlo[k] >> 8) ^ crc[zlo[k] & 0xFF]
         zhi[k + 1] = (zhi[k] >> 8) ^ crc[zhi[k] & 0xFF]
-    return _Tables(known, extra, v1_len_ok.reshape(-1), crc, crc2, zlo.reshape(-1), zhi.reshape(-1))
+    return _Tables(known, extra, v1_len_ok.reshape(-1), crc, crc2, zlo.reshape(-1), zhi.reshape(-1),
+                   np.where(known, extra, -1))
 
 
 _FORMAT_ITEM = re.compile(r"(\d*)([a-zA-Z?])")
@@ -475,7 +477,7 @@ class MavlinkFramer:
             from adapters import udp_batch  # numba: loaded only by the run loop's links
 
             t = _tables()
-            self._walk = (udp_batch.walk, np.where(t.known, t.extra, -1), t.crc)
+            self._walk = (udp_batch.walk, t.known_extra, t.crc)
             udp_batch.ready()
 
     def feed(self, data: bytes, *, datagram: bool = False) -> list[Any]:

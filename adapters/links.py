@@ -54,8 +54,6 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
 
-import numpy as np
-
 from adapters import udp_batch
 from adapters.framing import MavlinkFramer
 from adapters.framing import _tables as framing_tables
@@ -656,7 +654,7 @@ class MavlinkLink:
             self._batch = DatagramReader(_DRAIN_DATAGRAMS, _READ_SIZE)
             self._decoder = PacketDecoder()
             tables = framing_tables()
-            self._extra = np.where(tables.known, tables.extra, -1)
+            self._extra = tables.known_extra
             self._crc = tables.crc
         self._batch_sink = batch_sink  # given: the packets of one read in one call, instead of sink per packet
         self._streams: dict[int, _Streams] = {}

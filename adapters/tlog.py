@@ -333,10 +333,8 @@ class _HotIds:
         self.known = frozenset(mavlink.mavlink_map)
         self.want = want
         top = max(self.known) + 1
-        self.extra = np.full(top, -1, dtype=np.int64)
+        self.extra = framing_tables().known_extra
         self.size = np.zeros(top, dtype=np.int64)
-        for msgid, t in mavlink.mavlink_map.items():
-            self.extra[msgid] = t.crc_extra
         for msgid in self.ids:
             t = mavlink.mavlink_map[msgid]
             if t.unpacker.size > tlog_kernel.PAYLOAD_COLUMNS:

@@ -172,7 +172,7 @@ def _frame(datagrams: list[bytes]) -> tuple[list[int], list[tuple[int, bytes, in
         data[i * size:i * size + len(d)] = np.frombuffer(d, dtype=np.uint8)
     t = _tables()
     kind, cols, n = udp_batch.frame(data, size, np.array([len(d) for d in datagrams], dtype=np.int64),
-                                    len(datagrams), np.where(t.known, t.extra, -1), t.crc)
+                                    len(datagrams), t.known_extra, t.crc)
     packets = [(int(cols[0, k]), data[cols[1, k]:cols[1, k] + cols[2, k]].tobytes(), int(cols[3, k]),
                 int(cols[4, k]), int(cols[5, k])) for k in range(n)]
     return kind.tolist(), packets
