@@ -151,58 +151,6 @@ CLEAN, SLOW, EMPTY = 0, 1, 2  # what frame says of each datagram
 
 
 @nb.njit(cache=True, nogil=True)
-def frame(data: np.ndarray, size: int, lengths: np.ndarray, m: int, extra: np.ndarray,
-          crc_table: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Walk datagrams ``0..m-1`` of ``data`` (each at ``i * size``, ``lengths[i]`` bytes).
-
-    ``extra[msgid]`` is a known id's CRC_EXTRA (-1: unknown).  Returns each datagram's kind
-    (CLEAN: whole unsigned MAVLink 2 packets of known ids, every CRC good; EMPTY; SLOW: anything
-    else, for the per-packet framer), the clean ones' packets as int64 columns [datagram, offset
-    in data, length, msgid, sysid, compid], and how many.
-    """
-    kind = np.zeros(m, dtype=np.uint8)
-    cap = m * 2 + 8
-    cols = np.empty((6, cap), dtype=np.int64)
-    n = 0
-    n_extra = extra.shape[0]
-    for d in range(m):
-        base = d * size
-        end = base + lengths[d]
-        if end == base:
-            kind[d] = EMPTY
-            continue
-        first = n
-        pos = base
-        clean = True
-        while pos < end:
-            if end - pos < 13 or data[pos] != 0xFD or data[pos + 2] != 0:
-                clean = False
-                break
-            plen = int(data[pos + 1])
-            msgid = int(data[pos + 7]) | (int(data[pos + 8]) << 8) | (int(data[pos + 9]) << 16)
-            length = 12 + plen
-            if plen == 0 or msgid >= n_extra or extra[msgid] < 0 or end - pos < length:
-                clean = False
-                break
-            if not crc_good(data, pos, plen, int(extra[msgid]), crc_table):
-                clean = False
-                break
-            if n == cap:
-                cap = cap * 2
-                c2 = np.empty((6, cap), dtype=np.int64)
-                c2[:, :n] = cols[:, :n]
-                cols = c2
-            cols[0, n], cols[1, n], cols[2, n] = d, pos, length
-            cols[3, n], cols[4, n], cols[5, n] = msgid, int(data[pos + 5]), int(data[pos + 6])
-            n += 1
-            pos += length
-        if not clean:
-            kind[d] = SLOW
-            n = first
-    return kind, cols[:, :n].copy(), n
-
-
-@nb.njit(cache=True, nogil=True)
 def walk(data: np.ndarray, pos: int, end: int, extra: np.ndarray, crc_table: np.ndarray,
          cap: int) -> tuple[np.ndarray, int, int]:
     """A stream's run of clean packets from ``pos`` (whole, unsigned MAVLink 2, known ids, CRCs good):
@@ -223,6 +171,43 @@ def walk(data: np.ndarray, pos: int, end: int, extra: np.ndarray, crc_table: np.
         n += 1
         pos += length
     return cols[:, :n].copy(), n, pos
+
+
+@nb.njit(cache=True, nogil=True)
+def frame(data: np.ndarray, size: int, lengths: np.ndarray, m: int, extra: np.ndarray,
+          crc_table: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Walk datagrams ``0..m-1`` of ``data`` (each at ``i * size``, ``lengths[i]`` bytes).
+
+    ``extra[msgid]`` is a known id's CRC_EXTRA (-1: unknown).  Returns each datagram's kind
+    (CLEAN: whole unsigned MAVLink 2 packets of known ids, every CRC good; EMPTY; SLOW: anything
+    else, for the per-packet framer), the clean ones' packets as int64 columns [datagram, offset
+    in data, length, msgid, sysid, compid], and how many.
+    """
+    kind = np.zeros(m, dtype=np.uint8)
+    cap = m * 2 + 8
+    cols = np.empty((6, cap), dtype=np.int64)
+    n = 0
+    for d in range(m):
+        base = d * size
+        end = base + lengths[d]
+        if end == base:
+            kind[d] = EMPTY
+            continue
+        run, k, stop = walk(data, base, end, extra, crc_table, (end - base) // 13 + 1)
+        if stop != end:  # not whole clean packets to its end
+            kind[d] = SLOW
+            continue
+        if n + k > cap:
+            cap = 2 * (n + k)
+            c2 = np.empty((6, cap), dtype=np.int64)
+            c2[:, :n] = cols[:, :n]
+            cols = c2
+        for r in range(k):
+            pos = run[0, r]
+            cols[0, n], cols[1, n], cols[2, n], cols[3, n] = d, pos, run[1, r], run[2, r]
+            cols[4, n], cols[5, n] = int(data[pos + 5]), int(data[pos + 6])
+            n += 1
+    return kind, cols[:, :n].copy(), n
 
 
 def ready() -> None:
